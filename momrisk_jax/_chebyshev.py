@@ -1,0 +1,87 @@
+r"""Chebyshev algebra on $[-1, 1]$: the pieces the online step needs in JAX.
+
+Everything that only runs offline or at model construction (products, roots,
+derivatives) is `numpy.polynomial.chebyshev`; this module adds what numpy has not
+got in a jit-able form.
+"""
+
+from __future__ import annotations
+
+import functools
+
+import jax
+import jax.numpy as jnp
+import numpy as np
+from jaxtyping import Array, Float
+
+
+def chebyshev_moments(
+    z: Float[Array, " n"], w: Float[Array, " n"], degree: int
+) -> Float[Array, " degree+1"]:
+    r"""Chebyshev moments $m_k = \sum_i w_i T_k(z_i)$, $k = 0..d$, of a discrete measure.
+
+    $T_k$ comes from the three-term recurrence $T_{k+1} = 2 z T_k - T_{k-1}$, which
+    is backward stable for $|z| \le 1$ (every $|T_k| \le 1$); it never forms the
+    monomial moments $\sum_i w_i z_i^k$, whose map to the Chebyshev basis has
+    coefficients of size $2^k$.
+
+    **Arguments:**
+
+    - `z`: nodes in $[-1, 1]$.
+    - `w`: weights (signed weights are fine: only linearity is used).
+    - `degree`: the highest order $d \ge 0$ (static).
+
+    **Returns:** the vector $(m_0, \dots, m_d)$.
+    """
+    return jnp.asarray(w) @ chebvander(z, degree)
+
+
+@functools.lru_cache(maxsize=None)
+def lobatto_compression(degree: int) -> tuple[np.ndarray, np.ndarray]:
+    r"""Nodes and moment-to-weight map of the Chebyshev–Lobatto rule with $d+1$ points.
+
+    For the nodes $t_i = \cos(\pi i / d)$, $i = 0..d$, the matrix
+    $V_{ki} = T_k(t_i)$ is a DCT-I (condition number $O(\sqrt d)$), so any measure
+    on $[-1, 1]$ has a signed measure on these $d+1$ points with the *same*
+    Chebyshev moments up to order $d$: weights $V^{-1} m$. This is how a sum of
+    independent parts is reduced to $d+1$ points between convolutions without
+    losing exactness.
+
+    **Arguments:**
+
+    - `degree`: $d \ge 1$.
+
+    **Returns:** `(nodes, inverse)` with `nodes` of shape `(d+1,)` and `inverse` of
+    shape `(d+1, d+1)`, mapping moments $(m_0..m_d)$ to weights.
+    """
+    nodes = np.cos(np.pi * np.arange(degree + 1) / degree)
+    vander = np.polynomial.chebyshev.chebvander(nodes, degree).T
+    return nodes, np.linalg.inv(vander)
+
+
+def chebvander(z: Float[Array, "*batch"], degree: int) -> Float[Array, "*batch degree+1"]:
+    r"""$[T_0(z), \dots, T_d(z)]$ along a new last axis, by the three-term recurrence.
+
+    The recurrence $T_{k+1} = 2 z T_k - T_{k-1}$ is backward stable for $|z| \le 1$
+    (every $|T_k| \le 1$); unlike $\cos(k \arccos z)$ it has finite derivatives at
+    $z = \pm 1$, and unlike monomials it never meets coefficients of size $2^k$.
+
+    **Arguments:**
+
+    - `z`: points in $[-1, 1]$, any shape.
+    - `degree`: $d \ge 0$ (static).
+
+    **Returns:** an array of shape `z.shape + (d + 1,)`.
+    """
+    z = jnp.asarray(z)
+    one = jnp.ones_like(z)
+    if degree == 0:
+        return one[..., None]
+
+    def step(carry, _):
+        t_prev, t = carry
+        t_next = 2.0 * z * t - t_prev
+        return (t, t_next), t_next
+
+    _, rest = jax.lax.scan(step, (one, z), None, length=degree - 1)
+    return jnp.moveaxis(jnp.concatenate([one[None], z[None], rest]), 0, -1)

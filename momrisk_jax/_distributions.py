@@ -1,0 +1,350 @@
+r"""Distributions with bounded support and their Gauss rules.
+
+Each distribution knows its support $[\mathrm{low}, \mathrm{high}]$ and gives an
+$n$-point rule $\sum_i w_i g(x_i) = E[g(x)]$ that is exact for every polynomial $g$
+of degree $\le 2n - 1$ (`exact_degree(n)` says how far a rule of that size goes),
+with positive weights summing to one and nodes inside the support. Rules come from
+`scipy.special` where scipy has them (Legendre, Jacobi); the truncated normal is
+discretised on a high-order Legendre rule and reduced to Gauss form by the Lanczos
+(discretised Stieltjes) procedure; `moments` goes through the Hankel matrix of the
+given moments (Golub–Welsch).
+"""
+
+from __future__ import annotations
+
+import abc
+import dataclasses
+import math
+
+import jax
+import jax.numpy as jnp
+import numpy as np
+import scipy.linalg
+import scipy.special
+import scipy.stats
+
+from ._errors import MomriskError
+
+
+def _finite(name: str, value) -> float:
+    if isinstance(value, bool) or not isinstance(value, (int, float, np.floating, np.integer)):
+        raise MomriskError(f"{name} must be a number, got {value!r}")
+    value = float(value)
+    if not math.isfinite(value):
+        raise MomriskError(f"{name} must be finite, got {value!r}")
+    return value
+
+
+def _interval(low, high) -> tuple[float, float]:
+    low, high = _finite("low", low), _finite("high", high)
+    if not low < high:
+        raise MomriskError(
+            f"low must be < high (got low={low!r}, high={high!r}); "
+            "for a point mass use discrete(values=[v])"
+        )
+    return low, high
+
+
+def lanczos_rule(nodes, weights, n: int) -> tuple[np.ndarray, np.ndarray]:
+    r"""The $n$-point Gauss rule of a discrete measure $\sum_j w_j \delta_{x_j}$.
+
+    Lanczos with full reorthogonalisation on $\mathrm{diag}(x)$ started from
+    $\sqrt{w}$ gives the Jacobi matrix of the measure; its eigenvalues and the
+    squared first components of its eigenvectors are the Gauss nodes and weights
+    (Golub–Welsch). This is the stable route; the moments $\sum_j w_j x_j^k$ are
+    never formed. Needs at least $n$ distinct support points.
+
+    **Arguments:**
+
+    - `nodes`, `weights`: the measure, weights $\ge 0$ summing to one.
+    - `n`: rule size.
+
+    **Returns:** `(nodes, weights)` of the Gauss rule, each of shape `(n,)`.
+    """
+    x = np.asarray(nodes, dtype=np.float64)
+    w = np.asarray(weights, dtype=np.float64)
+    # Centre and scale first so the recurrence runs on [-1, 1].
+    c, h = 0.5 * (x.max() + x.min()), 0.5 * (x.max() - x.min())
+    t = (x - c) / h
+    q = np.sqrt(w / w.sum())
+    basis = np.empty((n, x.size))
+    alpha, beta = np.empty(n), np.empty(max(n - 1, 0))
+    basis[0] = q
+    for j in range(n):
+        v = t * basis[j]
+        alpha[j] = basis[j] @ v
+        for _ in range(2):  # twice is enough (Kahan–Parlett)
+            v -= basis[: j + 1].T @ (basis[: j + 1] @ v)
+        if j + 1 < n:
+            beta[j] = np.linalg.norm(v)
+            if beta[j] <= 1e-13:
+                raise MomriskError(
+                    f"the measure has fewer than {n} distinct points; a {n}-point Gauss rule does not exist"
+                )
+            basis[j + 1] = v / beta[j]
+    theta, vecs = scipy.linalg.eigh_tridiagonal(alpha, beta)
+    return c + h * theta, vecs[0] ** 2
+
+
+def _standard_moments(m: np.ndarray, low: float, high: float) -> np.ndarray:
+    """Raw moments of $t = (x - c)/h \\in [-1, 1]$ from those of $x \\in [low, high]$."""
+    c, h = 0.5 * (high + low), 0.5 * (high - low)
+    j = np.arange(m.size)
+    binom = scipy.special.comb(j[:, None], j[None, :])
+    shift = np.where(j[:, None] >= j[None, :], (-c) ** np.clip(j[:, None] - j[None, :], 0, None), 0.0)
+    return (binom * shift) @ m / h**j
+
+
+def _hankel(mt: np.ndarray, n: int, offset: int = 0) -> np.ndarray:
+    return mt[offset + np.add.outer(np.arange(n + 1), np.arange(n + 1))]
+
+
+class Distribution(abc.ABC):
+    """A probability distribution with bounded support `[low, high]`."""
+
+    low: float
+    high: float
+
+    @abc.abstractmethod
+    def gauss_rule(self, n: int) -> tuple[np.ndarray, np.ndarray]:
+        """`(nodes, weights)` of a rule with at most `n` points, exact up to `exact_degree(n)`."""
+
+    def exact_degree(self, n: int) -> int:
+        """The polynomial degree up to which `gauss_rule(n)` is exact."""
+        return 2 * n - 1
+
+    def rule_for_degree(self, degree: int) -> tuple[np.ndarray, np.ndarray]:
+        """The smallest rule exact for polynomials of degree `degree`."""
+        return self.gauss_rule(degree // 2 + 1)
+
+    @abc.abstractmethod
+    def sample(self, key: jax.Array, shape: tuple[int, ...]) -> jax.Array:
+        """Independent samples of the distribution (for Monte Carlo)."""
+
+    def mean_var(self) -> tuple[float, float]:
+        """Mean and variance, from the 2-point rule (exact for degree <= 3)."""
+        x, w = self.gauss_rule(2)
+        mean = float(w @ x)
+        return mean, float(w @ (x - mean) ** 2)
+
+
+@dataclasses.dataclass(frozen=True)
+class Uniform(Distribution):
+    low: float
+    high: float
+
+    def gauss_rule(self, n):
+        x, w = scipy.special.roots_legendre(n)
+        c, h = 0.5 * (self.high + self.low), 0.5 * (self.high - self.low)
+        return c + h * x, w / w.sum()
+
+    def sample(self, key, shape):
+        return jax.random.uniform(key, shape, jnp.float64, self.low, self.high)
+
+
+@dataclasses.dataclass(frozen=True)
+class Beta(Distribution):
+    a: float
+    b: float
+    low: float = 0.0
+    high: float = 1.0
+
+    def gauss_rule(self, n):
+        # Beta(a, b) on [0, 1] is the Jacobi weight (1 - t)^(b-1) (1 + t)^(a-1) on [-1, 1].
+        x, w = scipy.special.roots_jacobi(n, self.b - 1.0, self.a - 1.0)
+        c, h = 0.5 * (self.high + self.low), 0.5 * (self.high - self.low)
+        return c + h * x, w / w.sum()
+
+    def sample(self, key, shape):
+        u = jax.random.beta(key, self.a, self.b, shape, jnp.float64)
+        return self.low + (self.high - self.low) * u
+
+
+@dataclasses.dataclass(frozen=True)
+class TruncatedNormal(Distribution):
+    mean: float
+    std: float
+    low: float
+    high: float
+
+    def gauss_rule(self, n):
+        # Beyond 9 std the density is below 3e-18 of its peak: cut there, then
+        # discretise with a Legendre rule fine enough that the Gaussian factor is
+        # integrated to rounding error, and reduce to Gauss form.
+        a = max(self.low, self.mean - 9.0 * self.std)
+        b = min(self.high, self.mean + 9.0 * self.std)
+        m = 2 * n + 64
+        x, w = scipy.special.roots_legendre(m)
+        x = 0.5 * (a + b) + 0.5 * (b - a) * x
+        w = w * np.exp(-0.5 * ((x - self.mean) / self.std) ** 2)
+        if n >= m:
+            return x, w / w.sum()
+        return lanczos_rule(x, w / w.sum(), n)
+
+    def sample(self, key, shape):
+        lo, hi = (self.low - self.mean) / self.std, (self.high - self.mean) / self.std
+        return self.mean + self.std * jax.random.truncated_normal(key, lo, hi, shape, jnp.float64)
+
+
+@dataclasses.dataclass(frozen=True, eq=False)
+class Discrete(Distribution):
+    values: np.ndarray
+    weights: np.ndarray
+    low: float = dataclasses.field(init=False)
+    high: float = dataclasses.field(init=False)
+
+    def __post_init__(self):
+        object.__setattr__(self, "low", float(self.values.min()))
+        object.__setattr__(self, "high", float(self.values.max()))
+
+    def gauss_rule(self, n):
+        if self.values.size <= n:
+            return self.values, self.weights
+        return lanczos_rule(self.values, self.weights, n)
+
+    def exact_degree(self, n):
+        # The measure itself is returned when it has at most n atoms: exact for all degrees.
+        return 10**9 if self.values.size <= n else 2 * n - 1
+
+    def sample(self, key, shape):
+        idx = jax.random.choice(key, self.values.size, shape, p=jnp.asarray(self.weights))
+        return jnp.asarray(self.values)[idx]
+
+
+@dataclasses.dataclass(frozen=True, eq=False)
+class Moments(Distribution):
+    """A distribution known only through its raw moments $m_0 = 1, m_1, \\dots, m_k$."""
+
+    moments: np.ndarray
+    low: float
+    high: float
+
+    @property
+    def max_nodes(self) -> int:
+        return (self.moments.size - 1) // 2
+
+    def _jacobi(self, n):
+        # Golub–Welsch from the Cholesky factor of the Hankel matrix of t = (x - c) / h.
+        c, h = 0.5 * (self.high + self.low), 0.5 * (self.high - self.low)
+        hankel = _hankel(_standard_moments(self.moments, self.low, self.high), n)
+        r = np.linalg.cholesky(hankel).T
+        d = np.diag(r)
+        alpha = np.empty(n)
+        alpha[0] = r[0, 1] / d[0]
+        alpha[1:] = r[1:n, 2 : n + 1].diagonal() / d[1:n] - r[0 : n - 1, 1:n].diagonal() / d[0 : n - 1]
+        beta = d[1:n] / d[0 : n - 1]
+        return c, h, alpha, beta
+
+    def gauss_rule(self, n):
+        n = min(n, self.max_nodes)
+        c, h, alpha, beta = self._jacobi(n)
+        theta, vecs = scipy.linalg.eigh_tridiagonal(alpha, beta)
+        return c + h * theta, vecs[0] ** 2
+
+    def exact_degree(self, n):
+        return 2 * min(n, self.max_nodes) - 1
+
+    def sample(self, key, shape):
+        raise MomriskError(
+            "a 'moments' distribution has no samples: Monte Carlo needs a full distribution "
+            "(uniform, beta, truncated_normal or discrete)"
+        )
+
+
+def uniform(low, high) -> Uniform:
+    """The uniform distribution on `[low, high]`."""
+    return Uniform(*_interval(low, high))
+
+
+def beta(a, b, low=0.0, high=1.0) -> Beta:
+    """The Beta(a, b) distribution mapped affinely onto `[low, high]`."""
+    a, b = _finite("a", a), _finite("b", b)
+    for name, v in (("a", a), ("b", b)):
+        if v <= 0:
+            raise MomriskError(f"{name} must be > 0 (a Beta shape parameter), got {v!r}")
+    return Beta(a, b, *_interval(low, high))
+
+
+def truncated_normal(mean, std, low, high) -> TruncatedNormal:
+    """The normal distribution N(mean, std^2) conditioned on `[low, high]`."""
+    mean, std = _finite("mean", mean), _finite("std", std)
+    if std <= 0:
+        raise MomriskError(f"std must be > 0, got {std!r}")
+    low, high = _interval(low, high)
+    mass = scipy.stats.norm.cdf((high - mean) / std) - scipy.stats.norm.cdf((low - mean) / std)
+    if not mass > 1e-300:
+        raise MomriskError(
+            f"[low, high] = [{low}, {high}] holds no probability mass of N({mean}, {std}^2); "
+            "move mean inside the interval or widen it"
+        )
+    return TruncatedNormal(mean, std, low, high)
+
+
+def discrete(values, weights=None) -> Discrete:
+    """The distribution taking `values[i]` with probability proportional to `weights[i]`."""
+    try:
+        v = np.asarray(values, dtype=np.float64)
+    except (TypeError, ValueError):
+        raise MomriskError(f"values must be a list of numbers, got {values!r}") from None
+    if v.ndim != 1 or v.size == 0:
+        raise MomriskError("values must be a non-empty list of numbers")
+    if not np.all(np.isfinite(v)):
+        raise MomriskError("values must be finite")
+    if weights is None:
+        w = np.full(v.size, 1.0 / v.size)
+    else:
+        try:
+            w = np.asarray(weights, dtype=np.float64)
+        except (TypeError, ValueError):
+            raise MomriskError(f"weights must be a list of numbers, got {weights!r}") from None
+        if w.shape != v.shape:
+            raise MomriskError(f"weights must have one entry per value ({v.size}), got {w.size}")
+        if not np.all(np.isfinite(w)) or np.any(w < 0) or not w.sum() > 0:
+            raise MomriskError("weights must be finite, >= 0, and sum to a positive number")
+        w = w / w.sum()
+    keep = w > 0
+    v, w = v[keep], w[keep]
+    # Merge repeated values: a Gauss rule needs distinct atoms.
+    uniq, inv = np.unique(v, return_inverse=True)
+    return Discrete(uniq, np.bincount(inv, weights=w))
+
+
+def moments(moments, low, high) -> Moments:
+    """A distribution on `[low, high]` given by its raw moments `[m_0 = 1, m_1, ..., m_k]`.
+
+    The moments must be those of some probability distribution on `[low, high]`:
+    the Hankel matrix $(m_{i+j})$ and the localising matrix of
+    $(\\mathrm{high} - x)(x - \\mathrm{low})$ must be positive semidefinite.
+    """
+    try:
+        m = np.asarray(moments, dtype=np.float64)
+    except (TypeError, ValueError):
+        raise MomriskError(f"moments must be a list of numbers, got {moments!r}") from None
+    if m.ndim != 1 or m.size < 3:
+        raise MomriskError("moments must list at least m_0, m_1, m_2")
+    if not np.all(np.isfinite(m)):
+        raise MomriskError("moments must be finite")
+    if abs(m[0] - 1.0) > 1e-12:
+        raise MomriskError(f"moments[0] must be 1 (total probability), got {m[0]!r}")
+    low, high = _interval(low, high)
+    dist = Moments(m, low, high)
+    mt = _standard_moments(m, low, high)
+    k = m.size - 1
+    hankel = _hankel(mt, k // 2)
+    # Localising matrix of (1 - t^2) >= 0 on [-1, 1].
+    nl = (k - 2) // 2
+    loc = _hankel(mt, nl) - _hankel(mt, nl, offset=2)
+    tol = 1e-12 * max(1.0, np.abs(mt).max())
+    if np.linalg.eigvalsh(hankel).min() < -tol or np.linalg.eigvalsh(loc).min() < -tol:
+        raise MomriskError(
+            f"moments are not the moments of any probability distribution on [{low}, {high}] "
+            "(their Hankel or localising matrix is not positive semidefinite)"
+        )
+    try:
+        dist._jacobi(dist.max_nodes)
+    except np.linalg.LinAlgError:
+        raise MomriskError(
+            f"moments define a distribution with at most {dist.max_nodes} atoms (singular Hankel matrix); "
+            "give it as discrete(values, weights) instead"
+        ) from None
+    return dist
