@@ -51,10 +51,15 @@ def check_x64() -> None:
 
 @dataclasses.dataclass(frozen=True, eq=False)
 class Part:
-    """One additively separable part $f_g$ of $P$ with the tensor Gauss rule over its variables.
+    r"""One additively separable part $f_g$ of $P$ with the tensor Gauss rule over its inputs.
 
-    `nodes[i]`, `weights[i]` are the 1-D rule of `variables[i]`; `low`, `high`
-    enclose $f_g$ over the box the part may be evaluated on (shifts included).
+    The tensor axes are the independent *input* variables `variables` (rule
+    `nodes[i]`, `weights[i]`). A variable $u$ of the polynomial is either an input
+    itself, $u = \xi_u + s_u$, or, if listed in `mixing`, an affine mix of inputs,
+    $u = s_u + \sum_b L_{ub} \xi_b$ over `mixing[u]`, with the shift $s_u$ and
+    coefficients $L_{ub}$ supplied at evaluation time (the planned state and
+    square-root covariance). `low`, `high` enclose $f_g$ over everything the
+    shifts and coefficients may be.
     """
 
     poly: object
@@ -63,23 +68,30 @@ class Part:
     weights: tuple[np.ndarray, ...]
     low: float
     high: float
+    mixing: Mapping[str, tuple[str, ...]] = dataclasses.field(default_factory=dict)
 
     @property
     def size(self) -> int:
         return math.prod(n.size for n in self.nodes)
 
-    def _grids(self, shifts: Mapping[str, Array], first=None):
-        arrays = {}
-        k = len(self.variables)
-        for i, (v, x) in enumerate(zip(self.variables, self.nodes)):
-            x = jnp.asarray(x) + shifts.get(v, 0.0)
+    def _values(self, shifts, coefs, first=None) -> Array:
+        # Inputs as broadcastable grids; with `first`, axis 0 is one node (a slice).
+        grids, k = {}, len(self.variables)
+        for i, (b, x) in enumerate(zip(self.variables, self.nodes)):
             if first is not None:
                 if i == 0:
-                    arrays[v] = first + shifts.get(v, 0.0)
+                    grids[b] = first
                     continue
                 i, k = i - 1, k - 1
-            arrays[v] = x.reshape((1,) * i + (-1,) + (1,) * (k - i - 1))
-        return arrays
+            grids[b] = jnp.asarray(x).reshape((1,) * i + (-1,) + (1,) * (k - i - 1))
+        values = {}
+        for u in self.poly.variables:
+            if u in self.mixing:
+                values[u] = shifts.get(u, 0.0) + sum(c * grids[b] for c, b in zip(coefs[u], self.mixing[u]))
+            else:
+                values[u] = grids[u] + shifts.get(u, 0.0)
+        shape = tuple(n.size for n in self.nodes[0 if first is None else 1 :])
+        return jnp.broadcast_to(self.poly.evaluate(values), shape).ravel()
 
     def _tensor_weights(self, start: int = 0) -> np.ndarray:
         w = np.ones(())
@@ -87,26 +99,23 @@ class Part:
             w = np.multiply.outer(w, wi)
         return w.ravel()
 
-    def points(self, shifts: Mapping[str, Array]) -> tuple[Array, Array]:
+    def points(self, shifts: Mapping[str, Array], coefs: Mapping[str, Array]) -> tuple[Array, Array]:
         """Values of $f_g$ at all tensor nodes and their weights, flattened."""
-        vals = jnp.broadcast_to(self.poly.evaluate(self._grids(shifts)), tuple(n.size for n in self.nodes))
-        return vals.ravel(), jnp.asarray(self._tensor_weights())
+        return self._values(shifts, coefs), jnp.asarray(self._tensor_weights())
 
-    def moments(self, shifts: Mapping[str, Array], center, halfwidth, degree: int) -> Array:
+    def moments(self, shifts, coefs, center, halfwidth, degree: int) -> Array:
         r"""$\sum_i w_i T_k((f_g(x_i) - c)/h)$, $k \le d$, integrated in slices when large."""
         if self.size <= _CHUNK or len(self.variables) == 1:
-            vals, w = self.points(shifts)
+            vals, w = self.points(shifts, coefs)
             return chebyshev_moments((vals - center) / halfwidth, w, degree)
-        rest = tuple(n.size for n in self.nodes[1:])
         w_rest = jnp.asarray(self._tensor_weights(1))
 
         def one(args):
             x0, w0 = args
-            vals = jnp.broadcast_to(self.poly.evaluate(self._grids(shifts, first=x0)), rest).ravel()
+            vals = self._values(shifts, coefs, first=x0)
             return w0 * chebyshev_moments((vals - center) / halfwidth, w_rest, degree)
 
-        x0 = jnp.asarray(self.nodes[0])
-        return jax.lax.map(one, (x0, jnp.asarray(self.weights[0]))).sum(axis=0)
+        return jax.lax.map(one, (jnp.asarray(self.nodes[0]), jnp.asarray(self.weights[0]))).sum(axis=0)
 
 
 def _lobatto(moments_fn, low: float, high: float, degree: int):
@@ -142,7 +151,11 @@ class MomentPlan:
         return self.constant + sum(p.high for p in self.parts)
 
     def moments(
-        self, center: float = 0.0, halfwidth: float = 1.0, shifts: Mapping[str, Array] | None = None
+        self,
+        center: float = 0.0,
+        halfwidth: float = 1.0,
+        shifts: Mapping[str, Array] | None = None,
+        coefs: Mapping[str, Array] | None = None,
     ) -> Float[Array, " degree+1"]:
         r"""$m_k = E[T_k((P - c)/h)]$ for $k = 0..d$.
 
@@ -152,24 +165,27 @@ class MomentPlan:
           on the plan's box.
         - `shifts`: `{name: scalar}` added to a variable (its distribution is then the
           noise around the shift). Shifts must stay inside the box the plan was built for.
+        - `coefs`: `{name: vector}`, the mixing coefficients of each mixed variable over
+          its inputs (a row of the square-root covariance); bounded as planned.
 
         **Returns:** the Chebyshev moment vector, shape `(d + 1,)`.
         """
         check_x64()
         shifts = {} if shifts is None else shifts
+        coefs = {} if coefs is None else coefs
         d = self.degree
         if not self.parts:
             z = jnp.asarray((self.constant - center) / halfwidth)
             return chebvander(z, d)
         if len(self.parts) == 1:
             p = self.parts[0]
-            return p.moments(shifts, center - self.constant, halfwidth, d)
+            return p.moments(shifts, coefs, center - self.constant, halfwidth, d)
         acc = None
         for i, p in enumerate(self.parts):
             if p.size > d + 1:
-                vals, w = _lobatto(lambda c, h, p=p: p.moments(shifts, c, h, d), p.low, p.high, d)
+                vals, w = _lobatto(lambda c, h, p=p: p.moments(shifts, coefs, c, h, d), p.low, p.high, d)
             else:
-                vals, w = p.points(shifts)
+                vals, w = p.points(shifts, coefs)
             if acc is None:
                 acc, low, high = (vals, w), p.low, p.high
             else:
@@ -198,29 +214,47 @@ def plan_moments(
     variables: Mapping[str, Distribution],
     degree: int,
     box: Mapping[str, tuple[float, float]] | None = None,
+    mixing: Mapping[str, tuple[str, ...]] | None = None,
 ) -> MomentPlan:
     r"""Build the exact quadrature plan for $E[T_k(z)]$, $k \le d$, with $z$ affine in `poly`.
 
     **Arguments:**
 
     - `poly`: the `Polynomial` $P$.
-    - `variables`: `{name: Distribution}` for every variable of $P$ (independent).
+    - `variables`: `{name: Distribution}` for every input variable (independent).
     - `degree`: $d \ge 0$.
-    - `box`: `{name: (low, high)}` the variables (after any shift) range over;
-      defaults to the supports. Enclosures of the parts are taken over it.
+    - `box`: `{name: (low, high)}` the polynomial's variables range over (after shifts
+      and mixing); defaults to the supports. Enclosures of the parts are taken over it.
+    - `mixing`: `{u: (b_1, ..., b_r)}`: the polynomial variable $u$ is
+      $s_u + \sum_i L_{u b_i} \xi_{b_i}$ over the inputs $b_i$ (see `Part`).
 
     **Returns:** a `MomentPlan`.
     """
-    missing = sorted(set(poly.variables) - set(variables))
+    mixing = {} if mixing is None else dict(mixing)
+    inputs_of = {u: mixing.get(u, (u,)) for u in poly.variables}
+    missing = sorted({b for bs in inputs_of.values() for b in bs} - set(variables))
     if missing:
         raise MomriskError(f"polynomial uses undefined variable(s) {missing}; define them under [variables]")
     box = {v: (variables[v].low, variables[v].high) for v in poly.variables} if box is None else box
     constant, fs = poly.separable_parts()
-    parts = []
+    # Parts that share an input through mixing are one part.
+    groups: list[tuple[set, object]] = []
     for f in fs:
-        rules = [rule_for(variables[v], f.degree_in(v) * degree, v) for v in f.variables]
+        ins = {b for u in f.variables for b in inputs_of[u]}
+        for g in [g for g in groups if g[0] & ins]:
+            groups.remove(g)
+            ins, f = ins | g[0], f + g[1]
+        groups.append((ins, f))
+    parts = []
+    for ins, f in groups:
+        names = tuple(sorted(ins))
+        # Degree of f in input b: each monomial prod u^e_u has degree sum_{u mixes b} e_u in b.
+        uses = np.array([[b in inputs_of[u] for b in names] for u in f.variables], dtype=np.int64)
+        degs = (f.exponents @ uses).max(axis=0)
+        rules = [rule_for(variables[b], int(k) * degree, b) for b, k in zip(names, degs)]
         low, high = enclosure(f, box)
-        parts.append(Part(f, f.variables, tuple(r[0] for r in rules), tuple(r[1] for r in rules), low, high))
+        mix = {u: mixing[u] for u in f.variables if u in mixing}
+        parts.append(Part(f, names, tuple(r[0] for r in rules), tuple(r[1] for r in rules), low, high, mix))
     # Small parts first: the running convolution then stays at (d + 1) x (part size).
     parts.sort(key=lambda p: p.size)
     return MomentPlan(tuple(parts), float(constant), degree)

@@ -14,8 +14,17 @@ $p_{K_j} \ge \mathbb 1_{K_j}$ and $\bar p_{K_j} \ge \mathbb 1_{[-1,1] \setminus 
   (a union bound over the complements).
 
 State-dependent risk: state variables are $x_i = s_i + w_i$ with the file's
-distribution for the noise $w_i$; the scaling is fixed once over the workspace, so
-one certificate serves every state.
+distribution for the noise $w_i$, or, with a belief (`sqrt_cov_bound`),
+$x = s + L \xi$ with $\xi_i$ the state variables' distributions and $L$ a
+square-root covariance passed at evaluation time, $|L_{ij}| \le \bar L_{ij}$.
+The scaling is fixed once over the workspace (widened by the noise), so one
+certificate serves every state.
+
+Gaussian beliefs (`gaussian_tail=True`, $\xi_i \sim N(0, 1)$ truncated to
+$[-k_i, k_i]$): with $B = \{\xi \in \prod_i [-k_i, k_i]\}$ and the truncated law
+being the law of $\xi$ given $B$,
+$P(B)\,\mathrm{lower} \le P(\text{hit}) \le P(B)\,\mathrm{upper} + (1 - P(B))$
+for the untruncated Gaussian.
 """
 
 from __future__ import annotations
@@ -27,6 +36,7 @@ from collections.abc import Mapping, Sequence
 import jax
 import jax.numpy as jnp
 import numpy as np
+import scipy.special
 from jaxtyping import Array, ArrayLike, Bool, Float
 
 from ._certificate import Certificate, get_certificate
@@ -34,7 +44,8 @@ from ._chebyshev import chebvander
 from ._distributions import Distribution
 from ._enclosure import enclosure
 from ._errors import MomriskError
-from ._moments import MomentPlan, check_x64, plan_moments, rule_for
+from ._distributions import TruncatedNormal
+from ._moments import MomentPlan, Part, check_x64, plan_moments, rule_for
 from ._problem import Problem, load_problem
 
 
@@ -82,7 +93,25 @@ class RiskModel:
     safe under `jax.jit`, `jax.vmap` and `jax.grad`.
     """
 
-    def __init__(self, problem: Problem, degree: int | None = None, *, cache=None):
+    def __init__(
+        self,
+        problem: Problem,
+        degree: int | None = None,
+        *,
+        cache=None,
+        sqrt_cov_bound: ArrayLike | None = None,
+        gaussian_tail: bool = False,
+    ):
+        r"""**Arguments:**
+
+        - `problem`: a `Problem` (see `load_problem` for the file format).
+        - `degree`: the certificates' degree $d$; defaults to `problem.degree`.
+        - `cache`: a `CertificateCache`, `None` for the default one, `False` for none.
+        - `sqrt_cov_bound`: turns the state noise into $x = s + L\xi$: a bound
+          $\bar L$ (scalar or `(n, n)`) on $|L_{ij}|$; zeros fix the sparsity of $L$.
+        - `gaussian_tail`: the $\xi_i$ are `truncated_normal(0, 1, -k, k)` stand-ins
+          for standard normals; add the truncated mass to the upper bound.
+        """
         check_x64()
         degree = problem.degree if degree is None else degree
         if degree is None:
@@ -94,10 +123,41 @@ class RiskModel:
         state = problem.state
         self.state_variables: tuple[str, ...] = () if state is None else tuple(state.variables)
         self.workspace = None if state is None else (np.asarray(state.low, float), np.asarray(state.high, float))
+        n = len(self.state_variables)
+        self.sqrt_cov_bound = None
+        self._mixing: dict[str, tuple[str, ...]] = {}
+        if sqrt_cov_bound is not None:
+            if not n:
+                raise MomriskError("sqrt_cov_bound: needs a state ([state] table) whose noise it mixes")
+            lmax = np.broadcast_to(np.asarray(sqrt_cov_bound, dtype=np.float64), (n, n)).copy()
+            if not np.all(np.isfinite(lmax)) or np.any(lmax < 0):
+                raise MomriskError("sqrt_cov_bound must be finite and >= 0, a scalar or an (n_state, n_state) array")
+            self.sqrt_cov_bound = lmax
+            self._mixing = {
+                v: tuple(self.state_variables[j] for j in range(n) if lmax[i, j] > 0)
+                for i, v in enumerate(self.state_variables)
+            }
+        self._inside_mass = 1.0
+        if gaussian_tail:
+            for v in self.state_variables:
+                d = problem.variables[v]
+                if not (isinstance(d, TruncatedNormal) and d.mean == 0.0 and d.std == 1.0 and d.low == -d.high):
+                    raise MomriskError(
+                        f"gaussian_tail: variables.{v} must be truncated_normal(mean=0, std=1, low=-k, high=k)"
+                    )
+                self._inside_mass *= float(scipy.special.erf(d.high / np.sqrt(2.0)))
         box = {v: (d.low, d.high) for v, d in problem.variables.items()}
         for i, v in enumerate(self.state_variables):
             d = problem.variables[v]
-            box[v] = (self.workspace[0][i] + d.low, self.workspace[1][i] + d.high)
+            if self.sqrt_cov_bound is None:
+                spread = (d.low, d.high)
+            else:
+                r = sum(
+                    self.sqrt_cov_bound[i, j] * max(abs(problem.variables[u].low), abs(problem.variables[u].high))
+                    for j, u in enumerate(self.state_variables)
+                )
+                spread = (-r, r)
+            box[v] = (self.workspace[0][i] + spread[0], self.workspace[1][i] + spread[1])
         self.box = box
 
         self.scalings: list[Scaling] = []
@@ -118,63 +178,84 @@ class RiskModel:
             return
         if len(self._active) == 1:
             c = problem.constraints[self._active[0]]
-            self._plan = plan_moments(c.polynomial, problem.variables, self.degree, box)
+            self._plan = plan_moments(c.polynomial, problem.variables, self.degree, box, self._mixing)
         else:
             self._joint = self._joint_rule()
 
     @classmethod
-    def from_problem(cls, problem: Problem, degree: int | None = None, *, cache=None) -> "RiskModel":
-        return cls(problem, degree, cache=cache)
+    def from_problem(cls, problem: Problem, degree: int | None = None, **kwargs) -> "RiskModel":
+        """The same as `RiskModel(problem, degree, **kwargs)`."""
+        return cls(problem, degree, **kwargs)
 
     @classmethod
-    def from_toml(cls, path, degree: int | None = None, *, cache=None) -> "RiskModel":
+    def from_toml(cls, path, degree: int | None = None, **kwargs) -> "RiskModel":
         """Load a problem file (see the README for the format) and build its model."""
-        return cls(load_problem(path), degree, cache=cache)
+        return cls(load_problem(path), degree, **kwargs)
 
     # -- the joint rule for several constraints ---------------------------------
-    def _joint_rule(self):
+    def _joint_rule(self) -> tuple[Part, ...]:
+        # One tensor rule over every input of the coupled constraints, exact for the
+        # product of the certificates: degree sum_j deg_b(P_j) * d in input b.
         polys = [self.problem.constraints[j].polynomial for j in self._active]
-        names = sorted(set().union(*(p.variables for p in polys)))
-        rules = [
-            rule_for(self.problem.variables[v], sum(p.degree_in(v) for p in polys) * self.degree, v) for v in names
+        inputs_of = lambda u: self._mixing.get(u, (u,))
+        names = sorted({b for p in polys for u in p.variables for b in inputs_of(u)})
+        degs = [
+            sum(max((sum(e for u, e in zip(p.variables, row) if b in inputs_of(u)) for row in p.exponents), default=0)
+                for p in polys)
+            for b in names
         ]
+        rules = [rule_for(self.problem.variables[b], k * self.degree, b) for b, k in zip(names, degs)]
         size = math.prod(r[0].size for r in rules)
-        if size > 50_000_000:
+        if size > 20_000_000:
             raise MomriskError(
                 f"degree {self.degree} with {len(polys)} coupled constraints needs a tensor rule of {size} nodes; "
                 "lower the degree"
             )
-        return names, rules
+        nodes, weights = tuple(r[0] for r in rules), tuple(r[1] for r in rules)
+        return tuple(
+            Part(p, tuple(names), nodes, weights, *s.enclosure, {u: self._mixing[u] for u in p.variables if u in self._mixing})
+            for p, s in zip(polys, (self.scalings[j] for j in self._active))
+        )
 
     # -- the pure functions -------------------------------------------------------
-    def _shifts(self, state) -> tuple[dict[str, Array], Array]:
-        if not self.state_variables:
-            if state is not None:
-                raise MomriskError("state: this problem has no [state] table; call bounds() without a state")
-            return {}, jnp.asarray(True)
-        if state is None:
-            raise MomriskError(f"state: this problem needs a state for {list(self.state_variables)}")
-        s = jnp.asarray(state, dtype=jnp.float64)
-        if s.shape != (len(self.state_variables),):
-            raise MomriskError(
-                f"state must have shape ({len(self.state_variables)},) for {list(self.state_variables)}, got {s.shape}"
-            )
-        lo, hi = self.workspace
-        if not isinstance(s, jax.core.Tracer):
-            bad = ~((np.asarray(s) >= lo) & (np.asarray(s) <= hi))
-            if bad.any():
-                i = int(np.argmax(bad))
-                raise MomriskError(
-                    f"state[{i}] ({self.state_variables[i]}) = {float(s[i])} is outside the workspace "
-                    f"[{lo[i]}, {hi[i]}]; widen [state] low/high"
-                )
-        inside = jnp.all((s >= lo) & (s <= hi))
-        # Outside the workspace the scaling no longer encloses z: evaluate at the
-        # clipped state (finite numbers) and report the trivial bounds instead.
-        s = jnp.clip(s, lo, hi)
-        return dict(zip(self.state_variables, s)), inside
+    def _inputs(self, state, sqrt_cov) -> tuple[dict[str, Array], dict[str, Array], Array]:
+        """Shifts and mixing coefficients for the moments, and whether they are in range.
 
-    def _raw_bounds(self, shifts) -> tuple[Array, Array]:
+        Static problems (wrong shape, concrete values outside the workspace or above
+        the bound on L) raise here, at trace time. Traced values cannot raise: they
+        are clipped into range, so all numbers stay finite, and flagged.
+        """
+        names = list(self.state_variables)
+        if not names:
+            if state is not None or sqrt_cov is not None:
+                raise MomriskError("state: this problem has no [state] table; call bounds() without a state")
+            return {}, {}, jnp.asarray(True)
+        if state is None:
+            raise MomriskError(f"state: this problem needs a state for {names}")
+        s = jnp.asarray(state, dtype=jnp.float64)
+        if s.shape != (len(names),):
+            raise MomriskError(f"state must have shape ({len(names)},) for {names}, got {s.shape}")
+        lo, hi = self.workspace
+        _check_concrete(s, lo, hi, lambda i: f"state[{i}] ({names[i]})", "widen [state] low/high")
+        ok = jnp.all((s >= lo) & (s <= hi))
+        shifts = dict(zip(names, jnp.clip(s, lo, hi)))
+        coefs = {}
+        if self.sqrt_cov_bound is not None:
+            if sqrt_cov is None:
+                raise MomriskError(f"sqrt_cov: this model mixes the state noise; pass an ({len(names)}, {len(names)}) L")
+            L = jnp.asarray(sqrt_cov, dtype=jnp.float64)
+            if L.shape != self.sqrt_cov_bound.shape:
+                raise MomriskError(f"sqrt_cov must have shape {self.sqrt_cov_bound.shape}, got {L.shape}")
+            b = self.sqrt_cov_bound
+            _check_concrete(L, -b, b, lambda i: f"sqrt_cov{np.unravel_index(i, b.shape)}", "raise sqrt_cov_bound")
+            ok = ok & jnp.all(jnp.abs(L) <= b)
+            L = jnp.clip(L, -b, b)
+            coefs = {v: L[i, np.flatnonzero(b[i] > 0)] for i, v in enumerate(names)}
+        elif sqrt_cov is not None:
+            raise MomriskError("sqrt_cov: build the model with sqrt_cov_bound= to use a square-root covariance")
+        return shifts, coefs, ok
+
+    def _raw_bounds(self, shifts, coefs) -> tuple[Array, Array]:
         if self._zero:
             return jnp.asarray(0.0), jnp.asarray(0.0)
         if not self._active:
@@ -182,16 +263,13 @@ class RiskModel:
         if self._plan is not None:
             j = self._active[0]
             s, cert = self.scalings[j], self.certificates[j]
-            m = self._plan.moments(s.center, s.halfwidth, shifts)
+            m = self._plan.moments(s.center, s.halfwidth, shifts, coefs)
             return 1.0 - jnp.asarray(cert.outside) @ m, jnp.asarray(cert.inside) @ m
-        names, rules = self._joint
-        grids = jnp.meshgrid(*[jnp.asarray(r[0]) + shifts.get(v, 0.0) for v, r in zip(names, rules)], indexing="ij")
-        values = {v: g.ravel() for v, g in zip(names, grids)}
-        w = jnp.asarray(np.prod(np.meshgrid(*[r[1] for r in rules], indexing="ij"), axis=0).ravel())
-        vanders = []
-        for j in self._active:
-            c, s = self.problem.constraints[j], self.scalings[j]
-            vanders.append(chebvander((c.polynomial.evaluate(values) - s.center) / s.halfwidth, self.degree))
+        vanders, w = [], None
+        for part, j in zip(self._joint, self._active):
+            vals, w = part.points(shifts, coefs)
+            s = self.scalings[j]
+            vanders.append(chebvander((vals - s.center) / s.halfwidth, self.degree))
         # E[prod_j p_j(z_j)] = sum_n w_n prod_j (V_j c_j)_n is the tensor-moment
         # contraction sum_{i_1..i_l} c_{1,i_1} ... c_{l,i_l} E[T_{i_1}(z_1) ... T_{i_l}(z_l)].
         inside = [v @ jnp.asarray(self.certificates[j].inside) for v, j in zip(vanders, self._active)]
@@ -199,46 +277,53 @@ class RiskModel:
         upper = jnp.minimum(w @ jnp.prod(jnp.stack(inside), axis=0), jnp.min(jnp.stack([w @ p for p in inside])))
         return 1.0 - sum(outside), upper
 
-    def bounds_info(self, state: ArrayLike | None = None) -> tuple[Array, Array, Bool[Array, ""]]:
-        """`(lower, upper, valid)`: as `bounds`, plus whether the state lay in the workspace.
+    def bounds_info(
+        self, state: ArrayLike | None = None, sqrt_cov: ArrayLike | None = None
+    ) -> tuple[Float[Array, ""], Float[Array, ""], Bool[Array, ""]]:
+        """`(lower, upper, valid)`: as `bounds`, plus whether the inputs were in range.
 
-        Under `jit` a state outside the workspace cannot raise; it gives the trivial,
-        always valid bounds `(0, 1)` and `valid = False`.
+        Under `jit` a state outside the workspace (or an L above its bound) cannot
+        raise; it gives the trivial, always valid bounds `(0, 1)` and `valid = False`.
         """
         check_x64()
-        shifts, inside = self._shifts(state)
-        lower, upper = self._raw_bounds(shifts)
-        lower, upper = jnp.clip(lower, 0.0, 1.0), jnp.clip(upper, 0.0, 1.0)
-        return jnp.where(inside, lower, 0.0), jnp.where(inside, upper, 1.0), inside
+        shifts, coefs, ok = self._inputs(state, sqrt_cov)
+        lower, upper = self._raw_bounds(shifts, coefs)
+        p = self._inside_mass
+        lower, upper = p * jnp.clip(lower, 0.0, 1.0), p * jnp.clip(upper, 0.0, 1.0) + (1.0 - p)
+        return jnp.where(ok, lower, 0.0), jnp.where(ok, upper, 1.0), ok
 
-    def bounds(self, state: ArrayLike | None = None) -> tuple[Float[Array, ""], Float[Array, ""]]:
+    def bounds(
+        self, state: ArrayLike | None = None, sqrt_cov: ArrayLike | None = None
+    ) -> tuple[Float[Array, ""], Float[Array, ""]]:
         r"""Certified `(lower, upper)` with lower $\le P(\text{unsafe}) \le$ upper, both in $[0, 1]$.
 
         **Arguments:**
 
         - `state`: the planned state `s`, shape `(n_state,)`, for a problem with a
           `[state]` table; `None` otherwise.
+        - `sqrt_cov`: the square-root covariance `L`, shape `(n_state, n_state)`, for a
+          model built with `sqrt_cov_bound`.
 
         **Returns:** two float64 scalars.
         """
-        lower, upper, _ = self.bounds_info(state)
+        lower, upper, _ = self.bounds_info(state, sqrt_cov)
         return lower, upper
 
-    def upper(self, state: ArrayLike | None = None) -> Float[Array, ""]:
+    def upper(self, state: ArrayLike | None = None, sqrt_cov: ArrayLike | None = None) -> Float[Array, ""]:
         """The certified upper bound alone (what a chance constraint needs)."""
-        return self.bounds(state)[1]
+        return self.bounds(state, sqrt_cov)[1]
 
-    def lower(self, state: ArrayLike | None = None) -> Float[Array, ""]:
+    def lower(self, state: ArrayLike | None = None, sqrt_cov: ArrayLike | None = None) -> Float[Array, ""]:
         """The certified lower bound alone."""
-        return self.bounds(state)[0]
+        return self.bounds(state, sqrt_cov)[0]
 
-    def moments(self, state: ArrayLike | None = None) -> Float[Array, " degree+1"]:
-        """The Chebyshev moments $E[T_k(z)]$ of the single active constraint."""
+    def moments(self, state: ArrayLike | None = None, sqrt_cov: ArrayLike | None = None) -> Float[Array, " degree+1"]:
+        """The Chebyshev moments $E[T_k(z)]$ of the single active constraint (truncated noise)."""
         if self._plan is None:
             raise MomriskError("moments(): defined for a model with exactly one non-trivial constraint")
-        shifts, _ = self._shifts(state)
+        shifts, coefs, _ = self._inputs(state, sqrt_cov)
         s = self.scalings[self._active[0]]
-        return self._plan.moments(s.center, s.halfwidth, shifts)
+        return self._plan.moments(s.center, s.halfwidth, shifts, coefs)
 
     def describe(self) -> dict:
         """A JSON-serialisable summary: degree, scalings, certificate lifts."""
@@ -258,6 +343,7 @@ class RiskModel:
                     "lift_outside": None if cert is None else cert.lift_outside,
                 }
             )
+        out["truncated_mass"] = 1.0 - self._inside_mass
         if self.state_variables:
             out["state"] = {
                 "variables": list(self.state_variables),
@@ -265,3 +351,30 @@ class RiskModel:
                 "high": self.workspace[1].tolist(),
             }
         return out
+
+
+def _check_concrete(x, lo, hi, name, fix: str) -> None:
+    # Only concrete values can raise; tracers are flagged by the caller instead.
+    if isinstance(x, jax.core.Tracer):
+        return
+    v = np.asarray(x)
+    bad = ~((v >= lo) & (v <= hi))
+    if bad.any():
+        i = int(np.argmax(bad.ravel()))
+        raise MomriskError(
+            f"{name(i)} = {v.ravel()[i]} is outside [{np.ravel(lo)[i]}, {np.ravel(hi)[i]}]; {fix}"
+        )
+
+
+def union_bounds(lowers: ArrayLike, uppers: ArrayLike, axis: int = 0) -> tuple[Array, Array]:
+    r"""Bounds on the probability of a union (e.g. of hitting any of several obstacles).
+
+    $\max_i \mathrm{lower}_i \le P(\cup_i A_i) \le \min(1, \sum_i \mathrm{upper}_i)$ (Boole).
+
+    **Arguments:**
+
+    - `lowers`, `uppers`: the events' bounds stacked along `axis`.
+
+    **Returns:** `(lower, upper)` of the union.
+    """
+    return jnp.max(jnp.asarray(lowers), axis=axis), jnp.minimum(1.0, jnp.sum(jnp.asarray(uppers), axis=axis))
