@@ -86,13 +86,14 @@ def lanczos_rule(nodes, weights, n: int) -> tuple[np.ndarray, np.ndarray]:
     return c + h * theta, vecs[0] ** 2
 
 
-def _standard_moments(m: np.ndarray, low: float, high: float) -> np.ndarray:
-    """Raw moments of $t = (x - c)/h \\in [-1, 1]$ from those of $x \\in [low, high]$."""
-    c, h = 0.5 * (high + low), 0.5 * (high - low)
-    j = np.arange(m.size)
-    binom = scipy.special.comb(j[:, None], j[None, :])
-    shift = np.where(j[:, None] >= j[None, :], (-c) ** np.clip(j[:, None] - j[None, :], 0, None), 0.0)
-    return (binom * shift) @ m / h**j
+def _scaled_moments(m: np.ndarray, low: float, high: float) -> tuple[float, np.ndarray]:
+    """`(R, moments of t = x / R)` with R = max(|low|, |high|), so t lies in [-1, 1].
+
+    Only a scaling, no shift: shifting raw moments (a binomial transform) cancels
+    terms of size 2^k and would destroy them before the Hankel matrix is formed.
+    """
+    r = max(abs(low), abs(high))
+    return r, m / r ** np.arange(m.size)
 
 
 def _hankel(mt: np.ndarray, n: int, offset: int = 0) -> np.ndarray:
@@ -224,22 +225,20 @@ class Moments(Distribution):
         return (self.moments.size - 1) // 2
 
     def _jacobi(self, n):
-        # Golub–Welsch from the Cholesky factor of the Hankel matrix of t = (x - c) / h.
-        c, h = 0.5 * (self.high + self.low), 0.5 * (self.high - self.low)
-        hankel = _hankel(_standard_moments(self.moments, self.low, self.high), n)
-        r = np.linalg.cholesky(hankel).T
-        d = np.diag(r)
+        # Golub–Welsch: the Jacobi matrix from the Cholesky factor of the Hankel matrix.
+        r, mt = _scaled_moments(self.moments, self.low, self.high)
+        chol = np.linalg.cholesky(_hankel(mt, n)).T
+        d = np.diag(chol)
         alpha = np.empty(n)
-        alpha[0] = r[0, 1] / d[0]
-        alpha[1:] = r[1:n, 2 : n + 1].diagonal() / d[1:n] - r[0 : n - 1, 1:n].diagonal() / d[0 : n - 1]
-        beta = d[1:n] / d[0 : n - 1]
-        return c, h, alpha, beta
+        alpha[0] = chol[0, 1] / d[0]
+        alpha[1:] = chol[1:n, 2 : n + 1].diagonal() / d[1:n] - chol[0 : n - 1, 1:n].diagonal() / d[0 : n - 1]
+        return r, alpha, d[1:n] / d[0 : n - 1]
 
     def gauss_rule(self, n):
         n = min(n, self.max_nodes)
-        c, h, alpha, beta = self._jacobi(n)
+        r, alpha, beta = self._jacobi(n)
         theta, vecs = scipy.linalg.eigh_tridiagonal(alpha, beta)
-        return c + h * theta, vecs[0] ** 2
+        return r * theta, vecs[0] ** 2
 
     def exact_degree(self, n):
         return 2 * min(n, self.max_nodes) - 1
@@ -328,23 +327,32 @@ def moments(moments, low, high) -> Moments:
         raise MomriskError(f"moments[0] must be 1 (total probability), got {m[0]!r}")
     low, high = _interval(low, high)
     dist = Moments(m, low, high)
-    mt = _standard_moments(m, low, high)
+    r, mt = _scaled_moments(m, low, high)
     k = m.size - 1
+    lo, hi = low / r, high / r
     hankel = _hankel(mt, k // 2)
-    # Localising matrix of (1 - t^2) >= 0 on [-1, 1].
+    # Localising matrix of (hi - t)(t - lo) >= 0.
     nl = (k - 2) // 2
-    loc = _hankel(mt, nl) - _hankel(mt, nl, offset=2)
+    loc = (hi + lo) * _hankel(mt, nl, 1) - hi * lo * _hankel(mt, nl) - _hankel(mt, nl, 2)
     tol = 1e-12 * max(1.0, np.abs(mt).max())
-    if np.linalg.eigvalsh(hankel).min() < -tol or np.linalg.eigvalsh(loc).min() < -tol:
+    if np.linalg.eigvalsh(hankel).min() < -tol or (nl >= 0 and np.linalg.eigvalsh(loc).min() < -tol):
         raise MomriskError(
             f"moments are not the moments of any probability distribution on [{low}, {high}] "
             "(their Hankel or localising matrix is not positive semidefinite)"
         )
     try:
-        dist._jacobi(dist.max_nodes)
+        x, w = dist.gauss_rule(dist.max_nodes)
     except np.linalg.LinAlgError:
+        x = None
+    # Raw moments are ill-conditioned (a Hankel matrix of order n has condition number
+    # growing exponentially in n): accept the rule only if it reproduces what was given.
+    j = np.arange(2 * dist.max_nodes)
+    ok = x is not None and np.all(np.abs((w[:, None] * (x[:, None] / r) ** j).sum(0) - mt[j]) <= 1e-9)
+    ok = ok and np.all((x >= low - 1e-9 * r) & (x <= high + 1e-9 * r))
+    if not ok:
         raise MomriskError(
-            f"moments define a distribution with at most {dist.max_nodes} atoms (singular Hankel matrix); "
-            "give it as discrete(values, weights) instead"
-        ) from None
+            f"moments: a Gauss rule reproducing these {m.size} moments cannot be built in float64 "
+            "(the Hankel matrix is singular or too ill-conditioned: a distribution with few atoms, "
+            "or too many raw moments); give fewer moments, or discrete(values, weights) for atoms"
+        )
     return dist

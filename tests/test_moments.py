@@ -1,0 +1,151 @@
+"""z-moments against closed forms and independent high-order quadrature, up to d = 200."""
+
+import jax
+import jax.numpy as jnp
+import numpy as np
+import pytest
+import scipy.special
+from numpy.polynomial import chebyshev as C
+
+import momrisk_jax as mr
+
+EPS = np.finfo(np.float64).eps
+
+
+def _even_integrals(k):
+    # (1/2) * integral of T_k over [-1, 1]: 1/(1 - k^2) for even k, 0 for odd k.
+    k = np.asarray(k, dtype=float)
+    return np.where(k % 2 == 0, 1.0 / np.where(k == 1, 1.0, 1.0 - k**2), 0.0)
+
+
+def test_uniform_identity_closed_form():
+    d = 200
+    m = mr.z_moments(mr.parse_polynomial("x"), {"x": mr.uniform(-1, 1)}, d)
+    np.testing.assert_allclose(m, _even_integrals(np.arange(d + 1)), atol=100 * EPS)
+
+
+def test_square_closed_form():
+    # T_k(2 x^2 - 1) = T_2k(x), so E[T_k(z)] = E[T_2k(x)] for x ~ U[-1, 1].
+    d = 200
+    m = mr.z_moments(mr.parse_polynomial("2*x^2 - 1"), {"x": mr.uniform(-1, 1)}, d)
+    np.testing.assert_allclose(m, _even_integrals(2 * np.arange(d + 1)), atol=100 * EPS)
+
+
+def test_folded_sum_matches_triangular_density():
+    # z = (x + y)/2 with x, y ~ U[-1, 1] has density 1 - |z| on [-1, 1]. Two separable
+    # parts: the folded (Lobatto-compressed) path. Reference: exact integration of the
+    # Chebyshev series T_k(z) (1 - |z|) on each half with numpy.polynomial.
+    d = 200
+    m = mr.z_moments(mr.parse_polynomial("0.5*x + 0.5*y"), {"x": mr.uniform(-1, 1), "y": mr.uniform(-1, 1)}, d)
+    ref = []
+    for k in range(d + 1):
+        tk = np.eye(k + 1)[k]
+        right = C.chebint(C.chebmul(tk, [1.0, -1.0]), lbnd=0.0)  # (1 - z) on [0, 1]
+        left = C.chebint(C.chebmul(tk, [1.0, 1.0]), lbnd=-1.0)  # (1 + z) on [-1, 0]
+        ref.append(C.chebval(1.0, right) + C.chebval(0.0, left))
+    np.testing.assert_allclose(m, ref, atol=1e-12)
+
+
+def _example1_reference(d, c, h):
+    # Full tensor rule straight from scipy, 20 more nodes per variable than needed,
+    # T_k by numpy: no folding, no compression, no JAX.
+    x1, w1 = scipy.special.roots_legendre(2 * d + 20)
+    x2, w2 = scipy.special.roots_legendre(d + 20)
+    q, wq = scipy.special.roots_jacobi(d // 2 + 20, 3.0, 3.0)
+    x1, w1 = 0.5 * x1, w1 / 2
+    x2, w2 = -0.65 + 0.15 * x2, w2 / 2
+    q, wq = 0.5 * (q + 1), wq / wq.sum()
+    ref = np.zeros(d + 1)
+    for a, wa in zip(x1, w1):
+        z = (-(a**4) + 0.5 * a**2 - 0.5 * x2[:, None] ** 2 + 0.1 * q[None, :] - c) / h
+        ref += (wa * w2[:, None] * wq[None, :]).ravel() @ C.chebvander(z.ravel(), d)
+    return ref
+
+
+EX1 = "-x1^4 + 0.5*(x1^2 - x2^2) + 0.1*q"
+EX1_VARS = {"x1": mr.uniform(-0.5, 0.5), "x2": mr.uniform(-0.8, -0.5), "q": mr.beta(4, 4)}
+
+
+@pytest.mark.parametrize("d", [20, 88, 200])
+def test_example1_against_full_tensor_reference(d):
+    poly = mr.parse_polynomial(EX1)
+    lo, hi = mr.enclosure(poly, {v: (x.low, x.high) for v, x in EX1_VARS.items()})
+    c, h = 0.5 * (lo + hi), 0.5 * (hi - lo)
+    m = mr.z_moments(poly, EX1_VARS, d, center=c, halfwidth=h)
+    np.testing.assert_allclose(m, _example1_reference(d, c, h), atol=1e-12)
+    assert np.all(np.abs(m) <= 1 + 1e-12)
+
+
+def test_monomial_route_is_unstable_where_ours_is_not():
+    # The paper's route: monomial moments E[z^k], then the change to the Chebyshev
+    # basis, whose coefficients grow like 2^k. With z scaled onto [-1, 1] it loses all
+    # accuracy by d ~ 60 on Example 1 in float64; the recurrence at the nodes does not.
+    d = 70
+    poly = mr.parse_polynomial(EX1)
+    lo, hi = mr.enclosure(poly, {v: (x.low, x.high) for v, x in EX1_VARS.items()})
+    c, h = 0.5 * (lo + hi), 0.5 * (hi - lo)
+    m = np.asarray(mr.z_moments(poly, EX1_VARS, d, center=c, halfwidth=h))
+    ref = _example1_reference(d, c, h)
+    x1, w1 = scipy.special.roots_legendre(2 * d + 20)
+    x2, w2 = scipy.special.roots_legendre(d + 20)
+    q, wq = scipy.special.roots_jacobi(d // 2 + 20, 3.0, 3.0)
+    a, b, r = 0.5 * x1[:, None, None], -0.65 + 0.15 * x2[None, :, None], 0.5 * (q[None, None, :] + 1)
+    z = (-(a**4) + 0.5 * (a**2 - b**2) + 0.1 * r - c) / h
+    w = (w1[:, None, None] / 2) * (w2[None, :, None] / 2) * (wq / wq.sum())[None, None, :]
+    mono = np.array([np.sum(w * z**k) for k in range(d + 1)])
+    via_monomials = np.array([C.cheb2poly(np.eye(k + 1)[k]) @ mono[: k + 1] for k in range(d + 1)])
+    assert np.abs(m - ref).max() < 1e-12
+    assert np.abs(via_monomials - ref).max() > 1e-2
+
+
+def test_discrete_and_moments_distributions():
+    # z = x * y + y with x discrete and y given by the raw moments of U[0, 1].
+    k = np.arange(12)  # raw moments beyond ~12 are too ill-conditioned for any float64 rule
+    y = mr.moments(1.0 / (k + 1), 0.0, 1.0)
+    x = mr.discrete([-1.0, 0.5, 2.0], [0.2, 0.3, 0.5])
+    d = 9
+    poly = mr.parse_polynomial("0.25*x*y + 0.25*y")
+    m = mr.z_moments(poly, {"x": x, "y": y}, d)
+    yl, wl = scipy.special.roots_legendre(40)
+    yl, wl = 0.5 * (yl + 1), wl / 2
+    ref = sum(wx * (wl @ C.chebvander(0.25 * vx * yl + 0.25 * yl, d)) for vx, wx in zip([-1.0, 0.5, 2.0], [0.2, 0.3, 0.5]))
+    np.testing.assert_allclose(m, ref, atol=1e-12)
+
+
+def test_moments_distribution_too_short_is_a_clear_error():
+    y = mr.moments([1.0, 0.5, 1 / 3, 0.25, 0.2], 0.0, 1.0)
+    with pytest.raises(mr.MomriskError, match="variables.y"):
+        mr.z_moments(mr.parse_polynomial("y"), {"y": y}, 10)
+
+
+def test_undefined_variable_is_a_clear_error():
+    with pytest.raises(mr.MomriskError, match="undefined variable"):
+        mr.z_moments(mr.parse_polynomial("x + y"), {"x": mr.uniform(0, 1)}, 5)
+
+
+def test_jit_vmap_and_grad_of_shifted_moments():
+    # Shifted plan: x = s + w, w ~ U[-0.1, 0.1], s in [-0.4, 0.4]; compare jit, vmap,
+    # the eager loop, and a central finite difference of one moment.
+    d = 30
+    poly = mr.parse_polynomial("x^3 - 0.5*x + 0.2*q")
+    variables = {"x": mr.uniform(-0.1, 0.1), "q": mr.beta(2, 3)}
+    plan = mr.plan_moments(poly, variables, d, box={"x": (-0.5, 0.5), "q": (0.0, 1.0)})
+    lo, hi = plan.low, plan.high
+    c, h = 0.5 * (lo + hi), 0.5 * (hi - lo)
+    f = lambda s: plan.moments(c, h, {"x": s})
+    states = jnp.linspace(-0.4, 0.4, 7)
+    eager = np.stack([np.asarray(f(s)) for s in states])
+    np.testing.assert_allclose(jax.jit(jax.vmap(f))(states), eager, atol=1e-14)
+    np.testing.assert_allclose(jax.jit(f)(states[2]), eager[2], atol=1e-14)
+    # Independent truth at one state: a direct tensor rule with numpy.
+    xs, ws = scipy.special.roots_legendre(60)
+    qs, wq = scipy.special.roots_jacobi(40, 2.0, 1.0)
+    xs, ws, qs, wq = 0.1 * xs, ws / 2, 0.5 * (qs + 1), wq / wq.sum()
+    s0 = float(states[2])
+    z = ((s0 + xs[:, None]) ** 3 - 0.5 * (s0 + xs[:, None]) + 0.2 * qs[None, :] - c) / h
+    np.testing.assert_allclose(eager[2], (ws[:, None] * wq[None, :]).ravel() @ C.chebvander(z.ravel(), d), atol=1e-13)
+    step = np.sqrt(EPS) * 0.4
+    k = 7
+    g = jax.grad(lambda s: f(s)[k])(0.1)
+    fd = (f(0.1 + step)[k] - f(0.1 - step)[k]) / (2 * step)
+    assert abs(g - fd) < 1e-6 * max(1.0, abs(g))
