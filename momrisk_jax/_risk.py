@@ -309,6 +309,28 @@ class RiskModel:
         lower, upper, _ = self.bounds_info(state, sqrt_cov)
         return lower, upper
 
+    def batch_bounds(
+        self, states: ArrayLike, sqrt_covs: ArrayLike | None = None, *, chunk_size: int = 4096
+    ) -> tuple[Float[Array, " batch"], Float[Array, " batch"]]:
+        """`bounds` over a batch of states (and L's), `chunk_size` at a time.
+
+        `jax.vmap` over the whole batch at once holds every state's quadrature in
+        memory together; this maps over chunks (`jax.lax.map(..., batch_size=)`) so a
+        batch of any length runs in bounded memory. Same numbers as `vmap`.
+
+        **Arguments:**
+
+        - `states`: shape `(batch, n_state)`.
+        - `sqrt_covs`: shape `(batch, n_state, n_state)` for a mixed-noise model.
+        - `chunk_size`: states evaluated together.
+
+        **Returns:** `(lower, upper)`, each of shape `(batch,)`.
+        """
+        states = jnp.asarray(states, dtype=jnp.float64)
+        if sqrt_covs is None:
+            return jax.lax.map(lambda s: self.bounds(s), states, batch_size=chunk_size)
+        return jax.lax.map(lambda a: self.bounds(*a), (states, jnp.asarray(sqrt_covs)), batch_size=chunk_size)
+
     def upper(self, state: ArrayLike | None = None, sqrt_cov: ArrayLike | None = None) -> Float[Array, ""]:
         """The certified upper bound alone (what a chance constraint needs)."""
         return self.bounds(state, sqrt_cov)[1]
