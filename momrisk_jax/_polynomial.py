@@ -19,6 +19,7 @@ so no input can make it run out of memory or run for long.
 
 from __future__ import annotations
 
+import itertools
 import math
 import numbers
 import re
@@ -65,6 +66,11 @@ def _mul_monomials(a: Monomial, b: Monomial) -> Monomial:
         return b
     if not b:
         return a
+    # `x*y*z` as written: disjoint and already in order.
+    if a[-1][0] < b[0][0]:
+        return a + b
+    if b[-1][0] < a[0][0]:
+        return b + a
     merged = dict(a)
     for name, e in b:
         merged[name] = merged.get(name, 0) + e
@@ -476,214 +482,308 @@ class Polynomial:
 # Parser
 # ---------------------------------------------------------------------------------
 
+# One token per match, after optional whitespace: a number, a name, '**', or any
+# other single non-space character (an operator, or a bad character the parser reports).
+# `findall` then returns plain strings, which is several times faster than match
+# objects on long inputs; columns are only worked out for an error message.
 _TOKEN = re.compile(
-    r"""
-      (?P<space>[ \t\r\n]+)
-    | (?P<number>(?:[0-9]+(?:\.[0-9]*)?|\.[0-9]+)(?:[eE][+-]?[0-9]+)?)
-    | (?P<name>[A-Za-z_][A-Za-z0-9_]*)
-    | (?P<op>\*\*|[-+*/^()])
-    """,
-    re.VERBOSE,
+    r"[ \t\r\n]*((?:[0-9]+(?:\.[0-9]*)?|\.[0-9]+)(?:[eE][+-]?[0-9]+)?|[A-Za-z_][A-Za-z0-9_]*|\*\*|[^ \t\r\n])"
 )
-_DIGITS = re.compile(r"[0-9]+\Z")
+_NUMBER_START = frozenset("0123456789.")
+_NAME_START = frozenset("ABCDEFGHIJKLMNOPQRSTUVWXYZabcdefghijklmnopqrstuvwxyz_")
+_OPERATORS = frozenset({"+", "-", "*", "/", "^", "**", "(", ")"})
 # Binding strength of the operators on the shunting-yard stack. '^' never goes on
 # the stack: its exponent is a literal, so it is applied as soon as it is read.
 _PRECEDENCE = {"+": 1, "-": 1, "*": 2, "/": 2, "neg": 3}
 
 
-def _describe(kind: str, text: str) -> str:
-    return "end of input" if kind == "end" else repr(text)
+def _kind(token: str) -> str:
+    if not token:
+        return "end"
+    first = token[0]
+    if first in _NAME_START:
+        return "name"
+    if first in _NUMBER_START and token != ".":
+        return "number"
+    return "operator" if token in _OPERATORS else "bad"
+
+
+class _Operand:
+    """A parsed sub-expression: its terms (owned by the parser) and a degree bound.
+
+    The bound is exact except after a sum whose leading terms cancelled; the limit
+    checks recompute it exactly before rejecting anything.
+    """
+
+    __slots__ = ("terms", "degree")
+
+    def __init__(self, terms: Terms, degree: int):
+        self.terms = terms
+        self.degree = degree
 
 
 class _Parser:
-    """One parse of one string: tokens, the shunting-yard stacks and the budgets."""
+    """One parse of one string: its tokens, the shunting-yard stacks and the budgets.
+
+    Positions are token indices; `error` turns one into a column.
+    """
 
     def __init__(self, text: str):
         self.text = text
+        # Two empty strings mark the end, so lookahead never runs off the list.
+        self.tokens = _TOKEN.findall(text) + ["", ""]
         self.work_left = MAX_WORK
 
-    def error(self, message: str, column: int | None = None, hint: str = "") -> MomriskError:
-        where = "" if column is None else f" at column {column}"
+    def column(self, i: int) -> int:
+        """The 1-based column of token `i` (one past the end for the end marker)."""
+        if i >= len(self.tokens) - 2:
+            return len(self.text) + 1
+        match = next(itertools.islice(_TOKEN.finditer(self.text), i, None))
+        return match.start(1) + 1
+
+    def error(self, message: str, i: int | None = None, hint: str = "") -> MomriskError:
+        where = "" if i is None else f" at column {self.column(i)}"
         return MomriskError(f"polynomial: {message}{where}{'; ' + hint if hint else ''}")
 
-    def tokens(self) -> list[tuple[str, str, int]]:
-        """`(kind, text, column)` triples (column 1-based), then one `("end", "", n + 1)`."""
-        text, pos, out = self.text, 0, []
-        while pos < len(text):
-            match = _TOKEN.match(text, pos)
-            if match is None:
-                char = text[pos]
-                hint = (
-                    "variable names are ASCII letters, digits and '_'"
-                    if char.isalnum() or ord(char) > 127
-                    else "expected a number, a variable or one of + - * / ^ ( )"
-                )
-                raise self.error(f"unexpected character {char!r}", pos + 1, hint)
-            if match.lastgroup != "space":
-                out.append((match.lastgroup, match.group(), pos + 1))
-            pos = match.end()
-        out.append(("end", "", len(text) + 1))
-        return out
+    def describe(self, i: int) -> str:
+        return repr(self.tokens[i]) if self.tokens[i] else "end of input"
 
-    def operand(self, kind: str, text: str, column: int) -> Terms:
+    def bad_character(self, i: int) -> MomriskError:
+        char = self.tokens[i]
+        hint = (
+            "variable names are ASCII letters, digits and '_'"
+            if char.isalnum() or ord(char) > 127
+            else "expected a number, a variable or one of + - * / ^ ( )"
+        )
+        return self.error(f"unexpected character {char!r}", i, hint)
+
+    def number(self, i: int) -> float:
+        value = float(self.tokens[i])
+        if not math.isfinite(value):
+            raise self.error(f"number {self.tokens[i]!r} overflows float64", i)
+        return value
+
+    def variable(self, i: int) -> str:
+        name = self.tokens[i]
+        if name.lower() in _NON_FINITE_NAMES:
+            raise self.error(f"{name!r} is not allowed", i, "coefficients must be finite numbers")
+        return name
+
+    def operand(self, kind: str, i: int) -> _Operand:
         if kind == "number":
-            value = float(text)
-            if not math.isfinite(value):
-                raise self.error(f"number {text!r} overflows float64", column)
-            return {(): value}
-        if text.lower() in _NON_FINITE_NAMES:
-            raise self.error(f"{text!r} is not allowed", column, "coefficients must be finite numbers")
-        return {((text, 1),): 1.0}
+            return _Operand({(): self.number(i)}, 0)
+        return _Operand({((self.variable(i), 1),): 1.0}, 1)
 
-    def spend(self, work: int, column: int) -> None:
-        self.work_left -= work
-        if self.work_left < 0:
-            raise self.error(f"expansion too large (more than {MAX_WORK} coefficient operations)", column)
+    def overflow(self, i: int) -> MomriskError:
+        return self.error(f"a coefficient overflows float64 (inf) in the {self.tokens[i]!r}", i)
 
-    def check_size(self, terms: Terms, column: int) -> None:
-        if len(terms) > MAX_TERMS:
-            raise self.error(f"more than {MAX_TERMS} terms after expansion", column)
-
-    def mul(self, a: Terms, b: Terms, column: int) -> Terms:
-        degree = _degree(a) + _degree(b)
-        if degree > MAX_DEGREE:
-            raise self.error(f"degree {degree} exceeds the limit {MAX_DEGREE}", column)
-        self.spend(len(a) * len(b), column)
-        out = _mul_terms(a, b)
-        self.check_size(out, column)
-        return out
-
-    def apply(self, op: str, column: int, operands: list[Terms]) -> None:
-        """Pop the operands of `op` (at `column`), push its result."""
-        try:
-            if op == "neg":
-                self.spend(len(operands[-1]), column)
-                operands[-1] = _scale_terms(operands[-1], -1.0)
-                return
-            b = operands.pop()
-            a = operands.pop()
-            if op in ("+", "-"):
-                # Every operand is a fresh dict owned by the parser, so merge the
-                # smaller one into the larger in place: a sum of n terms then costs
-                # O(n) in total, not O(n^2).
-                self.spend(min(len(a), len(b)), column)
-                if len(a) >= len(b):
-                    _add_into(a, b, 1.0 if op == "+" else -1.0)
-                    out = a
-                else:
-                    if op == "-":
-                        b = _scale_terms(b, -1.0)
-                    _add_into(b, a)
-                    out = b
-                self.check_size(out, column)
-            elif op == "*":
-                out = self.mul(a, b, column)
-            else:
-                if any(b):
-                    names = sorted({name for m in b for name, _ in m})
-                    raise self.error(
-                        "division by a non-constant",
-                        column,
-                        f"the divisor depends on {', '.join(names)}; '/' only divides by a nonzero constant",
-                    )
-                divisor = b.get((), 0.0)
-                if divisor == 0.0:
-                    raise self.error("division by zero", column)
-                self.spend(len(a), column)
-                out = _div_terms(a, divisor)
-            operands.append(out)
-        except _NonFinite:
-            raise self.error(f"a coefficient overflows float64 (inf) in the {op!r}", column) from None
-
-    def power(self, base: Terms, exponent: tuple[str, str, int], column: int) -> Terms:
-        kind, text, exp_column = exponent
-        if kind != "number" or not _DIGITS.match(text):
-            raise self.error(
-                "exponent must be a non-negative integer", exp_column, f"found {_describe(kind, text)}"
-            )
+    def exponent(self, i: int) -> int:
+        """The literal exponent after the '^' at token `i`."""
+        text = self.tokens[i + 1]
+        # A number token is ASCII, so isdigit() means a plain integer literal.
+        if _kind(text) != "number" or not text.isdigit():
+            raise self.error("exponent must be a non-negative integer", i + 1, f"found {self.describe(i + 1)}")
         # Compare lengths first: int() of a huge literal would itself be slow.
         if len(text.lstrip("0")) > len(str(MAX_DEGREE)) or int(text) > MAX_DEGREE:
-            raise self.error(f"exponent {text} exceeds the limit {MAX_DEGREE}", exp_column)
-        n = int(text)
-        degree = _degree(base) * n
+            raise self.error(f"exponent {text} exceeds the limit {MAX_DEGREE}", i + 1)
+        if self.tokens[i + 2] in ("^", "**"):
+            raise self.error(f"repeated {self.tokens[i + 2]!r} is ambiguous", i + 2, "use parentheses, e.g. (x^2)^3")
+        return int(text)
+
+    def check_degree(self, degree: int, operands: tuple[_Operand, ...], i: int, factor: int = 1) -> int:
         if degree > MAX_DEGREE:
-            raise self.error(f"degree {degree} exceeds the limit {MAX_DEGREE}", column)
-        try:
-            out = _pow_terms(base, n, mul=lambda a, b: self.mul(a, b, column))
-        except _NonFinite:
-            raise self.error("a coefficient overflows float64 (inf) in the '^'", column) from None
-        self.check_size(out, column)
+            # The bound may be loose after a cancellation: recompute before refusing.
+            degree = sum(_degree(a.terms) for a in operands) * factor
+            if degree > MAX_DEGREE:
+                raise self.error(f"degree {degree} exceeds the limit {MAX_DEGREE}", i)
+        return degree
+
+    def spend(self, work: int, i: int) -> None:
+        self.work_left -= work
+        if self.work_left < 0:
+            raise self.error(f"expansion too large (more than {MAX_WORK} coefficient operations)", i)
+
+    def check_size(self, terms: Terms, i: int) -> None:
+        if len(terms) > MAX_TERMS:
+            raise self.error(f"more than {MAX_TERMS} terms after expansion", i)
+
+    def mul(self, a: Terms, b: Terms, i: int) -> Terms:
+        """A metered product (the degree is checked by the caller)."""
+        self.spend(len(a) * len(b), i)
+        out = _mul_terms(a, b)
+        self.check_size(out, i)
         return out
 
+    def product(self, i: int) -> tuple[_Operand, int]:
+        """Read a product of plain factors `c * x^2 * y ...` starting at token `i`.
+
+        A fast path for the bulk of any long polynomial: it builds the single term
+        directly, with the same arithmetic in the same order as the general
+        operator machinery, which is left to handle anything else (e.g. `*`
+        followed by `(` or `-`). Returns the term and the next token's index.
+        """
+        tokens = self.tokens
+        coeff, powers, degree = 1.0, {}, 0
+        op = i  # the operator the next error is reported at
+        while True:
+            kind, start, n = _kind(tokens[i]), i, 1
+            if tokens[i + 1] in ("^", "**"):
+                n = self.exponent(i + 1)
+                op = i + 1
+                i += 2
+            i += 1
+            if kind == "number":
+                try:
+                    value = self.number(start) ** n
+                except OverflowError:
+                    raise self.overflow(op) from None
+                coeff *= value
+                if not math.isfinite(coeff):
+                    raise self.overflow(op)
+            else:
+                name = self.variable(start)
+                powers[name] = powers.get(name, 0) + n
+                degree += n
+                if degree > MAX_DEGREE:
+                    raise self.error(f"degree {degree} exceeds the limit {MAX_DEGREE}", op)
+            if tokens[i] == "*" and _kind(tokens[i + 1]) in ("number", "name"):
+                op = i
+                i += 1
+                continue
+            self.spend(1, i - 1)
+            monomial = tuple(sorted((name, e) for name, e in powers.items() if e))
+            return _Operand({monomial: coeff}, degree), i
+
+    def apply(self, op: str, i: int, operands: list[_Operand]) -> None:
+        """Pop the operands of `op` (token `i`), push its result."""
+        try:
+            if op == "neg":
+                a = operands[-1]
+                self.spend(len(a.terms), i)
+                a.terms = _scale_terms(a.terms, -1.0)
+                return
+            b = operands.pop()
+            a = operands[-1]
+            if op == "*":
+                a.degree = self.check_degree(a.degree + b.degree, (a, b), i)
+                a.terms = self.mul(a.terms, b.terms, i)
+            elif op == "/":
+                if any(b.terms):
+                    names = sorted({name for m in b.terms for name, _ in m})
+                    raise self.error(
+                        "division by a non-constant",
+                        i,
+                        f"the divisor depends on {', '.join(names)}; '/' only divides by a nonzero constant",
+                    )
+                divisor = b.terms.get((), 0.0)
+                if divisor == 0.0:
+                    raise self.error("division by zero", i)
+                self.spend(len(a.terms), i)
+                a.terms = _div_terms(a.terms, divisor)
+            else:
+                # Every operand's terms are a fresh dict owned by the parser, so merge
+                # the smaller one into the larger in place: a sum of n terms then
+                # costs O(n) in total, not O(n^2).
+                self.spend(min(len(a.terms), len(b.terms)), i)
+                if len(a.terms) >= len(b.terms):
+                    _add_into(a.terms, b.terms, 1.0 if op == "+" else -1.0)
+                else:
+                    big = _scale_terms(b.terms, -1.0) if op == "-" else b.terms
+                    _add_into(big, a.terms)
+                    a.terms = big
+                a.degree = max(a.degree, b.degree)
+                self.check_size(a.terms, i)
+        except _NonFinite:
+            raise self.overflow(i) from None
+
+    def power(self, base: _Operand, i: int) -> None:
+        """Raise `base` to the exponent after the '^' at token `i`."""
+        n = self.exponent(i)
+        base.degree = self.check_degree(base.degree * n, (base,), i, factor=n)
+        try:
+            base.terms = _pow_terms(base.terms, n, mul=lambda a, b: self.mul(a, b, i))
+        except _NonFinite:
+            raise self.overflow(i) from None
+        self.check_size(base.terms, i)
+
     def parse(self) -> Terms:
-        tokens = self.tokens()
-        if len(tokens) == 1:
+        tokens = self.tokens
+        if not tokens[0]:
             raise MomriskError("polynomial: empty input; expected a polynomial such as 'x1^2 + 0.5*q'")
-        operands: list[Terms] = []
-        ops: list[tuple[str, int]] = []  # (operator, '(' or 'neg'; its column)
+        operands: list[_Operand] = []
+        ops: list[tuple[str, int]] = []  # (operator, '(' or 'neg'; its token index)
         depth = 0
         expect_operand = True
         i = 0
         while True:
-            kind, text, column = tokens[i]
-            i += 1
+            text = tokens[i]
+            kind = _kind(text)
+            if kind == "bad":
+                raise self.bad_character(i)
             if expect_operand:
-                if kind in ("number", "name"):
-                    operands.append(self.operand(kind, text, column))
+                if kind == "number" or kind == "name":
+                    # Negation commutes exactly with products, so look past it.
+                    left = ops[-2 if ops[-1][0] == "neg" and len(ops) > 1 else -1][0] if ops else None
+                    if left == "*" or left == "/":
+                        # Inside a product or quotient: keep its left-to-right order.
+                        operands.append(self.operand(kind, i))
+                        i += 1
+                    else:
+                        operand, i = self.product(i)
+                        operands.append(operand)
                     expect_operand = False
-                elif text == "(":
+                    continue
+                if text == "(":
                     depth += 1
                     if depth > MAX_NESTING:
-                        raise self.error(f"parentheses nested deeper than {MAX_NESTING}", column)
-                    ops.append(("(", column))
+                        raise self.error(f"parentheses nested deeper than {MAX_NESTING}", i)
+                    ops.append(("(", i))
                 elif text == "-":
                     # Fold runs of unary minus as they are read, so `- - - ... x`
                     # costs nothing however long it is.
                     if ops and ops[-1][0] == "neg":
                         ops.pop()
                     else:
-                        ops.append(("neg", column))
+                        ops.append(("neg", i))
                 elif text != "+":  # unary plus is a no-op
                     raise self.error(
-                        f"unexpected {_describe(kind, text)}", column, "expected a number, a variable or '('"
+                        f"unexpected {self.describe(i)}", i, "expected a number, a variable or '('"
                     )
+                i += 1
                 continue
             if kind == "end":
                 break
-            if kind in ("number", "name") or text == "(":
+            if kind == "number" or kind == "name" or text == "(":
                 raise self.error(
-                    f"missing operator before {text!r}",
-                    column,
-                    "implicit multiplication is not allowed, write '*'",
+                    f"missing operator before {text!r}", i, "implicit multiplication is not allowed, write '*'"
                 )
-            if text in ("^", "**"):
+            if text == "^" or text == "**":
                 # The exponent is a literal, so '^' binds tightest and applies at once
                 # to the operand just read: `-x^2` is `-(x^2)`, `2*x^2` is `2*(x^2)`.
-                operands[-1] = self.power(operands[-1], tokens[i], column)
-                i += 1
-                if tokens[i][1] in ("^", "**"):
-                    raise self.error(
-                        f"repeated {tokens[i][1]!r} is ambiguous", tokens[i][2], "use parentheses, e.g. (x^2)^3"
-                    )
-            elif text == ")":
+                self.power(operands[-1], i)
+                i += 2
+                continue
+            if text == ")":
                 while ops and ops[-1][0] != "(":
                     self.apply(*ops.pop(), operands)
                 if not ops:
-                    raise self.error("unexpected ')'", column, "it has no matching '('")
+                    raise self.error("unexpected ')'", i, "it has no matching '('")
                 ops.pop()
                 depth -= 1
             else:  # a binary operator; all are left-associative
-                while ops and ops[-1][0] != "(" and _PRECEDENCE[ops[-1][0]] >= _PRECEDENCE[text]:
+                precedence = _PRECEDENCE[text]
+                while ops and ops[-1][0] != "(" and _PRECEDENCE[ops[-1][0]] >= precedence:
                     self.apply(*ops.pop(), operands)
-                ops.append((text, column))
+                ops.append((text, i))
                 expect_operand = True
+            i += 1
         while ops:
-            op, column = ops.pop()
+            op, i = ops.pop()
             if op == "(":
-                raise self.error("unclosed '('", column, "add a matching ')'")
-            self.apply(op, column, operands)
+                raise self.error("unclosed '('", i, "add a matching ')'")
+            self.apply(op, i, operands)
         (result,) = operands
-        return result
+        return result.terms
 
 
 def parse_polynomial(text: str) -> Polynomial:
