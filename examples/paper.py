@@ -1,0 +1,40 @@
+"""Demo: the paper's three problems, certified bounds beside a JAX Monte Carlo.
+
+Run: python -m examples.paper
+
+Certificates are solved once (cvxpy + Clarabel, a few seconds) and cached; later
+runs only compute moments.
+"""
+
+from __future__ import annotations
+
+import dataclasses
+import time
+from pathlib import Path
+
+import jax
+
+jax.config.update("jax_enable_x64", True)
+
+import momrisk_jax as mr  # noqa: E402
+
+PROBLEMS = Path(__file__).parent / "problems"
+
+
+def main() -> None:
+    print(f"{'problem':<13} {'d':>3}  {'scaling none (paper)':>22}  {'scaling auto':>18}  {'Monte Carlo (1e7)':>19}  time")
+    for name in ("illustrative", "example1", "example2"):
+        problem = mr.load_problem(PROBLEMS / f"{name}.toml")
+        t = time.perf_counter()
+        lo, hi = mr.RiskModel(problem).bounds()
+        alo, ahi = mr.RiskModel(dataclasses.replace(problem, scaling="auto")).bounds()
+        elapsed = time.perf_counter() - t
+        est, se = mr.monte_carlo(problem, n_samples=10_000_000, seed=0)
+        print(
+            f"{name:<13} {problem.degree:>3}  [{float(lo):.4f}, {float(hi):.4f}]{'':>6}  "
+            f"[{float(alo):.4f}, {float(ahi):.4f}]  {est:.5f} ± {se:.5f}  {elapsed:.1f} s"
+        )
+
+
+if __name__ == "__main__":
+    main()

@@ -1,0 +1,72 @@
+"""Rigorous enclosures: they contain every value, and they are tight."""
+
+import numpy as np
+import scipy.optimize
+from hypothesis import given, settings
+from hypothesis import strategies as st
+
+import momrisk_jax as mr
+from momrisk_jax._polynomial import Polynomial
+
+
+def _extremes(poly, box, starts=30, seed=0):
+    # Independent estimate of the true range: multi-start L-BFGS-B on the box.
+    names = list(poly.variables)
+    bounds = [box[v] for v in names]
+    f = lambda x: float(poly.evaluate(dict(zip(names, x))))
+    rng = np.random.default_rng(seed)
+    lo, hi = np.inf, -np.inf
+    for x0 in rng.uniform([b[0] for b in bounds], [b[1] for b in bounds], (starts, len(names))):
+        lo = min(lo, scipy.optimize.minimize(f, x0, bounds=bounds, method="L-BFGS-B").fun)
+        hi = max(hi, -scipy.optimize.minimize(lambda x: -f(x), x0, bounds=bounds, method="L-BFGS-B").fun)
+    return lo, hi
+
+
+def test_example1_enclosure_is_the_true_range():
+    poly = mr.parse_polynomial("-x1^4 + 0.5*(x1^2 - x2^2) + 0.1*q")
+    lo, hi = mr.enclosure(poly, {"x1": (-0.5, 0.5), "x2": (-0.8, -0.5), "q": (0.0, 1.0)})
+    # True range by hand: -x1^4 + x1^2/2 in [0, 1/16], -x2^2/2 in [-0.32, -0.125], q/10 in [0, 0.1].
+    assert lo <= -0.32 and hi >= 0.0375
+    assert -0.32 - lo < 1e-12 and hi - 0.0375 < 1e-12
+
+
+def test_example2_enclosure_is_tight():
+    p = mr.load_problem("examples/problems/example2.toml")
+    poly = p.constraints[0].polynomial
+    box = {v: (d.low, d.high) for v, d in p.variables.items()}
+    lo, hi = mr.enclosure(poly, box)
+    elo, ehi = _extremes(poly, box, starts=10)
+    assert lo <= elo and hi >= ehi
+    assert elo - lo < 1e-4 and hi - ehi < 1e-4
+
+
+coef = st.floats(-2, 2, allow_nan=False).filter(lambda c: abs(c) > 1e-3)
+
+
+@st.composite
+def poly_and_box(draw):
+    names = ["a", "b", "c"][: draw(st.integers(1, 3))]
+    terms = draw(st.lists(st.tuples(*[st.integers(0, 4) for _ in names], coef), min_size=1, max_size=6))
+    exps = np.array([t[:-1] for t in terms], dtype=np.int64)
+    poly = Polynomial(names, exps, np.array([t[-1] for t in terms]))
+    box = {}
+    for v in names:
+        lo = draw(st.floats(-2, 1.5))
+        box[v] = (lo, lo + draw(st.floats(0.01, 2)))
+    return poly, box
+
+
+@settings(max_examples=40, deadline=None, derandomize=True)
+@given(poly_and_box())
+def test_enclosure_contains_samples_and_is_tight(pb):
+    poly, box = pb
+    if not poly.variables:
+        return
+    lo, hi = mr.enclosure(poly, box)
+    rng = np.random.default_rng(0)
+    pts = {v: rng.uniform(*box[v], 20_000) for v in poly.variables}
+    vals = np.asarray(poly.evaluate(pts))
+    assert vals.min() >= lo and vals.max() <= hi
+    elo, ehi = _extremes(poly, box, starts=4)
+    scale = 1.0 + np.abs(poly.coeffs).sum() * 4.0**poly.degree
+    assert elo - lo <= 1e-6 * scale and hi - ehi <= 1e-6 * scale
