@@ -8,6 +8,7 @@ memory than one chunk. The random stream is fixed by `seed` and `chunk`: chunk
 
 from __future__ import annotations
 
+import functools
 import math
 
 import jax
@@ -53,33 +54,47 @@ def monte_carlo(
     if isinstance(seed, bool) or not isinstance(seed, (int, np.integer)):
         raise MomriskError(f"seed must be an integer, got {seed!r}")
     s = problem.validate_state(state)
-    shifts = {} if s is None else dict(zip(problem.state.variables, s.tolist()))
     used = set().union(*(c.polynomial.variables for c in problem.constraints))
     # Unused variables cannot change the indicator, so they are not sampled; the
     # index in the fold_in is still the position among all variables, so adding an
     # unused variable does not change the other streams.
-    sampled = [(j, name, dist) for j, (name, dist) in enumerate(problem.variables.items()) if name in used]
+    sampled = tuple((j, name, dist) for j, (name, dist) in enumerate(problem.variables.items()) if name in used)
+    constraints = tuple((c.polynomial, c.lower, c.upper) for c in problem.constraints)
+    state_variables = () if s is None else problem.state.variables
     size = min(chunk, n_samples)
-
-    @jax.jit
-    def hits(key, n_valid):
-        values = {}
-        for j, name, dist in sampled:
-            try:
-                w = dist.sample(jax.random.fold_in(key, j), (size,))
-            except MomriskError as e:
-                raise MomriskError(f"variables.{name}: {e}") from None
-            values[name] = w + shifts[name] if name in shifts else w
-        inside = jnp.ones((size,), dtype=bool)
-        for c in problem.constraints:
-            p = c.polynomial.evaluate(values)
-            inside = inside & (p >= c.lower) & (p <= c.upper)
-        # The last chunk is drawn at full size (one compilation) and masked.
-        return jnp.sum(inside & (jnp.arange(size) < n_valid))
-
+    hits = _chunk_hits(sampled, constraints, state_variables, size)
+    shifts = jnp.asarray(np.zeros(0) if s is None else s)
     base = jax.random.key(seed)
     count = 0
     for i, start in enumerate(range(0, n_samples, size)):
-        count += int(hits(jax.random.fold_in(base, i), min(size, n_samples - start)))
+        count += int(hits(jax.random.fold_in(base, i), min(size, n_samples - start), shifts))
     p = count / n_samples
     return p, math.sqrt(p * (1.0 - p) / n_samples)
+
+
+# Compiling the samplers (Beta's rejection loop especially) costs far more than a
+# chunk of samples, so the jitted step is kept per problem content and chunk size:
+# repeated estimates (other seeds, other states) reuse it. Every key part is
+# hashable: distributions are frozen dataclasses (or hash by identity), and
+# polynomials hash structurally.
+@functools.lru_cache(maxsize=32)
+def _chunk_hits(sampled, constraints, state_variables, size):
+    @jax.jit
+    def hits(key, n_valid, shifts):
+        values = {}
+        for j, name, dist in sampled:
+            try:
+                values[name] = dist.sample(jax.random.fold_in(key, j), (size,))
+            except MomriskError as e:
+                raise MomriskError(f"variables.{name}: {e}") from None
+        for name, shift in zip(state_variables, shifts):
+            if name in values:  # a state variable no constraint uses is not sampled
+                values[name] = values[name] + shift
+        inside = jnp.ones((size,), dtype=bool)
+        for poly, lower, upper in constraints:
+            p = poly.evaluate(values)
+            inside = inside & (p >= lower) & (p <= upper)
+        # The last chunk is drawn at full size (one compilation) and masked.
+        return jnp.sum(inside & (jnp.arange(size) < n_valid))
+
+    return hits

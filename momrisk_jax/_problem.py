@@ -328,10 +328,11 @@ _STATE_KEYS = ("variables", "low", "high")
 
 
 def _check_keys(table: dict, allowed: Sequence[str], where: str) -> None:
+    """Refuse keys outside `allowed`; `where` reads like "in [state]"."""
     for key in table:
         if key not in allowed:
             raise MomriskError(
-                f"unknown field {key!r} in {where}{_suggest(key, allowed)} (allowed: {', '.join(allowed)})"
+                f"unknown field {key!r} {where}{_suggest(key, allowed)} (allowed: {', '.join(allowed)})"
             )
 
 
@@ -359,7 +360,7 @@ def _distribution(name: str, table: dict) -> Distribution:
             f"{path}.distribution: unknown distribution {kind!r}{hint} (choose from {', '.join(_DISTRIBUTIONS)})"
         )
     constructor, required, optional = _DISTRIBUTIONS[kind]
-    _check_keys(table, ("distribution",) + required + optional, f"[{path}]")
+    _check_keys(table, ("distribution",) + required + optional, f"in [{path}]")
     _require(table, required, path, f"a {kind} distribution")
     params = {
         key: (_numbers if key in _LIST_PARAMETERS else _number)(table[key], f"{path}.{key}")
@@ -376,7 +377,7 @@ def _distribution(name: str, table: dict) -> Distribution:
 
 
 def _from_document(doc: dict) -> Problem:
-    _check_keys(doc, _TOP_KEYS, "the top level")
+    _check_keys(doc, _TOP_KEYS, "at the top level")
     raw = doc.get("constraints")
     if raw is None:
         raise MomriskError(
@@ -388,7 +389,7 @@ def _from_document(doc: dict) -> Problem:
     for i, table in enumerate(raw):
         path = f"constraints[{i}]"
         _table(table, path, "[[constraints]] with polynomial, lower and upper")
-        _check_keys(table, _CONSTRAINT_KEYS, path)
+        _check_keys(table, _CONSTRAINT_KEYS, f"in {path}")
         _require(table, _CONSTRAINT_KEYS, path, "a constraint")
         # Types and values are checked by Problem, like for a Problem built in Python.
         constraints.append(Constraint(table["polynomial"], table["lower"], table["upper"]))
@@ -402,7 +403,7 @@ def _from_document(doc: dict) -> Problem:
     state = None
     if "state" in doc:
         table = _table(doc["state"], "state", "[state] with variables, low and high")
-        _check_keys(table, _STATE_KEYS, "[state]")
+        _check_keys(table, _STATE_KEYS, "in [state]")
         _require(table, _STATE_KEYS, "state", "[state]")
         state = StateSpec(table["variables"], table["low"], table["high"])
 
