@@ -1,0 +1,288 @@
+"""The `momrisk` command line: certified bounds, Monte Carlo estimates, offline certificates.
+
+```
+momrisk bounds FILE [--degree D] [--state S1,S2,...] [--json]
+momrisk mc FILE [--samples N] [--seed S] [--state S1,S2,...] [--json]
+momrisk fit --lower L --upper U --degree D --out FILE [--formulation lp|sos] [--force]
+```
+
+Exit status: 0 on success; 2 for bad input (`MomriskError`, usage errors); 1 when
+the solver fails or on an internal error. Every failure is one line
+`error: <message>` on stderr; warnings are lines `warning: <message>`.
+"""
+
+from __future__ import annotations
+
+import argparse
+import json
+import math
+import os
+import re
+import sys
+import traceback
+import warnings
+from collections.abc import Sequence
+
+import jax
+
+from ._errors import MomriskError, SolverError
+
+PROG = "momrisk"
+
+
+class _UsageError(Exception):
+    pass
+
+
+class _ArgumentParser(argparse.ArgumentParser):
+    # argparse would print the usage and exit; we want one `error:` line like
+    # every other failure, so report through main() instead.
+    def error(self, message):
+        raise _UsageError(f"{message} (see '{self.prog} --help')")
+
+
+def _one_line(text: str) -> str:
+    return " ".join(text.split("\n")).strip()
+
+
+# --- argument types: argparse turns their errors into `argument --x: ...` ---------
+
+
+def _degree(text: str) -> int:
+    try:
+        value = int(text)
+    except ValueError:
+        value = 0
+    if value < 1:
+        raise argparse.ArgumentTypeError(f"must be an integer >= 1, got {text!r}")
+    return value
+
+
+def _samples(text: str) -> int:
+    # Accept 1e6 as well as 1000000: sample counts are naturally written that way.
+    try:
+        value = float(text)
+    except ValueError:
+        value = 0.0
+    if not (math.isfinite(value) and value >= 1 and value.is_integer()):
+        raise argparse.ArgumentTypeError(f"must be a whole number >= 1 such as 1000000 or 1e6, got {text!r}")
+    return int(value)
+
+
+def _seed(text: str) -> int:
+    try:
+        return int(text)
+    except ValueError:
+        raise argparse.ArgumentTypeError(f"must be an integer, got {text!r}") from None
+
+
+def _finite(text: str) -> float:
+    try:
+        value = float(text)
+    except ValueError:
+        value = math.nan
+    if not math.isfinite(value):
+        raise argparse.ArgumentTypeError(f"must be a finite number, got {text!r}")
+    return value
+
+
+# Options whose value may be a negative number that argparse would take for an
+# option (it only recognises plain ones such as -0.5, not -1e-3 or -0.1,0.2).
+_NUMERIC_OPTIONS = ("--state", "--lower", "--upper")
+_NEGATIVE = re.compile(r"-[0-9.]")
+
+
+def _attach_negative_values(argv: list[str]) -> list[str]:
+    out = []
+    i = 0
+    while i < len(argv):
+        if argv[i] in _NUMERIC_OPTIONS and i + 1 < len(argv) and _NEGATIVE.match(argv[i + 1]):
+            out.append(f"{argv[i]}={argv[i + 1]}")
+            i += 2
+        else:
+            out.append(argv[i])
+            i += 1
+    return out
+
+
+def _state(problem, text: str | None):
+    """The `--state` value checked against the problem's `[state]` table."""
+    if text is None:
+        return problem.validate_state(None, name="--state")
+    try:
+        values = [float(v) for v in text.split(",")]
+    except ValueError:
+        raise MomriskError(f"--state must be comma-separated numbers such as 0.1,-0.5, got {text!r}") from None
+    return problem.validate_state(values, name="--state")
+
+
+# --- the commands: each returns what to print on stdout --------------------------
+
+
+def _plain(value):
+    # numpy and JAX scalars/arrays (e.g. np.int64 in a summary) as plain JSON values.
+    if hasattr(value, "tolist"):
+        return value.tolist()
+    raise TypeError(f"{type(value).__name__} is not JSON serialisable")
+
+
+def _print_json(result: dict) -> str:
+    # allow_nan=False: the output must be valid JSON for whatever reads it.
+    return json.dumps(result, indent=2, allow_nan=False, default=_plain)
+
+
+def _table(rows: list[tuple[str, str]]) -> str:
+    width = max(len(k) for k, _ in rows)
+    return "\n".join(f"{k.ljust(width)}  {v}" for k, v in rows)
+
+
+def _state_row(problem, state) -> list[tuple[str, str]]:
+    if state is None:
+        return []
+    return [("state", ", ".join(f"{v} = {s:g}" for v, s in zip(problem.state.variables, state)))]
+
+
+def _run_bounds(args) -> str:
+    from ._problem import load_problem
+
+    problem = load_problem(args.file)
+    state = _state(problem, args.state)
+    from ._risk import RiskModel  # after the cheap checks: it pulls in the solver side
+
+    model = RiskModel.from_problem(problem, degree=args.degree)
+    lower, upper = model.bounds(state)
+    info = model.describe()
+    result = {
+        "problem": args.file,
+        **info,
+        "lower": float(lower),
+        "upper": float(upper),
+        "degree": info.get("degree", model.degree),
+    }
+    if state is not None:
+        result["state_value"] = state.tolist()
+    if args.json:
+        return _print_json(result)
+    return _table(
+        [("problem", args.file), ("degree", str(result["degree"]))]
+        + _state_row(problem, state)
+        + [("lower", f"{result['lower']:.6f}"), ("upper", f"{result['upper']:.6f}")]
+    )
+
+
+def _run_mc(args) -> str:
+    from ._montecarlo import monte_carlo
+    from ._problem import load_problem
+
+    problem = load_problem(args.file)
+    state = _state(problem, args.state)
+    estimate, stderr = monte_carlo(problem, n_samples=args.samples, seed=args.seed, state=state)
+    result = {"problem": args.file, "estimate": estimate, "stderr": stderr, "samples": args.samples, "seed": args.seed}
+    if state is not None:
+        result["state_value"] = state.tolist()
+    if args.json:
+        return _print_json(result)
+    return _table(
+        [("problem", args.file)]
+        + _state_row(problem, state)
+        + [
+            ("estimate", f"{estimate:.6f} +- {stderr:.6f} (one standard error)"),
+            ("samples", str(args.samples)),
+            ("seed", str(args.seed)),
+        ]
+    )
+
+
+def _run_fit(args) -> str:
+    from ._certificate import get_certificate, save_certificate
+
+    # Checked before solving, which may take a while.
+    if os.path.lexists(args.out) and not args.force:
+        raise MomriskError(f"--out: '{args.out}' already exists; pass --force to overwrite it")
+    certificate = get_certificate(args.lower, args.upper, args.degree, formulation=args.formulation)
+    save_certificate(certificate, args.out)
+    return f"wrote {args.out}: degree {args.degree} certificate for K = [{args.lower}, {args.upper}] ({args.formulation})"
+
+
+def _parser() -> argparse.ArgumentParser:
+    parser = _ArgumentParser(
+        prog=PROG,
+        description="Certified bounds on the probability of collision (moment-SOS risk bounds).",
+    )
+    commands = parser.add_subparsers(dest="command", metavar="{bounds,mc,fit}", required=True)
+
+    bounds = commands.add_parser("bounds", help="certified lower and upper bounds on the risk")
+    bounds.add_argument("file", help="problem file (.toml)")
+    bounds.add_argument("--degree", type=_degree, help="certificate degree (overrides the file's)")
+    bounds.add_argument("--state", metavar="S1,S2,...", help="the state, one number per [state] variable")
+    bounds.add_argument("--json", action="store_true", help="print one JSON object")
+    bounds.set_defaults(run=_run_bounds)
+
+    mc = commands.add_parser("mc", help="Monte Carlo estimate of the risk (not certified)")
+    mc.add_argument("file", help="problem file (.toml)")
+    mc.add_argument("--samples", type=_samples, default=1_000_000, help="number of samples (default 1e6)")
+    mc.add_argument("--seed", type=_seed, default=0, help="random seed (default 0)")
+    mc.add_argument("--state", metavar="S1,S2,...", help="the state, one number per [state] variable")
+    mc.add_argument("--json", action="store_true", help="print one JSON object")
+    mc.set_defaults(run=_run_mc)
+
+    fit = commands.add_parser("fit", help="solve and save an indicator certificate for K = [L, U] in [-1, 1]")
+    fit.add_argument("--lower", type=_finite, required=True, help="L")
+    fit.add_argument("--upper", type=_finite, required=True, help="U")
+    fit.add_argument("--degree", type=_degree, required=True, help="polynomial degree")
+    fit.add_argument("--out", required=True, help="where to write the certificate")
+    fit.add_argument("--formulation", choices=("lp", "sos"), default="lp", help="offline formulation (default lp)")
+    fit.add_argument("--force", action="store_true", help="overwrite an existing --out file")
+    fit.set_defaults(run=_run_fit)
+    return parser
+
+
+def _error(message: str) -> None:
+    print(f"error: {_one_line(message)}", file=sys.stderr)
+
+
+def main(argv: Sequence[str] | None = None) -> int:
+    """Run the `momrisk` command line.
+
+    **Arguments:**
+
+    - `argv`: the arguments after the program name; `sys.argv[1:]` by default.
+
+    **Returns:** the exit status.
+    """
+    # A program, not a library import: bounds are certified in float64 only.
+    jax.config.update("jax_enable_x64", True)
+    argv = list(sys.argv[1:] if argv is None else argv)
+    try:
+        args = _parser().parse_args(_attach_negative_values(argv))
+    except _UsageError as e:
+        _error(str(e))
+        return 2
+    except SystemExit as e:  # --help
+        return e.code if isinstance(e.code, int) else 0
+
+    with warnings.catch_warnings(record=True) as caught:
+        # Ours are UserWarnings (e.g. an unused variable): show each one. Other
+        # categories keep their default filters (library deprecations stay quiet).
+        warnings.simplefilter("always", UserWarning)
+        try:
+            output = args.run(args)
+        except MomriskError as e:
+            _error(str(e))
+            return 2
+        except SolverError as e:
+            _error(str(e))
+            return 1
+        except Exception as e:
+            if os.environ.get("MOMRISK_DEBUG") == "1":
+                traceback.print_exc()
+            _error(f"internal error: {type(e).__name__}: {e} (set MOMRISK_DEBUG=1 for a traceback)")
+            return 1
+    seen = set()
+    for w in caught:
+        message = _one_line(str(w.message))
+        if message not in seen:
+            seen.add(message)
+            print(f"warning: {message}", file=sys.stderr)
+    print(output)
+    return 0

@@ -1,0 +1,230 @@
+"""The `momrisk` command line: outputs, exit statuses, and one-line errors that name the field."""
+
+import json
+import os
+import pathlib
+import subprocess
+import sys
+import textwrap
+
+import pytest
+
+from momrisk_jax._cli import main
+from momrisk_jax._errors import SolverError
+
+ROOT = pathlib.Path(__file__).resolve().parent.parent
+EXAMPLES = ROOT / "examples" / "problems"
+ILL = str(EXAMPLES / "illustrative.toml")
+STATE = str(EXAMPLES / "example1_state.toml")
+
+# P(x + y <= 0.5) for x, y ~ U[0, 1] is 1/8; cheap to sample and to bound.
+SIMPLE = """
+degree = 6
+[[constraints]]
+polynomial = "x + y"
+lower = 0
+upper = 0.5
+[variables.x]
+distribution = "uniform"
+low = 0
+high = 1
+[variables.y]
+distribution = "uniform"
+low = 0
+high = 1
+"""
+
+
+def cli(capsys, *args):
+    rc = main([str(a) for a in args])
+    out, err = capsys.readouterr()
+    return rc, out, err.splitlines()
+
+
+@pytest.fixture
+def write(tmp_path):
+    def write(text, name="problem.toml"):
+        path = tmp_path / name
+        path.write_text(textwrap.dedent(text))
+        return str(path)
+
+    return write
+
+
+# --- mc ----------------------------------------------------------------------------
+
+
+def test_mc_json_is_deterministic(capsys, write):
+    path = write(SIMPLE)
+    rc, out, err = cli(capsys, "mc", path, "--samples", "20000", "--seed", "3", "--json")
+    assert (rc, err) == (0, [])
+    result = json.loads(out)
+    assert {"estimate", "stderr", "samples", "seed"} <= set(result)
+    assert (result["samples"], result["seed"]) == (20000, 3)
+    assert abs(result["estimate"] - 0.125) < 4 * result["stderr"]
+    assert cli(capsys, "mc", path, "--samples", "2e4", "--seed", "3", "--json")[1] == out
+
+
+def test_mc_table_and_state(capsys):
+    rc, out, err = cli(capsys, "mc", STATE, "--samples", "5000", "--state", "-0.1,-0.5")
+    assert (rc, err) == (0, [])
+    assert "estimate" in out and "samples   5000" in out and "x1 = -0.1, x2 = -0.5" in out
+    rc, out, _ = cli(capsys, "mc", STATE, "--samples", "5000", "--state=-0.1,-0.5", "--json")
+    assert rc == 0 and json.loads(out)["state_value"] == [-0.1, -0.5]
+
+
+# --- every kind of bad input: exit 2, one `error:` line naming the field --------------
+
+
+BAD_FILES = {
+    "syntax": "degree = 4\nscaling = = 1\n",
+    "interval": SIMPLE.replace("upper = 0.5", "upper = -0.5"),
+    "typo": SIMPLE.replace("high = 1\n", "hihg = 1\n", 1),
+    "moments": """
+        [[constraints]]
+        polynomial = "m"
+        lower = 0
+        upper = 1
+        [variables.m]
+        distribution = "moments"
+        moments = [1, 0, 0.3333333333333333]
+        low = -1
+        high = 1
+        """,
+    "no-degree": SIMPLE.replace("degree = 6\n", ""),
+}
+
+
+@pytest.mark.parametrize(
+    "args, fragment",
+    [
+        (["mc", "missing.toml"], "problem file 'missing.toml' not found"),
+        (["bounds", "missing.toml"], "problem file 'missing.toml' not found"),
+        (["mc", "{syntax}"], "invalid TOML"),
+        (["mc", "{interval}"], "constraints[0]: empty interval, lower must be <= upper"),
+        (["bounds", "{typo}", "--degree", "4"], "unknown field 'hihg' in [variables.x]; did you mean 'high'?"),
+        (["mc", "{moments}", "--samples", "10"], "variables.m: a 'moments' distribution has no samples"),
+        (["bounds", "{no-degree}"], "degree"),
+        (["bounds", ILL, "--degree", "0"], "argument --degree: must be an integer >= 1, got '0'"),
+        (["bounds", ILL, "--degree", "ten"], "argument --degree"),
+        (["mc", STATE, "--state", "0.1"], "--state must have 2 values"),
+        (["mc", STATE, "--state", "0.1,abc"], "--state must be comma-separated numbers"),
+        (["mc", STATE, "--state", "0.9,-0.5"], "--state[0] (x1) = 0.9 is outside the workspace"),
+        (["bounds", STATE, "--degree", "4", "--state", "0,0"], "--state[1] (x2) = 0.0 is outside the workspace"),
+        (["mc", STATE], "--state: this problem has a [state] table"),
+        (["mc", ILL, "--state", "0.1"], "--state: this problem has no [state] table"),
+        (["mc", ILL, "--samples", "0"], "argument --samples"),
+        (["mc", ILL, "--samples", "1.5"], "argument --samples"),
+        (["mc", ILL, "--seed", "x"], "argument --seed: must be an integer"),
+        (["mc", ILL, "--bogus"], "unrecognized arguments: --bogus"),
+        (["mc"], "the following arguments are required: file"),
+        ([], "the following arguments are required"),
+        (["frobnicate"], "invalid choice: 'frobnicate'"),
+        (["fit", "--lower", "0", "--upper", "0.5", "--degree", "4"], "the following arguments are required: --out"),
+        (["fit", "--lower", "nan", "--upper", "0.5", "--degree", "4", "--out", "x"], "argument --lower: must be a finite number"),
+        (["fit", "--lower", "0", "--upper", "0.5", "--degree", "4", "--out", "x", "--formulation", "qp"], "argument --formulation"),
+    ],
+)
+def test_bad_input(capsys, write, args, fragment):
+    args = [write(BAD_FILES[a[1:-1]], f"{a[1:-1]}.toml") if a.startswith("{") else a for a in args]
+    rc, out, err = cli(capsys, *args)
+    assert rc == 2, err
+    assert len(err) == 1 and err[0].startswith("error: "), err
+    assert fragment in err[0]
+    assert out == ""
+
+
+def test_warning_lines(capsys, write):
+    path = write(SIMPLE + "[variables.unused]\ndistribution = 'uniform'\nlow = 0\nhigh = 1\n")
+    rc, out, err = cli(capsys, "mc", path, "--samples", "1000", "--json")
+    assert rc == 0 and "estimate" in json.loads(out)
+    assert err == ["warning: variable 'unused' is defined but no constraint polynomial uses it; it does not affect the risk"]
+
+
+def test_internal_error_is_one_line(capsys, monkeypatch, write):
+    import momrisk_jax._montecarlo
+
+    def boom(*args, **kwargs):
+        raise RuntimeError("boom\nsecond line")
+
+    monkeypatch.setattr(momrisk_jax._montecarlo, "monte_carlo", boom)
+    path = write(SIMPLE)
+    rc, out, err = cli(capsys, "mc", path)
+    assert rc == 1 and out == ""
+    assert err == ["error: internal error: RuntimeError: boom second line (set MOMRISK_DEBUG=1 for a traceback)"]
+    monkeypatch.setenv("MOMRISK_DEBUG", "1")
+    rc, _, err = cli(capsys, "mc", path)
+    assert rc == 1 and err[0].startswith("Traceback") and err[-1].startswith("error: internal error")
+
+
+def test_solver_error_exits_1(capsys, monkeypatch, tmp_path):
+    import momrisk_jax._certificate
+
+    def fail(*args, **kwargs):
+        raise SolverError("the LP solver failed: infeasible")
+
+    monkeypatch.setattr(momrisk_jax._certificate, "get_certificate", fail)
+    rc, _, err = cli(capsys, "fit", "--lower", "0", "--upper", "0.5", "--degree", "4", "--out", tmp_path / "c")
+    assert (rc, err) == (1, ["error: the LP solver failed: infeasible"])
+
+
+def test_help(capsys):
+    assert main(["--help"]) == 0
+    assert "bounds" in capsys.readouterr().out
+
+
+# --- bounds and fit (these solve small certificates) -------------------------------------
+
+
+def test_bounds_json_and_table(capsys, write):
+    path = write(SIMPLE)
+    rc, out, err = cli(capsys, "bounds", path, "--json")
+    assert (rc, err) == (0, [])
+    result = json.loads(out)
+    assert {"lower", "upper", "degree", "constraints", "scaling"} <= set(result)
+    assert result["degree"] == 6
+    assert 0.0 <= result["lower"] <= 0.125 <= result["upper"] <= 1.0
+    rc, out, _ = cli(capsys, "bounds", path, "--degree", "8")
+    assert rc == 0 and "degree   8" in out and "lower" in out and "upper" in out
+
+
+def test_bounds_with_state(capsys):
+    rc, out, err = cli(capsys, "bounds", STATE, "--degree", "8", "--state", "0,-0.5", "--json")
+    assert (rc, err) == (0, [])
+    result = json.loads(out)
+    assert result["state_value"] == [0.0, -0.5] and 0.0 <= result["lower"] <= result["upper"] <= 1.0
+
+
+def test_fit_writes_and_refuses_to_overwrite(capsys, tmp_path):
+    from momrisk_jax._certificate import load_certificate
+
+    out = tmp_path / "cert.json"
+    args = ["fit", "--lower", "-0.4", "--upper", "0", "--degree", "8", "--out", out]
+    rc, stdout, err = cli(capsys, *args)
+    assert (rc, err) == (0, []) and out.exists() and str(out) in stdout
+    assert load_certificate(out).degree == 8
+    rc, _, err = cli(capsys, *args)
+    assert rc == 2 and len(err) == 1 and "--out" in err[0] and "--force" in err[0]
+    assert cli(capsys, *args, "--force")[0] == 0
+    other = tmp_path / "notes.txt"
+    other.write_text("precious")
+    rc, _, err = cli(capsys, "fit", "--lower", "-0.4", "--upper", "0", "--degree", "8", "--out", other, "--force")
+    assert rc == 2 and len(err) == 1 and err[0].startswith("error: ")
+    assert other.read_text() == "precious"
+
+
+# --- as a program ---------------------------------------------------------------------
+
+
+def test_python_dash_m(tmp_path):
+    env = {**os.environ, "PYTHONPATH": str(ROOT) + os.pathsep + os.environ.get("PYTHONPATH", "")}
+    run = lambda *args: subprocess.run(
+        [sys.executable, "-m", "momrisk_jax", *args], capture_output=True, text=True, cwd=tmp_path, env=env, timeout=120
+    )
+    (tmp_path / "simple.toml").write_text(SIMPLE)
+    ok = run("mc", "simple.toml", "--samples", "2000", "--seed", "1", "--json")
+    assert ok.returncode == 0, ok.stderr
+    assert json.loads(ok.stdout)["samples"] == 2000
+    bad = run("bounds", "missing.toml")
+    assert bad.returncode == 2
+    assert bad.stderr.splitlines() == ["error: problem file 'missing.toml' not found"]
