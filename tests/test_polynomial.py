@@ -11,7 +11,7 @@ from hypothesis import given, settings
 from hypothesis import strategies as st
 
 from momrisk_jax._errors import MomriskError
-from momrisk_jax._polynomial import MAX_DEGREE, MAX_NESTING, Polynomial, parse_polynomial
+from momrisk_jax._polynomial import MAX_DEGREE, MAX_NESTING, MAX_TERMS, Polynomial, parse_polynomial
 
 x1, x2, q = (Polynomial.variable(n) for n in ("x1", "x2", "q"))
 
@@ -313,6 +313,7 @@ def test_deep_nesting():
         ("(a + b + c)^20 + " * 2000 + "1", "expansion too large"),
         ("(" + " + ".join(f"v{i}" for i in range(2000)) + ")^2", "expansion too large"),
         ("x*" * 500 + "x", "exceeds the limit"),
+        (" + ".join(f"v{i}" for i in range(MAX_TERMS + 1)), f"more than {MAX_TERMS} terms"),
         ("x" * 1_000_001, "input longer than 1000000 characters"),
     ],
 )
