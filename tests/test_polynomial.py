@@ -320,3 +320,57 @@ def test_deep_nesting():
 def test_size_limits(text, fragment):
     with pytest.raises(MomriskError, match=fragment):
         _fast(lambda: parse_polynomial(text), seconds=3.0)
+
+
+@settings(max_examples=300, deadline=None)
+@given(st.text(alphabet="xy1 +-*/^()0.5e\n²é", max_size=40))
+def test_any_text_parses_or_raises_momrisk_error(text):
+    try:
+        p = parse_polynomial(text)
+    except MomriskError as e:
+        assert str(e).startswith("polynomial: ")
+    else:
+        assert parse_polynomial(str(p)) == p
+
+
+POINT = {"x": 0.7, "y": -1.3}
+# An expression tree as (text, value, magnitude, precedence): the text is rendered
+# with only the parentheses the precedence rules require, the value computed by
+# Python's arithmetic on the tree, the magnitude (the same with |.| everywhere)
+# bounds the rounding error. Precedence: 1 sum, 2 product, 3 negation, 4 power, 5 atom.
+leaves = st.sampled_from(["x", "y", "2", "0.5", "3e-1", "1.25"]).map(
+    lambda t: (t, POINT[t] if t in POINT else float(t), abs(POINT[t] if t in POINT else float(t)), 5)
+)
+
+
+def _wrap(node, at_least):
+    return node[0] if node[3] >= at_least else f"({node[0]})"
+
+
+def _binary(t):
+    (a, op, b) = t
+    if op in "+-":
+        text = f"{_wrap(a, 1)} {op} {_wrap(b, 2)}"
+        value = a[1] + b[1] if op == "+" else a[1] - b[1]
+        return text, value, a[2] + b[2], 1
+    return f"{_wrap(a, 2)} * {_wrap(b, 3)}", a[1] * b[1], a[2] * b[2], 2
+
+
+def _combine(children):
+    return (
+        st.tuples(children, st.sampled_from("+-*"), children).map(_binary)
+        | children.map(lambda c: (f"-{_wrap(c, 3)}", -c[1], c[2], 3))
+        | children.map(lambda c: (f"{_wrap(c, 2)} / 4", c[1] / 4, c[2] / 4, 2))
+        | st.tuples(children, st.integers(0, 3)).map(
+            lambda t: (f"{_wrap(t[0], 5)}^{t[1]}", t[0][1] ** t[1], t[0][2] ** t[1], 4)
+        )
+    )
+
+
+@settings(max_examples=300, deadline=None)
+@given(st.recursive(leaves, _combine, max_leaves=8))
+def test_parse_follows_precedence_and_arithmetic(tree):
+    # An independent evaluator of the same text: Python's arithmetic on its tree.
+    text, expected, magnitude, _ = tree
+    value = float(parse_polynomial(text).evaluate(POINT))
+    assert abs(value - expected) <= 1e-12 * (1.0 + magnitude), text
