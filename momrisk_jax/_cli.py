@@ -199,7 +199,14 @@ def _run_fit(args) -> str:
     # Checked before solving, which may take a while.
     if os.path.lexists(args.out) and not args.force:
         raise MomriskError(f"--out: '{args.out}' already exists; pass --force to overwrite it")
-    certificate = get_certificate(args.lower, args.upper, args.degree, formulation=args.formulation)
+    try:
+        certificate = get_certificate(args.lower, args.upper, args.degree, formulation=args.formulation)
+    except MomriskError as e:
+        # The library names its parameters ("lower must be >= -1"); here they are options.
+        message = str(e)
+        if message.split(" ", 1)[0] in ("lower", "upper", "degree", "formulation"):
+            message = "--" + message
+        raise MomriskError(message) from None
     save_certificate(certificate, args.out)
     return f"wrote {args.out}: degree {args.degree} certificate for K = [{args.lower}, {args.upper}] ({args.formulation})"
 

@@ -123,6 +123,8 @@ BAD_FILES = {
         (["fit", "--lower", "0", "--upper", "0.5", "--degree", "4"], "the following arguments are required: --out"),
         (["fit", "--lower", "nan", "--upper", "0.5", "--degree", "4", "--out", "x"], "argument --lower: must be a finite number"),
         (["fit", "--lower", "0", "--upper", "0.5", "--degree", "4", "--out", "x", "--formulation", "qp"], "argument --formulation"),
+        (["fit", "--lower", "-2", "--upper", "0.5", "--degree", "4", "--out", "x"], "--lower must be >= -1"),
+        (["fit", "--lower", "0.5", "--upper", "0", "--degree", "4", "--out", "x"], "empty interval"),
     ],
 )
 def test_bad_input(capsys, write, args, fragment):
