@@ -66,10 +66,10 @@ def test_mc_json_is_deterministic(capsys, write):
 
 
 def test_mc_table_and_state(capsys):
-    rc, out, err = cli(capsys, "mc", STATE, "--samples", "5000", "--state", "-0.1,-0.5")
+    rc, out, err = cli(capsys, "mc", STATE, "--samples", "20000", "--state", "-0.1,-0.5")
     assert (rc, err) == (0, [])
-    assert "estimate" in out and "samples   5000" in out and "x1 = -0.1, x2 = -0.5" in out
-    rc, out, _ = cli(capsys, "mc", STATE, "--samples", "5000", "--state=-0.1,-0.5", "--json")
+    assert "estimate" in out and "samples   20000" in out and "x1 = -0.1, x2 = -0.5" in out
+    rc, out, _ = cli(capsys, "mc", STATE, "--samples", "20000", "--state=-0.1,-0.5", "--json")
     assert rc == 0 and json.loads(out)["state_value"] == [-0.1, -0.5]
 
 
