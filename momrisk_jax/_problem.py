@@ -98,9 +98,10 @@ class Problem:
     - `state`: the state variables and workspace, or `None`.
 
     Construction validates everything (raising `MomriskError`) and normalises the
-    fields: `variables` becomes a private dict (treat it as read-only), `constraints` a tuple of
-    `Constraint`s with float bounds, `state` float64 arrays. A variable that no
-    constraint uses gives a `UserWarning`.
+    fields: `variables` becomes a private dict (treat it as read-only),
+    `constraints` a tuple of `Constraint`s with parsed polynomials and float
+    bounds, `state` read-only float64 arrays. A variable that no constraint uses
+    gives a `UserWarning`.
     """
 
     variables: Mapping[str, Distribution]
