@@ -70,11 +70,14 @@ def _minimum(dense: np.ndarray, lo: np.ndarray, hi: np.ndarray, atol: float, max
     b = _bernstein(dense, lo, hi)
     best = _corner_min(b)  # an attained value: an upper bound on the minimum
     heap = [(b.min(), 0, lo, hi)]
+    # Boxes dropped because they cannot beat `best` by more than atol still bound the
+    # minimum from below: the answer is the least lower bound over all leaves.
+    dropped = np.inf
     count = 1
     while heap:
         lower, _, blo, bhi = heap[0]
         if best - lower <= atol or count >= max_boxes:
-            return min(lower, best)
+            return min(lower, dropped)
         heapq.heappop(heap)
         axis = int(np.argmax(bhi - blo))
         mid = 0.5 * (blo[axis] + bhi[axis])
@@ -85,8 +88,10 @@ def _minimum(dense: np.ndarray, lo: np.ndarray, hi: np.ndarray, atol: float, max
             best = min(best, _corner_min(cb))
             if cb.min() < best - atol:
                 heapq.heappush(heap, (cb.min(), count, clo, chi))
+            else:
+                dropped = min(dropped, cb.min())
             count += 1
-    return best
+    return dropped
 
 
 def enclosure(
