@@ -15,7 +15,11 @@ def _extremes(poly, box, starts=30, seed=0):
     bounds = [box[v] for v in names]
     f = lambda x: float(poly.evaluate(dict(zip(names, x))))
     rng = np.random.default_rng(seed)
-    lo, hi = np.inf, -np.inf
+    # Corners first: extremes of polynomials on boxes often sit there, where local
+    # searches started inside may never arrive.
+    corners = np.array(np.meshgrid(*bounds, indexing="ij")).reshape(len(names), -1).T
+    vals = [f(c) for c in corners]
+    lo, hi = min(vals), max(vals)
     for x0 in rng.uniform([b[0] for b in bounds], [b[1] for b in bounds], (starts, len(names))):
         lo = min(lo, scipy.optimize.minimize(f, x0, bounds=bounds, method="L-BFGS-B").fun)
         hi = max(hi, -scipy.optimize.minimize(lambda x: -f(x), x0, bounds=bounds, method="L-BFGS-B").fun)
