@@ -1,0 +1,463 @@
+r"""Offline solves of eq. (Ind2): a semi-infinite LP (default) and the paper's SOS program.
+
+Both formulations minimise $\int_{-1}^{1} p$ over Chebyshev coefficients
+$c_0..c_d$ subject to $p \ge 1$ on the $\ge 1$ intervals and $p \ge 0$ on
+$[-1, 1]$, and both hand their answer to `verify_and_lift`, which makes it
+feasible exactly; the solvers only need to be accurate, never trusted.
+
+**"lp"** treats the constraints as infinitely many linear ones, $p(t) \ge b(t)$
+for every $t$, in three stages:
+
+1. *Discretise.* $p(t_j) \ge b(t_j)$ on about $2(d+1)$ Chebyshev points (which
+   resolve every degree-$d$ polynomial equally well across $[-1, 1]$; the rows
+   $T_k(t_j)$ are bounded by 1 and well conditioned) and the interval ends.
+2. *Reduce locally* (Newton). The discrete optimum touches its bounds near a few
+   nodes $t_j$ and the LP's multipliers $\lambda_j$ tell which. The exact
+   optimum satisfies the KKT system of the semi-infinite LP,
+   $$\sum_j \lambda_j T_k(t_j) = \int_{-1}^{1} T_k \;(k \le d), \qquad
+     p(t_j) = b_j, \qquad p'(t_j) = 0 \text{ (interior nodes)},$$
+   (a positive quadrature rule, exact to degree $d$, on the contact points of
+   $p$), which Newton's method solves to rounding error in a few steps, where
+   refining the grid alone only gains a factor 4 a round: $p$ dips between two
+   grid points by the square of their distance.
+3. *Exchange.* The exact minima of the result on each interval (roots of $p'$)
+   are checked; violated ones join the grid and the LP is solved again.
+
+With $\lambda \ge 0$ and $p$ feasible the KKT system certifies optimality; the
+lift that remains is the rounding margin, about $10^{-13}$.
+
+**"sos"** is the paper's formulation, exact but an SDP (small degrees, for
+cross-checks): by Markov–Lukács a polynomial $q$ of degree $\le d$ is $\ge 0$ on
+$[a, b]$ iff $q = s_0 + (t-a)(b-t)\, s_1$ ($d$ even) or
+$q = (t-a)\, s_0 + (b-t)\, s_1$ ($d$ odd) with sums of squares $s_i$ of degrees
+$\le d$ (resp. $d - 2$); each $s_i = v^T Q_i v$ with $v = (T_0, \dots, T_m)$ and a
+PSD Gram matrix $Q_i$, and $T_i T_j = (T_{i+j} + T_{|i-j|})/2$ turns the identity
+into linear equations on the Chebyshev coefficients.
+"""
+
+from __future__ import annotations
+
+import functools
+import platform
+import time
+import warnings
+from importlib.metadata import PackageNotFoundError, version
+from typing import Any
+
+import cvxpy as cp
+import numpy as np
+from numpy.polynomial import chebyshev as C
+
+from momrisk_jax._certificate import (
+    FORMULATION_VERSION,
+    Certificate,
+    _check_request,
+    _critical_points,
+    _deficit,
+    _evaluation_margin,
+    _lift,
+    ge1_pieces,
+    integral,
+    integral_weights,
+)
+from momrisk_jax._errors import MomriskError, SolverError
+
+
+# The exchange stops once p misses its bounds by no more than this.
+_TARGET = 1e-12
+_MAX_ROUNDS = 6
+# ... or once the best certificate so far costs no more than this above the LP's bound.
+_GAP = 1e-9
+# Interior-point tolerances: the LP only has to find the contact points (Newton
+# finishes the job), the SDP has to be as accurate as it will go.
+_CLARABEL = {"tol_gap_abs": 1e-9, "tol_gap_rel": 1e-9, "tol_feas": 1e-9, "max_iter": 400}
+
+_Interval = tuple[float, float]
+# (a, b, bound): p >= bound on [a, b]. The pieces of one problem tile [-1, 1].
+_Piece = tuple[float, float, float]
+
+
+def fit_certificate(
+    lower: float,
+    upper: float,
+    degree: int,
+    *,
+    formulation: str = "lp",
+    solver: str = "CLARABEL",
+) -> Certificate:
+    r"""Solve eq. (Ind2) for $K = [l, u]$ and $\bar K$, verify and lift, and record how.
+
+    $K = [-1, 1]$ gives $p_K = 1$, $p_{\bar K} = 0$ and $K$ a point gives
+    $p_{\bar K} = 1$ without a solve: those are the exact optima.
+
+    **Arguments:**
+
+    - `lower`, `upper`: $K = [l, u]$, $-1 \le l \le u \le 1$ (scaled coordinates).
+    - `degree`: $1 \le d \le$ `MAX_DEGREE`.
+    - `formulation`: `"lp"` (semi-infinite LP, any degree) or `"sos"` (the paper's
+      SOS program; an SDP, practical to $d \approx 60$).
+    - `solver`: a cvxpy solver name (the SOS form needs one for SDPs).
+
+    **Returns:** a verified `Certificate`. Raises `MomriskError` for bad input and
+    `SolverError` when the solver fails.
+    """
+    lo, hi, d, form = _check_request(lower, upper, degree, formulation)
+    if not isinstance(solver, str) or solver.upper() not in cp.installed_solvers():
+        raise MomriskError(f"solver must be one of the installed cvxpy solvers {cp.installed_solvers()}, got {solver!r}")
+    solver = solver.upper()
+    solve = _solve_lp if form == "lp" else _solve_sos
+    start = time.perf_counter()
+    polys = {}
+    for side in ("inside", "outside"):
+        ge1 = ge1_pieces(lo, hi, side)
+        raw, critical = _closed_form(ge1, d), None
+        if raw is None:
+            raw, critical = solve(ge1, d, solver)
+        polys[side] = _lift(raw, ge1, critical=critical)
+    seconds = time.perf_counter() - start
+    (inside, lift_in), (outside, lift_out) = polys["inside"], polys["outside"]
+    return Certificate(
+        degree=d,
+        lower=lo,
+        upper=hi,
+        inside=inside,
+        outside=outside,
+        lift_inside=lift_in,
+        lift_outside=lift_out,
+        objective_inside=integral(inside),
+        objective_outside=integral(outside),
+        formulation=form,
+        solver=solver,
+        versions=_versions(),
+        solve_seconds=seconds,
+    )
+
+
+def _versions() -> dict[str, str]:
+    out = {"formulation": FORMULATION_VERSION, "python": platform.python_version()}
+    for package in ("numpy", "cvxpy", "clarabel"):
+        try:
+            out[package] = version(package)
+        except PackageNotFoundError:
+            out[package] = "unknown"
+    return out
+
+
+def _closed_form(ge1: tuple[_Interval, ...], degree: int) -> np.ndarray | None:
+    """The optimum when it is a constant: 0 with nothing to cover, 1 when `ge1` covers [-1, 1]."""
+    c = np.zeros(degree + 1)
+    if not ge1:
+        return c
+    reach = -1.0
+    for a, b in ge1:
+        if a > reach:
+            return None
+        reach = max(reach, b)
+    if reach < 1.0:
+        return None
+    c[0] = 1.0
+    return c
+
+
+def _run(problem: cp.Problem, solver: str) -> None:
+    """Solve with `solver`; `SolverError` unless it returns a (possibly inaccurate) optimum."""
+    options = _CLARABEL if solver == "CLARABEL" else {}
+    try:
+        with warnings.catch_warnings():
+            # "Solution may be inaccurate": the status is checked here and the
+            # answer verified and lifted exactly afterwards.
+            warnings.simplefilter("ignore", UserWarning)
+            problem.solve(solver=solver, **options)
+    except cp.error.SolverError as e:
+        raise SolverError(f"the {solver} solve of the certificate failed: {e}") from None
+    if problem.status not in (cp.OPTIMAL, cp.OPTIMAL_INACCURATE):
+        raise SolverError(f"the {solver} solve of the certificate failed with status {problem.status!r}")
+
+
+# --- "lp": discretise, reduce locally, exchange ---------------------------------------
+
+
+def _tile(ge1: tuple[_Interval, ...]) -> list[_Piece]:
+    """[-1, 1] cut into pieces with bound 1 (the `ge1` intervals, points included) or 0."""
+    pieces: list[_Piece] = []
+    reach = -1.0
+    for a, b in ge1:
+        if a > reach:
+            pieces.append((reach, a, 0.0))
+        pieces.append((a, b, 1.0))
+        reach = b
+    if reach < 1.0:
+        pieces.append((reach, 1.0, 0.0))
+    return pieces
+
+
+def _pieces_of(t: np.ndarray, pieces: list[_Piece]) -> np.ndarray:
+    """Index of the piece that binds at each point: the highest bound among those holding it."""
+    best = np.full(t.shape, -1)
+    bound = np.full(t.shape, -np.inf)
+    for i, (a, b, v) in enumerate(pieces):
+        hit = (t >= a) & (t <= b) & (v > bound)
+        best[hit], bound[hit] = i, v
+    return best
+
+
+@functools.lru_cache(maxsize=8)
+def _derivative_map(degree: int, order: int) -> np.ndarray:
+    """The matrix taking coefficients of p to those of its `order`-th derivative."""
+    return C.chebder(np.eye(degree + 1), order, axis=0)
+
+
+def _vander(t: np.ndarray, degree: int, order: int = 0) -> np.ndarray:
+    r"""Rows $(T_k^{(order)}(t_j))_k$, so that `_vander(t, d, r) @ c` is $p^{(r)}(t)$."""
+    if order == 0:
+        return C.chebvander(t, degree)
+    if order > degree:
+        return np.zeros((t.size, degree + 1))
+    return C.chebvander(t, degree - order) @ _derivative_map(degree, order)
+
+
+def _solve_lp(ge1: tuple[_Interval, ...], degree: int, solver: str) -> tuple[np.ndarray, np.ndarray]:
+    """The "lp" solve; returns the coefficients and their critical points."""
+    pieces = _tile(ge1)
+    weights = integral_weights(degree)
+    n = max(2 * (degree + 1), 64)
+    grid = np.concatenate([np.cos(np.pi * np.arange(n + 1) / n), [x for a, b, _ in pieces for x in (a, b)]])
+    # p = 1 is always feasible (cost 2); for a narrow gap between the pieces of a
+    # complement and a low degree it is the optimum, which has no isolated contact
+    # points for Newton's method to find.
+    one = np.zeros(degree + 1)
+    one[0] = 1.0
+    best, best_cost = (one, np.empty(0)), 2.0
+    for _ in range(_MAX_ROUNDS):
+        grid = np.unique(grid)
+        owner = _pieces_of(grid, pieces)
+        bounds = np.array([pieces[i][2] for i in owner])
+        c_lp, dual = _lp(grid, bounds, weights, solver)
+        tried = [(c_lp, *_shortfall(c_lp, ge1))]
+        if tried[0][1] > _TARGET:
+            polished = _newton_polish(c_lp, tried[0][2], dual, grid, owner, pieces, weights)
+            if polished is not None:
+                tried.append((polished, *_shortfall(polished, ge1)))
+        done = False
+        for c, short, critical in tried:
+            # What the certificate will cost once lifted: int p + 2 * lift.
+            cost = weights @ c + 2.0 * max(short, 0.0)
+            if cost < best_cost:
+                best, best_cost = (c, critical), cost
+            done = done or short <= _TARGET
+            grid = np.concatenate([grid, _violations(c, critical, pieces)])
+        # The discretised LP is a relaxation: its optimum bounds the cost from below.
+        if done or best_cost <= weights @ c_lp + _GAP:
+            break
+    return best
+
+
+def _lp(grid: np.ndarray, bounds: np.ndarray, weights: np.ndarray, solver: str) -> tuple[np.ndarray, np.ndarray]:
+    """The discretised LP: its solution and the multipliers of its constraints."""
+    c = cp.Variable(weights.size)
+    constraint = _vander(grid, weights.size - 1) @ c >= bounds
+    _run(cp.Problem(cp.Minimize(weights @ c), [constraint]), solver)
+    return np.asarray(c.value, dtype=float), np.maximum(np.asarray(constraint.dual_value, dtype=float), 0.0)
+
+
+def _shortfall(c: np.ndarray, ge1: tuple[_Interval, ...]) -> tuple[float, np.ndarray]:
+    """How far `c` misses its constraints, and its critical points.
+
+    The shortfall is the lift `verify_and_lift` would need less its rounding
+    margin: what more solving could still remove.
+    """
+    critical = _critical_points(c)
+    return _deficit(c, critical, ge1, (-1.0, 1.0)) - _evaluation_margin(c), critical
+
+
+def _violations(c: np.ndarray, critical: np.ndarray, pieces: list[_Piece]) -> np.ndarray:
+    """Critical points at which `c` is below the bound of their piece: the exchange's new points."""
+    out = []
+    values = C.chebval(critical, c)
+    for a, b, bound in pieces:
+        out.append(critical[(critical >= a) & (critical <= b) & (values < bound)])
+    return np.concatenate(out)
+
+
+def _newton_polish(
+    c: np.ndarray,
+    critical: np.ndarray,
+    dual: np.ndarray,
+    grid: np.ndarray,
+    owner: np.ndarray,
+    pieces: list[_Piece],
+    weights: np.ndarray,
+) -> np.ndarray | None:
+    """Solve the KKT system from the LP's contact points; `None` if that fails.
+
+    The LP's contact points can be one too many: a node whose multiplier comes out
+    negative, or that Newton's method drives into the end of its piece (where an
+    end node already is), is not a contact point of the optimum. It is dropped and
+    the system solved again.
+    """
+    nodes = _contact_points(c, critical, dual, grid, owner, pieces)
+    if nodes is None:
+        return None
+    t, bound, piece, lam = nodes
+    for _ in range(4):
+        c_new, lam_new, t_new, blocked = _newton(c, t, bound, piece, lam, pieces, weights)
+        if blocked is not None:
+            drop = blocked
+        elif c_new is None:
+            return None
+        elif lam_new.min() >= 0.0:
+            return c_new
+        else:
+            drop = int(np.argmin(lam_new))
+            c, t, lam = c_new, t_new, np.maximum(lam_new, 0.0)
+        keep = np.arange(t.size) != drop
+        t, bound, piece, lam = t[keep], bound[keep], piece[keep], lam[keep]
+    return None
+
+
+def _contact_points(c, critical, dual, grid, owner, pieces):
+    r"""Where the LP solution touches its bounds, from its multipliers.
+
+    Candidates are the ends of each piece and the local minima of $p$ inside it.
+    Each grid point's multiplier goes to the nearest candidate of its piece (a dip
+    of $p$ between two grid points shares out the two points' multipliers); the
+    candidates that collect a share of the total mass are the nodes.
+
+    **Returns:** `(t, bound, piece, lam)` arrays, or `None` when there are none.
+    """
+    # Raw and polished roots of p' both come in; one of each pair is enough.
+    critical = np.unique(critical[(np.abs(critical) <= 1.0)])
+    critical = critical[np.concatenate([[True], np.diff(critical) > 1e-9])] if critical.size else critical
+    curvature = C.chebval(critical, C.chebder(c, 2))
+    t, piece, interior = [], [], []
+    for i, (a, b, _) in enumerate(pieces):
+        ends = [a] if a == b else [a, b]
+        minima = critical[(critical > a) & (critical < b) & (curvature > 0.0)]
+        t += ends + list(minima)
+        piece += [i] * (len(ends) + minima.size)
+        interior += [False] * len(ends) + [True] * minima.size
+    t, piece, interior = np.array(t), np.array(piece), np.array(interior)
+    mass = np.zeros(t.size)
+    for i in range(len(pieces)):
+        mine = np.flatnonzero(piece == i)
+        points = np.flatnonzero(owner == i)
+        if points.size:
+            nearest = mine[np.argmin(np.abs(grid[points, None] - t[None, mine]), axis=1)]
+            np.add.at(mass, nearest, dual[points])
+    active = mass > 1e-6 * mass.max() if mass.max() > 0.0 else np.zeros(t.size, bool)
+    if not active.any():
+        return None
+    t, piece, lam = t[active], piece[active], mass[active]
+    bound = np.array([pieces[i][2] for i in piece])
+    # Interior nodes move with Newton's method; ends stay put and are coded -1 - piece.
+    return t, bound, np.where(interior[active], piece, -1 - piece), lam
+
+
+def _newton(c, t, bound, piece, lam, pieces, weights, iterations=30):
+    r"""Newton's method on the KKT system of the semi-infinite LP; see the module docstring.
+
+    Unknowns: $c$ ($d + 1$), $\lambda$ (one per node), and the positions of the
+    interior nodes (`piece >= 0`; end nodes have `piece = -1 - index` and stay).
+    Steps are full Newton steps, shortened only to keep interior nodes inside their
+    pieces (the residual may grow for a step or two before it converges
+    quadratically, so it is not used as a merit function). The rows $p'(t_j) = 0$
+    are scaled by $1/d^2$ (Markov's bound on $|p'|$) to compare with the others.
+
+    **Returns:** `(c, lam, t, blocked)`: the solution once the residual stops
+    falling below $10^{-9}$ and `blocked = None`; or `c = None` when it fails, with
+    `blocked` the node that ran into the end of its piece, if that was why.
+    """
+    n = c.size
+    d = n - 1
+    moving = np.flatnonzero(piece >= 0)
+    m, k = t.size, moving.size
+    lo = np.array([pieces[piece[j]][0] for j in moving])
+    hi = np.array([pieces[piece[j]][1] for j in moving])
+    c, lam, t = c.copy(), lam.copy(), t.copy()
+    history = []
+    for _ in range(iterations):
+        V = _vander(t, d)
+        dV = _vander(t[moving], d, 1)
+        r = np.concatenate([V.T @ lam - weights, V @ c - bound, (dV @ c) / n**2])
+        history.append(np.max(np.abs(r)))
+        # Stop at rounding level: tiny, or no longer falling by much.
+        if history[-1] <= 1e-15 * n or (history[-1] <= 1e-9 and len(history) > 1 and history[-1] > 0.5 * history[-2]):
+            break
+        if not np.isfinite(history[-1]) or history[-1] > 1e3 * max(history[0], 1.0):
+            return None, None, None, None
+        J = np.zeros((n + m + k, n + m + k))
+        J[:n, n : n + m] = V.T
+        J[:n, n + m :] = dV.T * lam[moving]
+        J[n : n + m, :n] = V
+        J[n + moving, n + m + np.arange(k)] = dV @ c
+        J[n + m :, :n] = dV / n**2
+        J[n + m + np.arange(k), n + m + np.arange(k)] = (_vander(t[moving], d, 2) @ c) / n**2
+        try:
+            step = np.linalg.solve(J, -r)
+        except np.linalg.LinAlgError:
+            return None, None, None, None
+        if not np.all(np.isfinite(step)):
+            return None, None, None, None
+        dt = step[n + m :]
+        # The largest fraction of the step that keeps every moving node inside its piece.
+        with np.errstate(divide="ignore", invalid="ignore"):
+            room = np.where(dt > 0, (hi - t[moving]) / dt, np.where(dt < 0, (lo - t[moving]) / dt, np.inf))
+        alpha = min(1.0, 0.9 * float(np.min(room, initial=np.inf)))
+        if alpha < 1e-3:
+            return None, None, None, int(moving[np.argmin(room)])
+        c = c + alpha * step[:n]
+        lam = lam + alpha * step[n : n + m]
+        t[moving] += alpha * dt
+    if history[-1] > 1e-9:
+        return None, None, None, None
+    return c, lam, t, None
+
+
+# --- "sos": the paper's SDP -------------------------------------------------------------
+
+
+def _solve_sos(ge1: tuple[_Interval, ...], degree: int, solver: str) -> tuple[np.ndarray, None]:
+    c = cp.Variable(degree + 1)
+    one = np.zeros(degree + 1)
+    one[0] = 1.0
+    constraints = _nonnegative(c, -1.0, 1.0, degree)
+    for a, b in ge1:
+        constraints += _nonnegative(c - one, a, b, degree)
+    _run(cp.Problem(cp.Minimize(integral_weights(degree) @ c), constraints), solver)
+    return np.asarray(c.value, dtype=float), None
+
+
+def _nonnegative(q: cp.Expression, a: float, b: float, degree: int) -> list[cp.Constraint]:
+    r"""Constraints that make the degree-`degree` Chebyshev series `q` $\ge 0$ on $[a, b]$ (Markov–Lukács)."""
+    if a == b:
+        return [_vander(np.array([a]), degree)[0] @ q >= 0.0]
+    # (t - a)(b - t) and the two linear factors, as Chebyshev series.
+    if degree % 2 == 0:
+        multipliers = [np.array([1.0]), -C.chebfromroots([a, b])]
+        sizes = [degree // 2 + 1, degree // 2]
+    else:
+        multipliers = [C.chebfromroots([a]), -C.chebfromroots([b])]
+        sizes = [(degree - 1) // 2 + 1] * 2
+    expansion = 0
+    constraints = []
+    for g, size in zip(multipliers, sizes):
+        gram = cp.Variable((size, size), PSD=True)
+        expansion = expansion + _gram_map(tuple(g), size, degree) @ cp.vec(gram, order="F")
+    constraints.append(q == expansion)
+    return constraints
+
+
+@functools.lru_cache(maxsize=32)
+def _gram_map(g: tuple[float, ...], size: int, degree: int) -> np.ndarray:
+    r"""The matrix taking $\mathrm{vec}(Q)$ (column-major) to the coefficients of $g \cdot v^T Q v$.
+
+    $v = (T_0, \dots, T_{size-1})$; column $i + j\,size$ holds the Chebyshev
+    coefficients of $g\, T_i T_j$, padded to degree `degree`.
+    """
+    out = np.zeros((degree + 1, size * size))
+    unit = np.eye(size)
+    for j in range(size):
+        for i in range(size):
+            coeffs = C.chebmul(g, C.chebmul(unit[i], unit[j]))
+            out[: coeffs.size, i + j * size] = coeffs
+    return out
