@@ -677,8 +677,9 @@ class CertificateCache:
         text = _encode(cert)
         try:
             self.directory.mkdir(parents=True, exist_ok=True)
-            if os.path.lexists(path) and not _is_replaceable(path):
-                raise OSError(f"'{path}' exists and is not a certificate")
+            # Unlike `save_certificate`, this replaces whatever is there: a name made
+            # of the key's hash in the cache's own directory is the cache's file, and
+            # a damaged entry must be repaired, not warned about forever.
             _write_atomically(path, text)
         except OSError as e:
             where = str(self.directory)

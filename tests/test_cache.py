@@ -1,0 +1,339 @@
+"""The certificate cache and certificate files: hits, damage, permissions, concurrency."""
+
+import hashlib
+import json
+import multiprocessing
+import os
+import sys
+import warnings
+
+import numpy as np
+import pytest
+
+import offline
+from momrisk_jax._certificate import (
+    FORMULATION_VERSION,
+    Certificate,
+    CertificateCache,
+    CertificateCacheWarning,
+    get_certificate,
+    load_certificate,
+    save_certificate,
+    verify,
+)
+from momrisk_jax._errors import MomriskError
+
+
+K = (-0.1, 0.2)
+
+
+@pytest.fixture
+def solves(monkeypatch):
+    """Counts calls of the offline solver (still solving for real)."""
+    calls = []
+    real = offline.fit_certificate
+
+    def counting(*args, **kwargs):
+        calls.append(args)
+        return real(*args, **kwargs)
+
+    monkeypatch.setattr(offline, "fit_certificate", counting)
+    return calls
+
+
+# --- hits and misses ----------------------------------------------------------------
+
+
+def test_hit_avoids_the_solve(tmp_path, solves):
+    cache = CertificateCache(tmp_path / "c")
+    first = get_certificate(*K, 8, cache=cache)
+    with warnings.catch_warnings():
+        warnings.simplefilter("error")
+        second = get_certificate(*K, 8, cache=cache)
+    assert len(solves) == 1 and second == first
+    assert cache.path(*K, 8).exists()
+    # Another degree, interval or formulation is another key.
+    get_certificate(*K, 9, cache=cache)
+    get_certificate(-0.1, 0.25, 8, cache=cache)
+    get_certificate(*K, 8, cache=cache, formulation="sos")
+    assert len(solves) == 4 and len(list(cache.directory.iterdir())) == 4
+
+
+def test_no_cache_always_solves(tmp_path, solves, monkeypatch):
+    monkeypatch.setenv("MOMRISK_CACHE_DIR", str(tmp_path / "default"))
+    get_certificate(*K, 6, cache=False)
+    get_certificate(*K, 6, cache=False)
+    assert len(solves) == 2 and not (tmp_path / "default").exists()
+
+
+def test_solve_false_only_reads(tmp_path, solves):
+    cache = CertificateCache(tmp_path)
+    with pytest.raises(MomriskError, match="no cached certificate.*solve=True"):
+        get_certificate(*K, 7, cache=cache, solve=False)
+    get_certificate(*K, 7, cache=cache)
+    assert get_certificate(*K, 7, cache=cache, solve=False).degree == 7
+    assert len(solves) == 1
+
+
+def test_bad_cache_argument():
+    with pytest.raises(MomriskError, match="cache"):
+        get_certificate(*K, 4, cache="~/somewhere")
+
+
+def test_default_directory(monkeypatch, tmp_path):
+    monkeypatch.setenv("MOMRISK_CACHE_DIR", str(tmp_path / "explicit"))
+    assert CertificateCache().directory == tmp_path / "explicit"
+    monkeypatch.delenv("MOMRISK_CACHE_DIR")
+    monkeypatch.setenv("XDG_CACHE_HOME", str(tmp_path / "xdg"))
+    assert CertificateCache().directory == tmp_path / "xdg" / "momrisk-jax" / "certificates"
+    monkeypatch.delenv("XDG_CACHE_HOME")
+    monkeypatch.setenv("HOME", str(tmp_path / "home"))
+    assert CertificateCache().directory == tmp_path / "home" / ".cache" / "momrisk-jax" / "certificates"
+
+
+def test_key_uses_exact_bits(tmp_path):
+    cache = CertificateCache(tmp_path)
+    assert cache.path(0.1, 0.2, 8) != cache.path(np.nextafter(0.1, 1.0), 0.2, 8)
+    assert cache.path(-0.0, 0.2, 8) == cache.path(0.0, 0.2, 8)
+    assert cache.path(0.1, 0.2, 8, "lp") != cache.path(0.1, 0.2, 8, "sos")
+    assert cache.path(0.1, 0.2, 8) != cache.path(0.1, 0.2, 9)
+
+
+def test_missing_offline_extra(tmp_path, monkeypatch):
+    # Simulate an install without cvxpy: the runtime still serves cached certificates.
+    cache = CertificateCache(tmp_path)
+    cached = get_certificate(*K, 5, cache=cache)
+    for name in [m for m in sys.modules if m == "offline" or m.startswith("offline.")]:
+        monkeypatch.delitem(sys.modules, name)
+    monkeypatch.setitem(sys.modules, "cvxpy", None)
+    assert get_certificate(*K, 5, cache=cache) == cached
+    with pytest.raises(MomriskError, match=r"pip install 'momrisk-jax\[offline\]'"):
+        get_certificate(*K, 6, cache=cache)
+
+
+# --- damaged entries ----------------------------------------------------------------
+
+
+def _rewrite_payload(path, edit, fix_checksum):
+    envelope = json.loads(path.read_text())
+    edit(envelope["payload"])
+    if fix_checksum:
+        canonical = json.dumps(envelope["payload"], sort_keys=True, separators=(",", ":")).encode()
+        envelope["sha256"] = hashlib.sha256(canonical).hexdigest()
+    path.write_text(json.dumps(envelope))
+
+
+def _truncate(path):
+    path.write_bytes(path.read_bytes()[:200])
+
+
+def _empty(path):
+    path.write_bytes(b"")
+
+
+def _garbage(path):
+    path.write_bytes(b"\xff\xfe not json at all")
+
+
+def _raise_coefficient(path):  # still a valid certificate, but not the one that was stored
+    _rewrite_payload(path, lambda p: p["inside"].__setitem__(0, p["inside"][0] + 0.01), fix_checksum=False)
+
+
+def _wrong_checksum(path):
+    envelope = json.loads(path.read_text())
+    envelope["sha256"] = "0" * 64
+    path.write_text(json.dumps(envelope))
+
+
+def _invalid_with_checksum(path):  # a forged checksum does not help an infeasible polynomial
+    _rewrite_payload(path, lambda p: p["inside"].__setitem__(0, p["inside"][0] - 0.05), fix_checksum=True)
+
+
+def _other_version(path):
+    _rewrite_payload(path, lambda p: p["versions"].__setitem__("formulation", "0"), fix_checksum=True)
+
+
+def _bad_shape(path):
+    _rewrite_payload(path, lambda p: p["outside"].append(0.0), fix_checksum=True)
+
+
+DAMAGE = [_truncate, _empty, _garbage, _raise_coefficient, _wrong_checksum, _invalid_with_checksum, _other_version, _bad_shape]
+
+
+@pytest.mark.parametrize("damage", DAMAGE, ids=lambda f: f.__name__.strip("_"))
+def test_damaged_entry_is_warned_and_resolved(tmp_path, solves, damage):
+    cache = CertificateCache(tmp_path)
+    good = get_certificate(*K, 8, cache=cache)
+    path = cache.path(*K, 8)
+    damage(path)
+    with pytest.warns(CertificateCacheWarning, match="re-solved"):
+        again = get_certificate(*K, 8, cache=cache)
+    assert len(solves) == 2
+    verify(again)
+    assert np.allclose(again.inside, good.inside, atol=1e-9)
+    # The entry was repaired: the next read is a silent hit.
+    with warnings.catch_warnings():
+        warnings.simplefilter("error")
+        assert get_certificate(*K, 8, cache=cache) == again
+    assert len(solves) == 2
+
+
+def test_entry_for_another_key_is_warned_and_resolved(tmp_path, solves):
+    cache = CertificateCache(tmp_path)
+    other = get_certificate(*K, 9, cache=cache)
+    save_certificate(other, cache.path(*K, 8))  # a valid degree-9 certificate under the degree-8 key
+    with pytest.warns(CertificateCacheWarning, match="degree=9.*re-solved"):
+        cert = get_certificate(*K, 8, cache=cache)
+    assert cert.degree == 8 and len(solves) == 2
+
+
+def test_load_names_the_path(tmp_path):
+    missing = tmp_path / "nope.json"
+    with pytest.raises(MomriskError, match="nope.json.*not found"):
+        load_certificate(missing)
+    bad = tmp_path / "bad.json"
+    bad.write_text("{")
+    with pytest.raises(MomriskError, match="bad.json.*truncated or corrupt"):
+        load_certificate(bad)
+    other = tmp_path / "other.json"
+    other.write_text('{"format": "something else"}')
+    with pytest.raises(MomriskError, match="other.json.*not a momrisk-jax certificate"):
+        load_certificate(other)
+
+
+# --- files: atomic, never destroying data -------------------------------------------
+
+
+def test_save_and_load_round_trip(tmp_path):
+    cert = get_certificate(*K, 8, cache=False)
+    path = tmp_path / "cert.json"
+    save_certificate(cert, path)
+    assert load_certificate(path) == cert
+    assert [p.name for p in tmp_path.iterdir()] == ["cert.json"]  # no temporary left behind
+    # Replacing a certificate (or a truncated one, or an empty file) is fine.
+    save_certificate(cert, path)
+    path.write_bytes(path.read_bytes()[:10])
+    save_certificate(cert, path)
+    path.write_bytes(b"")
+    save_certificate(cert, path)
+    assert load_certificate(path) == cert
+
+
+def test_save_never_overwrites_other_files(tmp_path):
+    cert = get_certificate(*K, 8, cache=False)
+    precious = tmp_path / "notes.txt"
+    precious.write_text("precious")
+    with pytest.raises(MomriskError, match="refusing to overwrite.*notes.txt"):
+        save_certificate(cert, precious)
+    assert precious.read_text() == "precious"
+    json_file = tmp_path / "data.json"
+    json_file.write_text('{"format": "momrisk-jax-certificatX"}')  # close, but not ours
+    with pytest.raises(MomriskError, match="refusing"):
+        save_certificate(cert, json_file)
+    (tmp_path / "dir").mkdir()
+    with pytest.raises(MomriskError, match="refusing"):
+        save_certificate(cert, tmp_path / "dir")
+    assert sorted(p.name for p in tmp_path.iterdir()) == ["data.json", "dir", "notes.txt"]
+
+
+def test_save_refuses_an_invalid_certificate(tmp_path):
+    data = get_certificate(*K, 8, cache=False).to_json()
+    data["outside"][0] -= 0.5
+    with pytest.raises(MomriskError, match="outside"):
+        save_certificate(Certificate.from_json(data), tmp_path / "x.json")
+    assert not (tmp_path / "x.json").exists()
+
+
+def test_save_into_missing_directory(tmp_path):
+    cert = get_certificate(*K, 8, cache=False)
+    with pytest.raises(MomriskError, match="cannot write certificate"):
+        save_certificate(cert, tmp_path / "no" / "such" / "dir" / "c.json")
+
+
+def test_put_repairs_whatever_holds_its_entry(tmp_path):
+    cache = CertificateCache(tmp_path)
+    path = cache.path(*K, 8)
+    path.write_text("not a certificate")  # the cache's own file name: the cache's file
+    with pytest.warns(CertificateCacheWarning, match="re-solved"):
+        cert = get_certificate(*K, 8, cache=cache)
+    assert load_certificate(path) == cert
+
+
+# --- permissions --------------------------------------------------------------------
+
+
+def test_read_only_directory_works(tmp_path, solves):
+    directory = tmp_path / "ro"
+    directory.mkdir()
+    directory.chmod(0o500)
+    try:
+        with warnings.catch_warnings(record=True) as caught:
+            warnings.simplefilter("always")
+            cert = get_certificate(*K, 8, cache=CertificateCache(directory))
+        verify(cert)
+        # Root may write anyway; anyone else gets (at most) the unwritable-cache warning.
+        assert all(issubclass(w.category, CertificateCacheWarning) for w in caught)
+    finally:
+        directory.chmod(0o700)
+
+
+def test_uncreatable_directory_warns_once(tmp_path, solves):
+    blocker = tmp_path / "file"
+    blocker.write_text("not a directory")
+    cache = CertificateCache(blocker / "cache")
+    with pytest.warns(CertificateCacheWarning, match="carrying on without caching") as caught:
+        first = get_certificate(*K, 8, cache=cache)
+        second = get_certificate(*K, 9, cache=CertificateCache(blocker / "cache"))
+    assert len([w for w in caught if "without caching" in str(w.message)]) == 1
+    verify(first), verify(second)
+    assert len(solves) == 2 and blocker.read_text() == "not a directory"
+
+
+# --- several processes at once ------------------------------------------------------
+
+
+def _fit_into(args):
+    directory, lower, upper, degree = args
+    cert = get_certificate(lower, upper, degree, cache=CertificateCache(directory))
+    return cert.to_json()
+
+
+def _hammer(args):
+    """Write one certificate over and over while reading it back: reads must never fail."""
+    directory, payload, rounds = args
+    cert = Certificate.from_json(payload)
+    cache = CertificateCache(directory)
+    with warnings.catch_warnings():
+        warnings.simplefilter("error")
+        for _ in range(rounds):
+            cache.put(cert)
+            got = cache.get(cert.lower, cert.upper, cert.degree)
+            if got != cert:
+                return False
+    return True
+
+
+def test_processes_fit_into_one_cache(tmp_path):
+    jobs = [(str(tmp_path), *K, 8), (str(tmp_path), *K, 8), (str(tmp_path), 0.3, 0.6, 9), (str(tmp_path), -0.5, 0.1, 10)]
+    with multiprocessing.get_context("spawn").Pool(4) as pool:
+        results = pool.map_async(_fit_into, jobs).get(timeout=300)
+    certs = [Certificate.from_json(r) for r in results]
+    for cert, job in zip(certs, jobs):
+        verify(cert)
+        assert (cert.lower, cert.upper, cert.degree) == job[1:]
+    assert np.allclose(certs[0].inside, certs[1].inside, atol=1e-9)
+    cache = CertificateCache(tmp_path)
+    assert sorted(p.name for p in tmp_path.iterdir()) == sorted({cache.path(*job[1:]).name for job in jobs})
+    for job in jobs:
+        with warnings.catch_warnings():
+            warnings.simplefilter("error")
+            assert cache.get(*job[1:]) is not None
+
+
+def test_concurrent_writers_and_readers_never_see_a_partial_file(tmp_path):
+    payload = get_certificate(*K, 40, cache=False).to_json()
+    with multiprocessing.get_context("spawn").Pool(4) as pool:
+        ok = pool.map_async(_hammer, [(str(tmp_path), payload, 25)] * 4).get(timeout=300)
+    assert all(ok)
+    assert [p.name for p in tmp_path.iterdir()] == [CertificateCache(tmp_path).path(*K, 40).name]
+    assert FORMULATION_VERSION == Certificate.from_json(payload).versions["formulation"]
