@@ -16,18 +16,37 @@ replaced by the signed measure on the $d + 1$ Chebyshev–Lobatto points of its
 range with the same moments up to order $d$ (`lobatto_compression`). The result is
 the same to rounding error, at a cost of about $(d+1)^2$ nodes per part instead of
 a product over all variables.
+
+Online cost (`MomentPlan.expectation`, what the risk bounds use): parts in
+variables that never move (no shift, no mixing: the obstacle's parameters) are
+convolved once, when the plan is built. The bounds need only $E[p(z)]$ for the two
+certificate polynomials $p$, not the moments: with the fixed parts integrated
+into $p$, it is a polynomial of total degree $\le d$ in the scaled values of (at
+most two groups of) the moving parts, so
+$E[p(z)] = \sum_{jk} C_{jk} \mu^A_j \mu^B_k$ with the tensor $C$ computed once
+and $\mu^A, \mu^B$ the groups' own Chebyshev moments. A group whose range is
+narrow next to $z$'s has rapidly decaying $C_{jk}$ in its index; the expansion is
+cut at the order where the dropped $\sum |C_{jk}|$ (a rigorous bound on the
+error: every $|\mu_j| \le 1$) is below `_TAIL`, and the group's Gauss rules are
+sized for that order. When each group moves with a single shift $s_g$ over a known
+range, its moments are polynomials of known degree in $s_g$, so $E[p(z)]$ is a
+polynomial in the shifts: it is interpolated once, exactly, on a Lobatto grid
+and cut the same way, which leaves two short recurrences and a small tensor
+contraction per state. The bound on everything cut is reported
+(`Expectation.truncation`) for the caller to add.
 """
 
 from __future__ import annotations
 
 import dataclasses
 import math
-from collections.abc import Mapping, Sequence
+from collections.abc import Iterable, Mapping, Sequence
 
 import jax
 import jax.numpy as jnp
 import numpy as np
 from jaxtyping import Array, Float
+from numpy.polynomial import chebyshev as np_chebyshev
 
 from ._chebyshev import chebvander, chebyshev_moments, lobatto_compression
 from ._distributions import Distribution
@@ -37,6 +56,13 @@ from ._errors import MomriskError
 # Above this many tensor nodes a part is integrated in slices along its first
 # variable, so memory stays at about CHUNK * (d + 1) floats.
 _CHUNK = 1 << 16
+# Expansions (see `Expectation`) are cut where the dropped tail is bounded by this.
+# Below ~1e-14 the tail of the computed tensor is its own rounding noise, so a
+# smaller target buys nothing; the bound is reported and added by the caller.
+_TAIL = 1e-13
+# Up to this degree the moment recurrence is unrolled (see `_weighted_moments`);
+# compile time grows with it, to ~10 s at degree 400.
+_UNROLL = 128
 
 
 def check_x64() -> None:
@@ -47,6 +73,26 @@ def check_x64() -> None:
             "Enable it once at the start of your program: "
             "jax.config.update('jax_enable_x64', True) (or set JAX_ENABLE_X64=1)."
         )
+
+
+def _weighted_moments(z: Float[Array, " n"], w: Float[Array, " n"], degree: int) -> Float[Array, " degree+1"]:
+    r"""$\sum_i w_i T_k(z_i)$, $k = 0..d$: `chebyshev_moments`, faster for small $d$.
+
+    Each $T_k$ is reduced against the weights as soon as the (unrolled) recurrence
+    has made it, so no Vandermonde matrix is stored and no matrix product formed:
+    under `vmap` on CPU a product of a batch of small matrices is several times
+    slower than these fused multiply-and-sum steps, and so is a `scan`. Unrolling
+    costs compile time, so large degrees keep the `scan` of `chebyshev_moments`.
+    """
+    if degree > _UNROLL:
+        return chebyshev_moments(z, w, degree)
+    z, w = jnp.asarray(z), jnp.asarray(w)
+    t_prev, t = jnp.ones_like(z), z
+    out = [jnp.sum(w)]
+    for _ in range(degree):
+        out.append(jnp.sum(w * t))
+        t_prev, t = t, 2.0 * z * t - t_prev
+    return jnp.stack(out)
 
 
 @dataclasses.dataclass(frozen=True, eq=False)
@@ -107,15 +153,28 @@ class Part:
         r"""$\sum_i w_i T_k((f_g(x_i) - c)/h)$, $k \le d$, integrated in slices when large."""
         if self.size <= _CHUNK or len(self.variables) == 1:
             vals, w = self.points(shifts, coefs)
-            return chebyshev_moments((vals - center) / halfwidth, w, degree)
+            return _weighted_moments((vals - center) / halfwidth, w, degree)
         w_rest = jnp.asarray(self._tensor_weights(1))
 
         def one(args):
             x0, w0 = args
             vals = self._values(shifts, coefs, first=x0)
-            return w0 * chebyshev_moments((vals - center) / halfwidth, w_rest, degree)
+            return w0 * _weighted_moments((vals - center) / halfwidth, w_rest, degree)
 
         return jax.lax.map(one, (jnp.asarray(self.nodes[0]), jnp.asarray(self.weights[0]))).sum(axis=0)
+
+    def at_degree(self, distributions: Mapping[str, Distribution], degree: int) -> "Part":
+        """The same part with Gauss rules exact for the moments up to `degree`."""
+        return _part(self.poly, self.variables, distributions, degree, self.low, self.high, self.mixing)
+
+
+def _part(poly, inputs, distributions, degree, low, high, mixing) -> Part:
+    # Degree of f in input b: each monomial prod u^e_u has degree sum_{u mixes b} e_u in b.
+    uses = np.array([[b in mixing.get(u, (u,)) for b in inputs] for u in poly.variables], dtype=np.int64)
+    degs = (poly.exponents @ uses).max(axis=0)
+    rules = [rule_for(distributions[b], int(k) * degree, b) for b, k in zip(inputs, degs)]
+    mix = {u: mixing[u] for u in poly.variables if u in mixing}
+    return Part(poly, tuple(inputs), tuple(r[0] for r in rules), tuple(r[1] for r in rules), low, high, mix)
 
 
 def _lobatto(moments_fn, low: float, high: float, degree: int):
@@ -123,11 +182,40 @@ def _lobatto(moments_fn, low: float, high: float, degree: int):
 
     `moments_fn(c, h)` returns the Chebyshev moments of the measure in the map (x - c)/h.
     """
-    c = 0.5 * (high + low)
-    # A part whose range is one point still gets a proper map: its values differ by rounding only.
-    h = max(0.5 * (high - low), 1e-12 * (1.0 + abs(c)))
+    c, h = _center_halfwidth(low, high)
     nodes, inverse = lobatto_compression(degree)
     return jnp.asarray(c + h * nodes), jnp.asarray(inverse) @ moments_fn(c, h)
+
+
+def _center_halfwidth(low: float, high: float) -> tuple[float, float]:
+    c = 0.5 * (high + low)
+    # A range that is one point still gets a proper map: its values differ by rounding only.
+    return c, max(0.5 * (high - low), 1e-12 * (1.0 + abs(c)))
+
+
+def _convolve(parts: Sequence[Part], degree: int, shifts, coefs, acc=None, compress_last: bool = False):
+    """The measure of `acc` plus the sum of the parts' values, as `(values, weights, low, high)`.
+
+    Convolved one part at a time; a part, and the running sum before the next part
+    (and after the last with `compress_last`), is compressed onto d + 1 Lobatto
+    points whenever it has more, which keeps the moments up to order d exact.
+    """
+    d = degree
+    for i, p in enumerate(parts):
+        if p.size > d + 1:
+            vals, w = _lobatto(lambda c, h, p=p: p.moments(shifts, coefs, c, h, d), p.low, p.high, d)
+        else:
+            vals, w = p.points(shifts, coefs)
+        if acc is None:
+            acc = (vals, w, p.low, p.high)
+        else:
+            vals = (acc[0][:, None] + vals[None, :]).ravel()
+            w = (acc[1][:, None] * w[None, :]).ravel()
+            acc = (vals, w, acc[2] + p.low, acc[3] + p.high)
+        if (i < len(parts) - 1 or compress_last) and acc[0].size > d + 1:
+            vals, w, low, high = acc
+            acc = (*_lobatto(lambda c, h: _weighted_moments((vals - c) / h, w, d), low, high, d), low, high)
+    return acc
 
 
 @dataclasses.dataclass(frozen=True, eq=False)
@@ -136,19 +224,39 @@ class MomentPlan:
 
     Built once (static, numpy); `moments` is a pure JAX function of the affine
     scaling and of optional shifts of the variables (the planned state).
+
+    `parts` are the parts that move with the shifts or mixing coefficients;
+    `fixed` is the measure of the sum of all other parts, `(values, weights)`
+    with values in `fixed_range`, convolved (and compressed onto at most $d + 1$
+    points) when the plan was built.
     """
 
     parts: tuple[Part, ...]
     constant: float
     degree: int
+    fixed: tuple[np.ndarray, np.ndarray] | None = None
+    fixed_range: tuple[float, float] = (0.0, 0.0)
+    moving: frozenset[str] | None = None
+    shift_ranges: Mapping[str, tuple[float, float]] = dataclasses.field(default_factory=dict)
+    distributions: Mapping[str, Distribution] = dataclasses.field(default_factory=dict, repr=False)
 
     @property
     def low(self) -> float:
-        return self.constant + sum(p.low for p in self.parts)
+        return self.constant + self.fixed_range[0] + sum(p.low for p in self.parts)
 
     @property
     def high(self) -> float:
-        return self.constant + sum(p.high for p in self.parts)
+        return self.constant + self.fixed_range[1] + sum(p.high for p in self.parts)
+
+    def _check_moving(self, shifts, coefs) -> None:
+        if self.moving is None:
+            return
+        fixed = sorted((set(shifts) | set(coefs)) - self.moving)
+        if fixed:
+            raise MomriskError(
+                f"shifts for {fixed}: the plan integrated these variables once, when it was built; "
+                "list them in plan_moments(..., moving=) to shift them"
+            )
 
     def moments(
         self,
@@ -173,28 +281,201 @@ class MomentPlan:
         check_x64()
         shifts = {} if shifts is None else shifts
         coefs = {} if coefs is None else coefs
+        self._check_moving(shifts, coefs)
         d = self.degree
-        if not self.parts:
-            z = jnp.asarray((self.constant - center) / halfwidth)
-            return chebvander(z, d)
-        if len(self.parts) == 1:
-            p = self.parts[0]
-            return p.moments(shifts, coefs, center - self.constant, halfwidth, d)
-        acc = None
-        for i, p in enumerate(self.parts):
-            if p.size > d + 1:
-                vals, w = _lobatto(lambda c, h, p=p: p.moments(shifts, coefs, c, h, d), p.low, p.high, d)
-            else:
-                vals, w = p.points(shifts, coefs)
-            if acc is None:
-                acc, low, high = (vals, w), p.low, p.high
-            else:
-                acc = ((acc[0][:, None] + vals[None, :]).ravel(), (acc[1][:, None] * w[None, :]).ravel())
-                low, high = low + p.low, high + p.high
-            if i < len(self.parts) - 1 and acc[0].size > d + 1:
-                vals, w = acc
-                acc = _lobatto(lambda c, h: chebyshev_moments((vals - c) / h, w, d), low, high, d)
-        return chebyshev_moments((acc[0] + self.constant - center) / halfwidth, acc[1], d)
+        if self.fixed is None and not self.parts:
+            return chebvander(jnp.asarray((self.constant - center) / halfwidth), d)
+        if self.fixed is None and len(self.parts) == 1:
+            return self.parts[0].moments(shifts, coefs, center - self.constant, halfwidth, d)
+        acc = None if self.fixed is None else (*map(jnp.asarray, self.fixed), *self.fixed_range)
+        vals, w, _, _ = _convolve(self.parts, d, shifts, coefs, acc)
+        return _weighted_moments((vals + self.constant - center) / halfwidth, w, d)
+
+    def _groups(self) -> list[tuple[Part, ...]]:
+        # The bilinear form couples two groups; more moving parts are dealt out
+        # alternately (small first) so the groups' rules stay of similar size.
+        if len(self.parts) <= 2:
+            return [(p,) for p in self.parts]
+        return [self.parts[0::2], self.parts[1::2]]
+
+    def expectation(self, coeffs, center: float = 0.0, halfwidth: float = 1.0) -> "Expectation":
+        r"""$E[p_i((P - c)/h)]$ for the fixed Chebyshev series $p_i = \sum_k C_{ik} T_k$, $k \le d$.
+
+        Much cheaper online than `coeffs @ moments(...)`: see `Expectation`.
+
+        **Arguments:**
+
+        - `coeffs`: shape `(r, d + 1)` (or `(d + 1,)`), the series' coefficients.
+        - `center`, `halfwidth`: the affine map, as for `moments`.
+
+        **Returns:** an `Expectation`, called as `expectation(shifts, coefs)`.
+        """
+        check_x64()
+        coeffs = np.asarray(coeffs, dtype=np.float64)
+        squeeze = coeffs.ndim == 1
+        coeffs = np.atleast_2d(coeffs)
+        d = self.degree
+        if coeffs.shape[1] != d + 1:
+            raise MomriskError(f"coeffs must have {d + 1} columns (degree {d}), got shape {coeffs.shape}")
+        u, om = (np.zeros(1), np.ones(1)) if self.fixed is None else self.fixed
+        u = u + self.constant
+        groups = self._groups()
+        scalings = [_center_halfwidth(sum(p.low for p in g), sum(p.high for p in g)) for g in groups]
+        # The series with the fixed parts integrated out, at the tensor grid of the
+        # groups' d + 1 Lobatto points: a polynomial of degree <= d in each group's
+        # scaled value, so these values determine its Chebyshev coefficients exactly.
+        nodes = lobatto_compression(d)[0]
+        y = np.zeros(())
+        for c, h in scalings:
+            y = np.add.outer(y, c + h * nodes)
+        z = (y[..., None] + u - center) / halfwidth
+        values = np.moveaxis(np_chebyshev.chebval(z, coeffs.T) @ om, 0, -1)  # (*grid, r)
+        tensor, truncation = _truncated_coefficients(values, [d] * len(groups))
+        orders = [n - 1 for n in tensor.shape[1:]]
+        plans = tuple(
+            MomentPlan(tuple(p.at_degree(self.distributions, e) for p in g), 0.0, e, distributions=self.distributions)
+            for g, e in zip(groups, orders)
+        )
+        nodal = Expectation(plans, tuple(scalings), tensor, truncation)
+        series = self._state_series(groups, nodal)
+        if series is not None:
+            tensor, extra, shifts = series
+            nodal = dataclasses.replace(nodal, tensor=tensor, truncation=truncation + extra, series=shifts)
+        return nodal if not squeeze else dataclasses.replace(nodal, tensor=nodal.tensor[0])
+
+    def _state_series(self, groups, nodal: "Expectation"):
+        # When every group moves with one shift only (no mixing), its moments up to
+        # order e are polynomials of degree deg_v * e in that shift, and so is
+        # E[p(z)]: interpolate it once on a Lobatto grid of shifts and keep its
+        # Chebyshev coefficients in the scaled shifts instead of the groups' rules.
+        names = []
+        for g in groups:
+            moving = {u for p in g for u in p.poly.variables} & set(self.shift_ranges)
+            if len(moving) != 1 or any(p.mixing for p in g):
+                return None
+            names.append(moving.pop())
+        degrees = [max(p.poly.degree_in(v) for p in g) * plan.degree for v, g, plan in zip(names, groups, nodal.groups)]
+        if not names or math.prod(n + 1 for n in degrees) > _SERIES_GRID:
+            return None
+        ranges = [_center_halfwidth(*self.shift_ranges[v]) for v in names]
+        grids = [c + h * lobatto_compression(n)[0] for (c, h), n in zip(ranges, degrees)]
+        mesh = [g.ravel() for g in np.meshgrid(*grids, indexing="ij")]
+        with jax.ensure_compile_time_eval():
+            f = jax.jit(lambda s: jax.lax.map(lambda t: nodal(dict(zip(names, t))), s, batch_size=4096))
+            values = np.asarray(f(jnp.stack(mesh, axis=-1))).reshape(*(n + 1 for n in degrees), -1)
+        tensor, truncation = _truncated_coefficients(values, degrees)
+        return tensor, truncation, tuple((v, *r) for v, r in zip(names, ranges))
+
+
+# Above this many grid shifts the state series is not formed (plan time, memory).
+_SERIES_GRID = 1 << 18
+
+
+def _truncated_coefficients(values: np.ndarray, degrees: Sequence[int]) -> tuple[np.ndarray, float]:
+    r"""Chebyshev coefficients from values on a Lobatto grid, cut where the tail is below `_TAIL`.
+
+    `values` has shape `(n_1 + 1, ..., n_G + 1, r)`, on the tensor grid of the
+    $n_g + 1$ Chebyshev–Lobatto points of each axis. Each axis is cut at the lowest
+    order whose dropped coefficients, over every other index and series, sum to at
+    most `_TAIL / G`; the sum of all dropped $|C|$ bounds the error at any point of
+    $[-1, 1]^G$, since $|T_j| \le 1$ there.
+
+    **Returns:** `(tensor, dropped)`: shape `(r, e_1 + 1, ..., e_G + 1)`, and the largest
+    (over the series) sum of the dropped coefficients' magnitudes.
+    """
+    tensor = np.moveaxis(values, -1, 0)
+    # Values V^T C V at the grid to coefficients C, one axis at a time (`inverse` is
+    # V^{-1}; each contraction moves the new axis last, so the order is kept).
+    for n in degrees:
+        tensor = np.tensordot(tensor, lobatto_compression(n)[1], axes=([1], [0]))
+    orders = []
+    for g, n in enumerate(degrees):
+        mags = np.abs(np.moveaxis(tensor, g + 1, 1)).reshape(tensor.shape[0], n + 1, -1).sum(axis=2)
+        tails = np.cumsum(mags[:, ::-1], axis=1)[:, ::-1]  # tails[:, e] = sum over orders >= e
+        cut = np.append(tails.max(axis=0)[1:], 0.0) <= _TAIL / len(degrees)
+        orders.append(max(1, int(np.argmax(cut))))
+    kept = tensor[(slice(None), *(slice(0, e + 1) for e in orders))]
+    axes = tuple(range(1, tensor.ndim))
+    dropped = np.abs(tensor).sum(axis=axes) - np.abs(kept).sum(axis=axes)
+    return kept, float(max(dropped.max(initial=0.0), 0.0))
+
+
+def _chebyshev_vector(x: Float[Array, ""], degree: int) -> Float[Array, " degree+1"]:
+    r"""$[T_0(x), \dots, T_d(x)]$ for a scalar $x \in [-1, 1]$, in about $2 \sqrt d$ steps.
+
+    The column-by-column recurrence is $d$ dependent steps, which XLA runs as $d$
+    small kernels; for one state that, not arithmetic, is the cost. Blocks of
+    $b \approx \sqrt d$ entries need about $2 \sqrt d$: $T_0..T_b$ by the recurrence,
+    then block $r$ ($T_{rb}..T_{rb+b-1}$) from blocks $r - 1$ and $r - 2$ by
+    $T_{m+b} = 2 T_b T_m - T_{m-b}$ (with $T_{-j} = T_j$): the same three-term
+    recurrence, in the variable $T_b(x) \in [-1, 1]$ with step $b$, so as stable.
+    """
+    b = max(1, math.isqrt(degree + 1))
+    cols = [jnp.ones_like(x), x]
+    for _ in range(b - 1):
+        cols.append(2.0 * x * cols[-1] - cols[-2])
+    if degree <= b:
+        return jnp.stack(cols[: degree + 1], axis=-1)
+    tb = 2.0 * cols[b]
+    prev = jnp.stack(cols[b:0:-1], axis=-1)  # T_{-b+j} = T_{b-j}, j = 0..b-1
+    block = jnp.stack(cols[:b], axis=-1)  # T_j, j = 0..b-1
+    blocks = [block]
+    for _ in range(degree // b):
+        prev, block = block, tb[..., None] * block - prev
+        blocks.append(block)
+    return jnp.concatenate(blocks, axis=-1)[..., : degree + 1]
+
+
+@dataclasses.dataclass(frozen=True, eq=False)
+class Expectation:
+    r"""$E[p_i(z)]$ for fixed series $p_i$, as a pure JAX function of the shifts and coefficients.
+
+    With the moving parts in (at most) two groups $A$, $B$ of scaled values
+    $X_A, X_B \in [-1, 1]$, $p_i(z)$ integrated over the fixed parts is a polynomial
+    in $(X_A, X_B)$ of total degree $\le d$, $\sum_{jk} C_{ijk} T_j(X_A) T_k(X_B)$, so
+    $E[p_i(z)] = \sum_{jk} C_{ijk} \mu^A_j \mu^B_k$ with $\mu^A$, $\mu^B$ the groups'
+    own Chebyshev moments (independent groups), up to orders $e_A, e_B \le d$ where
+    the dropped coefficients are negligible. Each group's moments come from a plan
+    (`groups`) whose Gauss rules are exact for its order only.
+
+    With `series` (`(name, center, halfwidth)` per group), each group moves with one
+    shift $s_g$ only, and its moments are polynomials of degree $\deg_{s_g} \cdot e_g$
+    in it; so $E[p_i(z)]$ is too, and `tensor` holds its Chebyshev coefficients in the
+    scaled shifts $(s_g - c_g)/h_g \in [-1, 1]$, cut the same way: the online cost is
+    two short recurrences and a small tensor contraction.
+
+    `truncation` bounds the error of every cut: the sum of the dropped $|C|$, since
+    every $|\mu_j| \le 1$ and every $|T_j| \le 1$ on the ranges. With one group the
+    tensor is a matrix, with none a vector (no moving parts).
+    """
+
+    groups: tuple[MomentPlan, ...]
+    scalings: tuple[tuple[float, float], ...]
+    tensor: np.ndarray
+    truncation: float
+    series: tuple[tuple[str, float, float], ...] | None = None
+
+    def __call__(
+        self, shifts: Mapping[str, Array] | None = None, coefs: Mapping[str, Array] | None = None
+    ) -> Float[Array, " r"]:
+        """**Arguments:** `shifts`, `coefs` as for `MomentPlan.moments`.
+
+        **Returns:** $E[p_i(z)]$, shape `(r,)` (a scalar for one series), within
+        `truncation` (plus rounding) of the exact value.
+        """
+        shifts = {} if shifts is None else shifts
+        if self.series is not None:
+            orders = self.tensor.shape[self.tensor.ndim - len(self.series) :]
+            vectors = [_chebyshev_vector((shifts[v] - c) / h, n - 1) for (v, c, h), n in zip(self.series, orders)]
+        else:
+            vectors = [g.moments(c, h, shifts, coefs) for g, (c, h) in zip(self.groups, self.scalings)]
+        out = jnp.asarray(self.tensor)
+        # The first contractions are with the fixed tensor (a plain matrix product even
+        # under vmap); the last is a multiply-and-sum, as a product of two batched
+        # operands is slow on CPU.
+        for v in vectors[:0:-1]:
+            out = out @ v
+        return jnp.sum(out * vectors[0], axis=-1) if vectors else out
 
 
 def rule_for(dist: Distribution, degree: int, name: str) -> tuple[np.ndarray, np.ndarray]:
@@ -215,6 +496,7 @@ def plan_moments(
     degree: int,
     box: Mapping[str, tuple[float, float]] | None = None,
     mixing: Mapping[str, tuple[str, ...]] | None = None,
+    moving: Mapping[str, tuple[float, float]] | Iterable[str] | None = None,
 ) -> MomentPlan:
     r"""Build the exact quadrature plan for $E[T_k(z)]$, $k \le d$, with $z$ affine in `poly`.
 
@@ -227,6 +509,10 @@ def plan_moments(
       and mixing); defaults to the supports. Enclosures of the parts are taken over it.
     - `mixing`: `{u: (b_1, ..., b_r)}`: the polynomial variable $u$ is
       $s_u + \sum_i L_{u b_i} \xi_{b_i}$ over the inputs $b_i$ (see `Part`).
+    - `moving`: the variables that may get shifts (the state); parts in none of
+      them and not mixed are integrated here, once. `None`: every variable may. As
+      `{name: (low, high)}`, the range of each shift too, which lets
+      `MomentPlan.expectation` expand in the shifts themselves.
 
     **Returns:** a `MomentPlan`.
     """
@@ -245,19 +531,23 @@ def plan_moments(
             groups.remove(g)
             ins, f = ins | g[0], f + g[1]
         groups.append((ins, f))
-    parts = []
+    ranges = {v: (float(a), float(b)) for v, (a, b) in moving.items()} if isinstance(moving, Mapping) else {}
+    moving = None if moving is None else frozenset(moving)
+    parts, fixed = [], []
     for ins, f in groups:
-        names = tuple(sorted(ins))
-        # Degree of f in input b: each monomial prod u^e_u has degree sum_{u mixes b} e_u in b.
-        uses = np.array([[b in inputs_of[u] for b in names] for u in f.variables], dtype=np.int64)
-        degs = (f.exponents @ uses).max(axis=0)
-        rules = [rule_for(variables[b], int(k) * degree, b) for b, k in zip(names, degs)]
-        low, high = enclosure(f, box)
-        mix = {u: mixing[u] for u in f.variables if u in mixing}
-        parts.append(Part(f, names, tuple(r[0] for r in rules), tuple(r[1] for r in rules), low, high, mix))
+        part = _part(f, tuple(sorted(ins)), variables, degree, *enclosure(f, box), mixing)
+        still = moving is not None and not part.mixing and not set(f.variables) & moving
+        (fixed if still else parts).append(part)
     # Small parts first: the running convolution then stays at (d + 1) x (part size).
     parts.sort(key=lambda p: p.size)
-    return MomentPlan(tuple(parts), float(constant), degree)
+    fixed.sort(key=lambda p: p.size)
+    measure, fixed_range = None, (0.0, 0.0)
+    if fixed:
+        # Plain numbers even when planned under a trace: nothing here depends on an input.
+        with jax.ensure_compile_time_eval():
+            vals, w, low, high = _convolve(fixed, degree, {}, {}, compress_last=True)
+            measure, fixed_range = (np.asarray(vals), np.asarray(w)), (low, high)
+    return MomentPlan(tuple(parts), float(constant), degree, measure, fixed_range, moving, ranges, dict(variables))
 
 
 def z_moments(

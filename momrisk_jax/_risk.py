@@ -177,8 +177,13 @@ class RiskModel:
         if self._zero or not self._active:
             return
         if len(self._active) == 1:
-            c = problem.constraints[self._active[0]]
-            self._plan = plan_moments(c.polynomial, problem.variables, self.degree, box, self._mixing)
+            j = self._active[0]
+            c, s, cert = problem.constraints[j], self.scalings[j], self.certificates[j]
+            # The state moves its variables over the workspace; everything else is fixed.
+            moving = {v: (self.workspace[0][i], self.workspace[1][i]) for i, v in enumerate(self.state_variables)}
+            self._plan = plan_moments(c.polynomial, problem.variables, self.degree, box, self._mixing, moving)
+            # The bounds need E[p(z)] for the two certificates only: far cheaper than the moments.
+            self._expectation = self._plan.expectation(np.stack([cert.outside, cert.inside]), s.center, s.halfwidth)
         else:
             self._joint = self._joint_rule()
 
@@ -261,10 +266,9 @@ class RiskModel:
         if not self._active:
             return jnp.asarray(1.0), jnp.asarray(1.0)
         if self._plan is not None:
-            j = self._active[0]
-            s, cert = self.scalings[j], self.certificates[j]
-            m = self._plan.moments(s.center, s.halfwidth, shifts, coefs)
-            return 1.0 - jnp.asarray(cert.outside) @ m, jnp.asarray(cert.inside) @ m
+            # Adding the bound on the expansion's dropped tail keeps both bounds certified.
+            outside, inside = self._expectation(shifts, coefs) + self._expectation.truncation
+            return 1.0 - outside, inside
         vanders, w = [], None
         for part, j in zip(self._joint, self._active):
             vals, w = part.points(shifts, coefs)

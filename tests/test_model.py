@@ -1,0 +1,291 @@
+"""The state-dependent risk model as a JAX function.
+
+Against independent references: exactness of the fast online path (fixed parts
+folded in, expansions cut at their effective order, the state series) against
+full tensor rules in numpy; jit, vmap, batch_bounds and three kinds of
+derivatives against each other and finite differences; validity flags; and
+seeded Monte Carlo brackets for uniform, truncated-Gaussian and untruncated
+Gaussian noise, a moving obstacle and a union of two obstacles.
+"""
+
+import dataclasses
+from pathlib import Path
+
+import jax
+import jax.numpy as jnp
+import numpy as np
+import pytest
+import scipy.special
+from numpy.polynomial import chebyshev as C
+
+import momrisk_jax as mr
+
+EPS = np.finfo(np.float64).eps
+EX1 = Path(__file__).resolve().parents[1] / "examples/problems/example1_state.toml"
+D = 16
+MC_SAMPLES = 200_000
+# Ten states along a path past (and through) Example 1's obstacle.
+PATH = np.stack([np.linspace(-0.45, 0.45, 10), np.linspace(-0.75, -0.25, 10)], axis=1)
+# Square-root covariance of the Gaussian belief, and the bound the model is built for.
+L0 = np.array([[0.025, 0.0], [0.01, 0.02]])
+L_BOUND = np.array([[0.04, 0.02], [0.02, 0.04]])
+
+
+@pytest.fixture(scope="module")
+def problem():
+    return mr.load_problem(EX1)
+
+
+@pytest.fixture(scope="module")
+def model(problem):
+    return mr.RiskModel(problem, D)
+
+
+@pytest.fixture(scope="module")
+def gaussian_problem(problem):
+    noise = mr.truncated_normal(0.0, 0.02, -0.06, 0.06)
+    return dataclasses.replace(problem, variables={**problem.variables, "x1": noise, "x2": noise})
+
+
+@pytest.fixture(scope="module")
+def belief_problem(problem):
+    xi = mr.truncated_normal(0.0, 1.0, -3.0, 3.0)
+    return dataclasses.replace(problem, variables={**problem.variables, "x1": xi, "x2": xi})
+
+
+@pytest.fixture(scope="module")
+def belief(belief_problem):
+    return mr.RiskModel(belief_problem, 12, sqrt_cov_bound=L_BOUND, gaussian_tail=True)
+
+
+@pytest.fixture(scope="module")
+def jitted(model):
+    return jax.jit(model.bounds)
+
+
+def _in_range(values, lo=1e-3, hi=1 - 1e-3):
+    return all(lo < float(v) < hi for v in values)
+
+
+# -- exactness of the online path ------------------------------------------------------
+
+
+def _reference_moments(d, s, c, h, noise=0.05):
+    # Full tensor rule straight from scipy, a few nodes more than needed per
+    # variable, T_k by numpy: no folding, no compression, no cut, no JAX.
+    x1, w1 = scipy.special.roots_legendre(2 * d + 4)
+    x2, w2 = scipy.special.roots_legendre(d + 4)
+    q, wq = scipy.special.roots_jacobi(d // 2 + 4, 3.0, 3.0)
+    x1, x2, q = s[0] + noise * x1, s[1] + noise * x2, 0.5 * (q + 1)
+    z = (-x1[:, None, None] ** 4 + 0.5 * (x1[:, None, None] ** 2 - x2[None, :, None] ** 2) + 0.1 * q - c) / h
+    w = (w1 / 2)[:, None, None] * (w2 / 2)[None, :, None] * (wq / wq.sum())
+    return w.ravel() @ C.chebvander(z.ravel(), d)
+
+
+def test_bounds_and_moments_match_full_tensor_rule(model):
+    s, cert = model.scalings[0], model.certificates[0]
+    assert model._expectation.truncation < 1e-12
+    for state in [(-0.15, -0.58), (-0.3, -0.7), (0.05, -0.47), (0.45, -0.25), (-0.5, -0.8)]:
+        ref = _reference_moments(D, state, s.center, s.halfwidth)
+        np.testing.assert_allclose(model.moments(jnp.asarray(state)), ref, atol=1e-13)
+        lower, upper = model.bounds(jnp.asarray(state))
+        np.testing.assert_allclose(lower, np.clip(1 - cert.outside @ ref, 0, 1), atol=1e-12)
+        np.testing.assert_allclose(upper, np.clip(cert.inside @ ref, 0, 1), atol=1e-12)
+
+
+def _example1_plan(d, moving):
+    problem = mr.load_problem(EX1)
+    box = {"x1": (-0.55, 0.55), "x2": (-0.85, -0.15), "q": (0.0, 1.0)}
+    plan = mr.plan_moments(problem.constraints[0].polynomial, problem.variables, d, box, moving=moving)
+    return plan, 0.5 * (plan.low + plan.high), 0.5 * (plan.high - plan.low)
+
+
+@pytest.mark.parametrize("d", [20, 40])
+def test_expectation_paths_match_moments(d):
+    # The state series (shift ranges known), the cut bilinear form in the groups'
+    # moments (names only) and the plain moments agree to the reported truncation.
+    rng = np.random.default_rng(d)
+    coeffs = rng.normal(size=(2, d + 1)) / (1 + np.arange(d + 1))
+    series_plan, c, h = _example1_plan(d, {"x1": (-0.5, 0.5), "x2": (-0.8, -0.2)})
+    nodal_plan, _, _ = _example1_plan(d, ("x1", "x2"))
+    series, nodal = series_plan.expectation(coeffs, c, h), nodal_plan.expectation(coeffs, c, h)
+    assert series.series is not None and nodal.series is None
+    # x1's part is narrow next to z's range: its expansion is cut, its rule shrinks.
+    x1_group = next(g for g in nodal.groups if g.parts[0].variables == ("x1",))
+    assert x1_group.degree < d and x1_group.parts[0].size < 2 * d + 1
+    assert series.truncation < 1e-12 and nodal.truncation < 1e-12
+    for state in rng.uniform([-0.5, -0.8], [0.5, -0.2], size=(4, 2)):
+        shifts = dict(zip(("x1", "x2"), jnp.asarray(state)))
+        exact = coeffs @ np.asarray(series_plan.moments(c, h, shifts))
+        assert np.abs(nodal(shifts) - exact).max() <= nodal.truncation + 1e-13
+        assert np.abs(series(shifts) - exact).max() <= series.truncation + 1e-13
+
+
+def test_belief_bounds_match_full_tensor_rule(belief):
+    # x = s + L xi with a full L: one part in (xi1, xi2), against a numpy tensor rule.
+    state, d = np.array([-0.15, -0.58]), belief.degree
+    s, cert = belief.scalings[0], belief.certificates[0]
+    xi, w = mr.truncated_normal(0.0, 1.0, -3.0, 3.0).gauss_rule(2 * d + 4)
+    q, wq = scipy.special.roots_jacobi(d // 2 + 4, 3.0, 3.0)
+    a, b = xi[:, None, None], xi[None, :, None]
+    x1, x2 = state[0] + L0[0, 0] * a + L0[0, 1] * b, state[1] + L0[1, 0] * a + L0[1, 1] * b
+    z = (-(x1**4) + 0.5 * (x1**2 - x2**2) + 0.1 * 0.5 * (q + 1) - s.center) / s.halfwidth
+    ref = (w[:, None, None] * w[None, :, None] * (wq / wq.sum())).ravel() @ C.chebvander(z.ravel(), d)
+    np.testing.assert_allclose(belief.moments(state, L0), ref, atol=1e-13)
+    p = 1.0 - belief.describe()["truncated_mass"]
+    lower, upper = belief.bounds(state, L0)
+    np.testing.assert_allclose(lower, p * np.clip(1 - cert.outside @ ref, 0, 1), atol=1e-12)
+    np.testing.assert_allclose(upper, p * np.clip(cert.inside @ ref, 0, 1) + 1 - p, atol=1e-12)
+
+
+# -- transformations ------------------------------------------------------------------
+
+
+def test_jit_equals_eager(model, jitted, belief):
+    for state in PATH[::3]:
+        np.testing.assert_allclose(jitted(state), model.bounds(state), rtol=0, atol=1e-14)
+    np.testing.assert_allclose(jax.jit(belief.bounds)(PATH[3], L0), belief.bounds(PATH[3], L0), rtol=0, atol=1e-14)
+
+
+def test_vmap_and_batch_bounds_equal_loop(problem, model, jitted):
+    states = np.random.default_rng(0).uniform(problem.state.low, problem.state.high, size=(1000, 2))
+    lower, upper = jax.jit(jax.vmap(model.bounds))(states)
+    assert lower.shape == upper.shape == (1000,)
+    loop = np.array([jitted(s) for s in states[:50]])
+    np.testing.assert_allclose(np.stack([lower[:50], upper[:50]], axis=1), loop, rtol=0, atol=1e-14)
+    np.testing.assert_allclose(model.batch_bounds(states, chunk_size=128), (lower, upper), rtol=0, atol=1e-14)
+
+
+def test_vmap_over_states_and_sqrt_covs(belief):
+    rng = np.random.default_rng(1)
+    states = rng.uniform([-0.5, -0.8], [0.5, -0.2], size=(40, 2))
+    ls = L0 * rng.uniform(0.5, 1.5, size=(40, 2, 2))
+    batched = jax.jit(jax.vmap(belief.bounds))(states, ls)
+    single = jax.jit(belief.bounds)
+    np.testing.assert_allclose(np.stack(batched, 1)[:8], [single(s, l) for s, l in zip(states[:8], ls[:8])], atol=1e-14)
+    np.testing.assert_allclose(belief.batch_bounds(states, ls, chunk_size=16), batched, rtol=0, atol=1e-14)
+
+
+# -- derivatives ----------------------------------------------------------------------
+
+
+def _check_derivatives(f, x, scale):
+    """grad, jacfwd and jacrev of f: x -> (lower, upper) agree, and match central differences."""
+    fwd, rev = jax.jacfwd(f)(x), jax.jacrev(f)(x)
+    grads = [jax.grad(lambda y, i=i: f(y)[i])(x) for i in range(2)]
+    step = np.sqrt(EPS) * scale
+    fd = np.zeros((2,) + x.shape)
+    for idx in np.ndindex(x.shape):
+        e = np.zeros(x.shape)
+        e[idx] = step
+        fd[(slice(None),) + idx] = (np.array(f(x + e)) - np.array(f(x - e))) / (2 * step)
+    size = np.abs(fd).max()
+    assert size > 1e-3  # a real gradient, not one killed by clipping
+    for i in range(2):
+        np.testing.assert_allclose(fwd[i], grads[i], rtol=0, atol=1e-12 * size)
+        np.testing.assert_allclose(rev[i], grads[i], rtol=0, atol=1e-12 * size)
+        np.testing.assert_allclose(grads[i], fd[i], rtol=0, atol=1e-6 * size)
+
+
+def test_derivatives_in_the_state(model, gaussian_problem):
+    gaussian = mr.RiskModel(gaussian_problem, D)
+    for m in (model, gaussian):
+        for state in (np.array([-0.15, -0.58]), np.array([-0.08, -0.55])):
+            f = jax.jit(lambda s, m=m: jnp.stack(m.bounds(s)))
+            assert _in_range(f(state))
+            _check_derivatives(f, state, scale=1.0)
+
+
+def test_derivatives_in_the_state_and_sqrt_cov(belief):
+    state = np.array([-0.1, -0.55])
+    f_s = jax.jit(lambda s: jnp.stack(belief.bounds(s, L0)))
+    f_l = jax.jit(lambda l: jnp.stack(belief.bounds(state, l)))
+    assert _in_range(f_s(state))
+    _check_derivatives(f_s, state, scale=1.0)
+    # L has a zero: its finite differences step inside the bound's box of L.
+    _check_derivatives(f_l, L0, scale=float(np.abs(L0).max()))
+
+
+# -- validity ---------------------------------------------------------------------------
+
+
+def test_state_outside_workspace(model, belief):
+    outside = np.array([0.7, -0.5])
+    with pytest.raises(mr.MomriskError, match="outside"):
+        model.bounds(outside)
+    lower, upper, ok = jax.jit(model.bounds_info)(outside)
+    assert (float(lower), float(upper), bool(ok)) == (0.0, 1.0, False)
+    g = jax.jit(jax.grad(lambda s: model.upper(s) + model.lower(s)))(outside)
+    assert np.all(np.isfinite(g))
+    lower, upper, ok = jax.jit(model.bounds_info)(PATH[0])
+    assert bool(ok) and np.isfinite(lower) and np.isfinite(upper)
+    # An L above its bound, under jit: flagged, trivial, finite gradients.
+    with pytest.raises(mr.MomriskError, match="sqrt_cov"):
+        belief.bounds(PATH[0], 2 * L_BOUND)
+    lower, upper, ok = jax.jit(belief.bounds_info)(PATH[0], 2 * L_BOUND)
+    assert (float(lower), float(upper), bool(ok)) == (0.0, 1.0, False)
+    g = jax.jit(jax.grad(lambda l: belief.upper(outside, l)))(2 * L_BOUND)
+    assert np.all(np.isfinite(g))
+
+
+# -- Monte Carlo brackets --------------------------------------------------------------
+
+
+def _bracket(bounds, estimate, se):
+    lower, upper = map(float, bounds)
+    assert lower - 3 * se - 1e-12 <= estimate <= upper + 3 * se + 1e-12, (lower, estimate, upper, se)
+
+
+@pytest.mark.parametrize("noise", ["uniform", "gaussian"])
+def test_bounds_bracket_monte_carlo_along_path(noise, problem, model, gaussian_problem):
+    p, m = (problem, model) if noise == "uniform" else (gaussian_problem, mr.RiskModel(gaussian_problem, D))
+    f = jax.jit(m.bounds)
+    for i, state in enumerate(PATH):
+        _bracket(f(state), *mr.monte_carlo(p, MC_SAMPLES, seed=i, state=state))
+
+
+def test_moving_obstacle_brackets_monte_carlo(problem):
+    # q is a state variable too: the obstacle's parameter moves by s_q per step,
+    # q = s_q + w_q, w_q ~ Beta(4, 4).
+    spec = mr.StateSpec(("x1", "x2", "q"), np.array([-0.5, -0.8, 0.0]), np.array([0.5, -0.2, 1.0]))
+    moving = dataclasses.replace(problem, state=spec)
+    m = mr.RiskModel(moving, 12)
+    f = jax.jit(m.bounds)
+    for i, (state, sq) in enumerate(zip(PATH, np.linspace(0.0, 1.0, 10))):
+        s = np.append(state, sq)
+        _bracket(f(s), *mr.monte_carlo(moving, MC_SAMPLES, seed=i, state=s))
+
+
+def test_gaussian_belief_brackets_untruncated_gaussian(belief):
+    # x = s + L n with n ~ N(0, I), not truncated: the model adds the truncated mass.
+    key = jax.random.key(7)
+    n = jax.random.normal(jax.random.fold_in(key, 0), (MC_SAMPLES, 2))
+    q = jax.random.beta(jax.random.fold_in(key, 1), 4.0, 4.0, (MC_SAMPLES,))
+    mass = belief.describe()["truncated_mass"]
+    np.testing.assert_allclose(mass, 1 - scipy.special.erf(3 / np.sqrt(2)) ** 2, rtol=1e-12)
+    for state in PATH[2:7]:
+        x = state + n @ L0.T
+        p = -x[:, 0] ** 4 + 0.5 * (x[:, 0] ** 2 - x[:, 1] ** 2) + 0.1 * q
+        estimate = float(jnp.mean((p >= -0.1) & (p <= 0.2)))
+        _bracket(belief.bounds(state, L0), estimate, np.sqrt(estimate * (1 - estimate) / MC_SAMPLES))
+
+
+def test_union_of_two_obstacles_brackets_monte_carlo(problem, model):
+    # A second, disc-shaped obstacle with its own uncertain radius; the rover's noise
+    # is shared, so the union's Monte Carlo samples both obstacles at the same x.
+    disc = mr.Constraint(mr.parse_polynomial("(x1 - 0.2)^2 + (x2 + 0.55)^2 - 0.01*r"), -0.01, 0.0)
+    variables = {"x1": problem.variables["x1"], "x2": problem.variables["x2"], "r": mr.beta(2, 2)}
+    other = mr.RiskModel(dataclasses.replace(problem, variables=variables, constraints=(disc,)), D)
+    both = jax.jit(lambda s: mr.union_bounds(*zip(model.bounds(s), other.bounds(s))))
+    key = jax.random.key(3)
+    w = jax.random.uniform(jax.random.fold_in(key, 0), (MC_SAMPLES, 2), minval=-0.05, maxval=0.05)
+    q = jax.random.beta(jax.random.fold_in(key, 1), 4.0, 4.0, (MC_SAMPLES,))
+    r = jax.random.beta(jax.random.fold_in(key, 2), 2.0, 2.0, (MC_SAMPLES,))
+    path = np.stack([np.linspace(-0.3, 0.45, 10), np.full(10, -0.55)], axis=1)
+    for state in path:
+        x1, x2 = state[0] + w[:, 0], state[1] + w[:, 1]
+        p1 = -(x1**4) + 0.5 * (x1**2 - x2**2) + 0.1 * q
+        p2 = (x1 - 0.2) ** 2 + (x2 + 0.55) ** 2 - 0.01 * r
+        hit = ((p1 >= -0.1) & (p1 <= 0.2)) | ((p2 >= -0.01) & (p2 <= 0.0))
+        estimate = float(jnp.mean(hit))
+        _bracket(both(state), estimate, np.sqrt(estimate * (1 - estimate) / MC_SAMPLES))
