@@ -307,8 +307,9 @@ def _lift(
         short = _deficit(c, critical, ge1, ge0)
         if short <= 0.0:
             return c, lift
-        # A hair more than the deficit: c_0 + step rounds, and the margin grows with it.
-        step = short * (1.0 + 64.0 * c.size * _EPS) + 4.0 * _EPS * abs(c[0])
+        # A hair more than the deficit: c_0 + step rounds, the margin grows with it,
+        # and p is only evaluated to about eps * sum |c_k| (smaller steps may not show).
+        step = short * (1.0 + 64.0 * c.size * _EPS) + 4.0 * _EPS * float(np.sum(np.abs(c)))
         c[0] += step
         lift += step
     raise MomriskError(f"coeffs: could not lift the polynomial to feasibility (deficit {short:.3e} remains)")

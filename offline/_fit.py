@@ -42,7 +42,6 @@ import platform
 import time
 import warnings
 from importlib.metadata import PackageNotFoundError, version
-from typing import Any
 
 import cvxpy as cp
 import numpy as np
@@ -71,6 +70,9 @@ _GAP = 1e-9
 # Interior-point tolerances: the LP only has to find the contact points (Newton
 # finishes the job), the SDP has to be as accurate as it will go.
 _CLARABEL = {"tol_gap_abs": 1e-9, "tol_gap_rel": 1e-9, "tol_feas": 1e-9, "max_iter": 400}
+
+# Pieces no longer than this count as points for Newton's method.
+_SHORT = 1e-9
 
 _Interval = tuple[float, float]
 # (a, b, bound): p >= bound on [a, b]. The pieces of one problem tile [-1, 1].
@@ -221,7 +223,13 @@ def _solve_lp(ge1: tuple[_Interval, ...], degree: int, solver: str) -> tuple[np.
     pieces = _tile(ge1)
     weights = integral_weights(degree)
     n = max(2 * (degree + 1), 64)
-    grid = np.concatenate([np.cos(np.pi * np.arange(n + 1) / n), [x for a, b, _ in pieces for x in (a, b)]])
+    # Chebyshev points, the ends of the pieces, and a few points inside each >= 1
+    # interval, which a narrow K would otherwise fall between.
+    lobatto = np.cos(np.pi * np.arange(17) / 16)
+    grid = np.concatenate(
+        [np.cos(np.pi * np.arange(n + 1) / n), [x for a, b, _ in pieces for x in (a, b)]]
+        + [0.5 * (a + b) + 0.5 * (b - a) * lobatto for a, b in ge1]
+    )
     # p = 1 is always feasible (cost 2); for a narrow gap between the pieces of a
     # complement and a low degree it is the optimum, which has no isolated contact
     # points for Newton's method to find.
@@ -233,11 +241,12 @@ def _solve_lp(ge1: tuple[_Interval, ...], degree: int, solver: str) -> tuple[np.
         owner = _pieces_of(grid, pieces)
         bounds = np.array([pieces[i][2] for i in owner])
         c_lp, dual = _lp(grid, bounds, weights, solver)
-        tried = [(c_lp, *_shortfall(c_lp, ge1))]
-        if tried[0][1] > _TARGET:
-            polished = _newton_polish(c_lp, tried[0][2], dual, grid, owner, pieces, weights)
-            if polished is not None:
-                tried.append((polished, *_shortfall(polished, ge1)))
+        polished = _newton_polish(c_lp, dual, grid, owner, pieces, weights)
+        tried = [] if polished is None else [(polished, *_shortfall(polished, ge1))]
+        # The LP's own solution (whose exact check costs another root finding) only
+        # matters when Newton's method did not finish the job.
+        if not tried or tried[0][1] > _TARGET:
+            tried.append((c_lp, *_shortfall(c_lp, ge1)))
         done = False
         for c, short, critical in tried:
             # What the certificate will cost once lifted: int p + 2 * lift.
@@ -281,7 +290,6 @@ def _violations(c: np.ndarray, critical: np.ndarray, pieces: list[_Piece]) -> np
 
 def _newton_polish(
     c: np.ndarray,
-    critical: np.ndarray,
     dual: np.ndarray,
     grid: np.ndarray,
     owner: np.ndarray,
@@ -295,7 +303,7 @@ def _newton_polish(
     end node already is), is not a contact point of the optimum. It is dropped and
     the system solved again.
     """
-    nodes = _contact_points(c, critical, dual, grid, owner, pieces)
+    nodes = _contact_points(c, dual, grid, owner, pieces)
     if nodes is None:
         return None
     t, bound, piece, lam = nodes
@@ -315,24 +323,24 @@ def _newton_polish(
     return None
 
 
-def _contact_points(c, critical, dual, grid, owner, pieces):
+def _contact_points(c, dual, grid, owner, pieces):
     r"""Where the LP solution touches its bounds, from its multipliers.
 
     Candidates are the ends of each piece and the local minima of $p$ inside it.
     Each grid point's multiplier goes to the nearest candidate of its piece (a dip
     of $p$ between two grid points shares out the two points' multipliers); the
-    candidates that collect a share of the total mass are the nodes.
+    candidates that collect a share of the total mass are the nodes. This only
+    proposes a starting point for Newton's method, so the local minima come from a
+    fine grid (rigour is `exact_minimum`'s job, afterwards).
 
     **Returns:** `(t, bound, piece, lam)` arrays, or `None` when there are none.
     """
-    # Raw and polished roots of p' both come in; one of each pair is enough.
-    critical = np.unique(critical[(np.abs(critical) <= 1.0)])
-    critical = critical[np.concatenate([[True], np.diff(critical) > 1e-9])] if critical.size else critical
-    curvature = C.chebval(critical, C.chebder(c, 2))
+    minima_all = _local_minima(c)
     t, piece, interior = [], [], []
     for i, (a, b, _) in enumerate(pieces):
-        ends = [a] if a == b else [a, b]
-        minima = critical[(critical > a) & (critical < b) & (curvature > 0.0)]
+        # The ends of a very short piece are one node: two would make the system singular.
+        ends = [0.5 * (a + b)] if b - a <= _SHORT else [a, b]
+        minima = minima_all[(minima_all > a) & (minima_all < b)]
         t += ends + list(minima)
         piece += [i] * (len(ends) + minima.size)
         interior += [False] * len(ends) + [True] * minima.size
@@ -351,6 +359,21 @@ def _contact_points(c, critical, dual, grid, owner, pieces):
     bound = np.array([pieces[i][2] for i in piece])
     # Interior nodes move with Newton's method; ends stay put and are coded -1 - piece.
     return t, bound, np.where(interior[active], piece, -1 - piece), lam
+
+
+def _local_minima(c: np.ndarray) -> np.ndarray:
+    """Interior local minima of p: a grid of 8(d+1) Chebyshev points, then Newton on p'."""
+    n = 8 * c.size
+    t = np.cos(np.pi * np.arange(n, -1, -1) / n)
+    v = C.chebval(t, c)
+    i = 1 + np.flatnonzero((v[1:-1] <= v[:-2]) & (v[1:-1] <= v[2:]))
+    x, lo, hi = t[i], t[i - 1], t[i + 1]
+    dc, ddc = C.chebder(c), C.chebder(c, 2)
+    for _ in range(4):
+        with np.errstate(divide="ignore", invalid="ignore"):
+            x = np.clip(x - C.chebval(x, dc) / C.chebval(x, ddc), lo, hi)
+        x = np.where(np.isfinite(x), x, t[i])
+    return x
 
 
 def _newton(c, t, bound, piece, lam, pieces, weights, iterations=30):

@@ -70,6 +70,25 @@ def test_lp_and_sos_optima_agree(interval, degree):
     assert lp.formulation == "lp" and sos.formulation == "sos"
 
 
+@pytest.mark.parametrize(
+    "interval", [(-1.0, -1.0), (1.0, 1.0), (0.999, 1.0), (-1e-6, 1e-6), (0.5, 0.5 + 1e-12), (-0.999999, 0.999999)]
+)
+def test_edge_intervals(interval):
+    lp, sos = fit(*interval, 11), fit(*interval, 11, "sos")
+    for cert in (lp, sos):
+        verify(cert)
+    assert lp.objective_inside == pytest.approx(sos.objective_inside, abs=1e-6)
+    assert lp.objective_outside == pytest.approx(sos.objective_outside, abs=1e-6)
+    assert lp.lift_inside <= 1e-10 and lp.lift_outside <= 1e-10
+
+
+def test_point_at_an_end_by_hand():
+    # p(-1) >= 1, p >= 0: the optimum is 1 / (Christoffel function at -1), the Gauss-Radau
+    # weight at -1 for the Lebesgue measure, 2 / (m + 1)^2 with d = 2m.
+    for m in (1, 3, 5):
+        assert fit(-1.0, -1.0, 2 * m).objective_inside == pytest.approx(2.0 / (m + 1) ** 2, abs=1e-9)
+
+
 def test_lp_lift_is_rounding_level():
     cert = fit(-0.1, 0.2, 66)
     assert 0.0 <= cert.lift_inside <= 1e-10 and 0.0 <= cert.lift_outside <= 1e-10
