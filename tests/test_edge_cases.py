@@ -307,3 +307,34 @@ def test_float32_input_with_x64_off_is_a_clear_error_never_a_float32_bound():
     assert set(lines) == {"build", "bounds", "bounds_info", "upper", "batch_bounds", "moments", "z_moments"}
     for name, outcome in lines.items():
         assert outcome == "MomriskError True", f"{name}: {outcome}"
+
+
+# --- rounding at the last bit -----------------------------------------------------------
+
+
+@pytest.mark.xfail(
+    strict=True,
+    reason="BUG: the final sums 1 - c_bar.m and c.m carry no outward rounding margin, so a lower "
+    "bound can exceed a zero risk by a few ulps (1.1e-16 here) (momrisk_jax/_risk.py, "
+    "RiskModel._raw_bounds / bounds_info)",
+)
+@pytest.mark.parametrize("degree", [10, 40])
+def test_zero_width_interval_of_a_continuous_variable_has_lower_bound_zero(degree):
+    # P(x = 0.3) = 0 exactly for x ~ U(0, 1).
+    lower, _ = RiskModel(problem({"x": D.uniform(0, 1)}, [(x, 0.3, 0.3)]), degree).bounds()
+    assert float(lower) <= 0.0
+
+
+@pytest.mark.xfail(
+    strict=True,
+    reason="BUG: no outward rounding margin on c.m: an upper bound falls 3.3e-16 below a risk of "
+    "exactly 1 (momrisk_jax/_risk.py, RiskModel._raw_bounds / bounds_info)",
+)
+def test_interval_holding_every_atom_has_upper_bound_one():
+    # K = [min, max] of the atoms holds all of the mass, but the enclosure's margin
+    # keeps K from covering it, so a certificate is used.
+    values = [-0.789009440859541, -0.6009691120635734, -0.2697796635103429, 0.34398975591271874, 0.8842262210129956]
+    weights = [0.1294957593808738, 0.31539265297457925, 0.09469582551078502, 0.40490675593208997, 0.05550900620167199]
+    model = RiskModel(problem({"x": D.discrete(values, weights)}, [(x, values[0], values[-1])]), 20)
+    assert model.scalings[0].trivial is None
+    assert float(model.bounds()[1]) >= 1.0
