@@ -30,7 +30,7 @@ REPO = pathlib.Path(__file__).resolve().parent.parent
 PACKAGE = pathlib.Path(momrisk_jax.__file__).resolve().parent
 EXAMPLES = sorted((REPO / "examples" / "problems").glob("*.toml"))
 # Generous: the machine may be shared. A hang is minutes.
-TIME_LIMIT = 10.0
+TIME_LIMIT = 20.0
 
 FUZZ = settings(max_examples=150, deadline=None, derandomize=True, suppress_health_check=list(HealthCheck))
 FUZZ_CLI = settings(max_examples=25, deadline=None, derandomize=True, suppress_health_check=list(HealthCheck))
