@@ -39,7 +39,7 @@ import numpy as np
 import scipy.special
 from jaxtyping import Array, ArrayLike, Bool, Float
 
-from ._certificate import Certificate, get_certificate
+from ._certificate import Certificate, _check_degree, get_certificate
 from ._chebyshev import chebvander
 from ._distributions import Distribution
 from ._enclosure import enclosure
@@ -116,10 +116,9 @@ class RiskModel:
         degree = problem.degree if degree is None else degree
         if degree is None:
             raise MomriskError("degree: not given; set `degree` in the problem file or pass degree=/--degree")
-        if isinstance(degree, bool) or not isinstance(degree, (int, np.integer)) or degree < 1:
-            raise MomriskError(f"degree must be an integer >= 1, got {degree!r}")
         self.problem = problem
-        self.degree = int(degree)
+        # Checked here too: a problem whose constraints are all trivial asks for no certificate.
+        self.degree = _check_degree(degree)
         state = problem.state
         self.state_variables: tuple[str, ...] = () if state is None else tuple(state.variables)
         self.workspace = None if state is None else (np.asarray(state.low, float), np.asarray(state.high, float))
@@ -176,6 +175,10 @@ class RiskModel:
         self._joint = None
         if self._zero or not self._active:
             return
+        certs = [self.certificates[j] for j in self._active]
+        size = lambda c: float(np.abs(c).sum())
+        self._margin_upper = len(certs) * _rounding_margin(math.prod(size(c.inside) for c in certs), self.degree)
+        self._margin_lower = sum(_rounding_margin(size(c.outside), self.degree) for c in certs)
         if len(self._active) == 1:
             j = self._active[0]
             c, s, cert = problem.constraints[j], self.scalings[j], self.certificates[j]
@@ -243,7 +246,7 @@ class RiskModel:
         lo, hi = self.workspace
         _check_concrete(s, lo, hi, lambda i: f"state[{i}] ({names[i]})", "widen [state] low/high")
         ok = jnp.all((s >= lo) & (s <= hi))
-        shifts = dict(zip(names, jnp.clip(s, lo, hi)))
+        shifts = dict(zip(names, _clip(s, lo, hi)))
         coefs = {}
         if self.sqrt_cov_bound is not None:
             if sqrt_cov is None:
@@ -254,7 +257,7 @@ class RiskModel:
             b = self.sqrt_cov_bound
             _check_concrete(L, -b, b, lambda i: f"sqrt_cov{np.unravel_index(i, b.shape)}", "raise sqrt_cov_bound")
             ok = ok & jnp.all(jnp.abs(L) <= b)
-            L = jnp.clip(L, -b, b)
+            L = _clip(L, -b, b)
             coefs = {v: L[i, np.flatnonzero(b[i] > 0)] for i, v in enumerate(names)}
         elif sqrt_cov is not None:
             raise MomriskError("sqrt_cov: build the model with sqrt_cov_bound= to use a square-root covariance")
@@ -268,7 +271,7 @@ class RiskModel:
         if self._plan is not None:
             # Adding the bound on the expansion's dropped tail keeps both bounds certified.
             outside, inside = self._expectation(shifts, coefs) + self._expectation.truncation
-            return 1.0 - outside, inside
+            return 1.0 - outside - self._margin_lower, inside + self._margin_upper
         vanders, w = [], None
         for part, j in zip(self._joint, self._active):
             vals, w = part.points(shifts, coefs)
@@ -279,7 +282,7 @@ class RiskModel:
         inside = [v @ jnp.asarray(self.certificates[j].inside) for v, j in zip(vanders, self._active)]
         outside = [w @ (v @ jnp.asarray(self.certificates[j].outside)) for v, j in zip(vanders, self._active)]
         upper = jnp.minimum(w @ jnp.prod(jnp.stack(inside), axis=0), jnp.min(jnp.stack([w @ p for p in inside])))
-        return 1.0 - sum(outside), upper
+        return 1.0 - sum(outside) - self._margin_lower, upper + self._margin_upper
 
     def bounds_info(
         self, state: ArrayLike | None = None, sqrt_cov: ArrayLike | None = None
@@ -377,6 +380,27 @@ class RiskModel:
                 "high": self.workspace[1].tolist(),
             }
         return out
+
+
+_EPS = float(np.finfo(np.float64).eps)
+
+
+def _rounding_margin(size: float, degree: int) -> float:
+    r"""An outward margin for rounding in $\sum_k c_k m_k$, so a bound is never an ulp inside.
+
+    Each moment carries an error of a few $(k + 1)\,\varepsilon$ (the recurrence
+    and the quadrature sums, with $|T_k| \le 1$ and weights summing to one) and the
+    dot product adds $(d + 1)\,\varepsilon \sum_k |c_k|$; 64 covers both with room.
+    `size` is $\sum_k |c_k|$, or for a product of certificates the product of theirs
+    (a bound on the product's sup norm); the caller multiplies by the number of factors.
+    """
+    return 64.0 * (degree + 1) * _EPS * size
+
+
+def _clip(x: Array, lo, hi) -> Array:
+    # The value of clip, the derivative of the identity: at the workspace boundary the
+    # bound's gradient is the one-sided derivative from inside, not jnp.clip's half of it.
+    return x + jax.lax.stop_gradient(jnp.clip(x, lo, hi) - x)
 
 
 def _check_concrete(x, lo, hi, name, fix: str) -> None:

@@ -170,12 +170,6 @@ def test_degree_beyond_max_degree_names_the_limit(degree):
         RiskModel(problem({"x": D.uniform(-1, 1)}, [(x**2, 0.1, 0.5)]), degree)
 
 
-@pytest.mark.xfail(
-    strict=True,
-    reason="BUG: RiskModel checks the degree only when it asks for a certificate, so a problem "
-    "whose constraints all cover or miss their enclosure accepts any degree (momrisk_jax/_risk.py, "
-    "RiskModel.__init__: get_certificate is skipped for trivial constraints)",
-)
 def test_degree_beyond_max_degree_is_an_error_even_when_no_certificate_is_needed():
     with pytest.raises(MomriskError, match="MAX_DEGREE"):
         RiskModel(problem({"x": D.uniform(-1, 1)}, [(x**2, -1.0, 5.0)]), MAX_DEGREE + 1)
@@ -219,12 +213,6 @@ def test_two_dimensional_workspace_corners_against_quadrature():
         assert np.all(np.isfinite(np.asarray(g)))
 
 
-@pytest.mark.xfail(
-    strict=True,
-    reason="BUG: at the workspace boundary the gradient is halved: RiskModel._inputs clips the "
-    "state with jnp.clip, whose derivative at the clip bound is 0.5 (momrisk_jax/_risk.py, "
-    "'shifts = dict(zip(names, jnp.clip(s, lo, hi)))')",
-)
 def test_gradient_at_a_workspace_corner_is_the_derivative_from_inside():
     model = _corner_model()
     s, h = 1.0, 1e-6
@@ -312,12 +300,6 @@ def test_float32_input_with_x64_off_is_a_clear_error_never_a_float32_bound():
 # --- rounding at the last bit -----------------------------------------------------------
 
 
-@pytest.mark.xfail(
-    strict=True,
-    reason="BUG: the final sums 1 - c_bar.m and c.m carry no outward rounding margin, so a lower "
-    "bound can exceed a zero risk by a few ulps (1.1e-16 here) (momrisk_jax/_risk.py, "
-    "RiskModel._raw_bounds / bounds_info)",
-)
 @pytest.mark.parametrize("degree", [10, 40])
 def test_zero_width_interval_of_a_continuous_variable_has_lower_bound_zero(degree):
     # P(x = 0.3) = 0 exactly for x ~ U(0, 1).
@@ -325,11 +307,6 @@ def test_zero_width_interval_of_a_continuous_variable_has_lower_bound_zero(degre
     assert float(lower) <= 0.0
 
 
-@pytest.mark.xfail(
-    strict=True,
-    reason="BUG: no outward rounding margin on c.m: an upper bound falls 3.3e-16 below a risk of "
-    "exactly 1 (momrisk_jax/_risk.py, RiskModel._raw_bounds / bounds_info)",
-)
 def test_interval_holding_every_atom_has_upper_bound_one():
     # K = [min, max] of the atoms holds all of the mass, but the enclosure's margin
     # keeps K from covering it, so a certificate is used.
