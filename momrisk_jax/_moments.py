@@ -63,6 +63,9 @@ _TAIL = 1e-13
 # Up to this degree the moment recurrence is unrolled (see `_weighted_moments`);
 # compile time grows with it, to ~10 s at degree 400.
 _UNROLL = 128
+# Above this many grid shifts the state series (see `Expectation`) is not formed:
+# plan time and memory grow with it.
+_SERIES_GRID = 1 << 18
 
 
 def check_x64() -> None:
@@ -365,10 +368,6 @@ class MomentPlan:
             values = np.asarray(f(jnp.stack(mesh, axis=-1))).reshape(*(n + 1 for n in degrees), -1)
         tensor, truncation = _truncated_coefficients(values, degrees)
         return tensor, truncation, tuple((v, *r) for v, r in zip(names, ranges))
-
-
-# Above this many grid shifts the state series is not formed (plan time, memory).
-_SERIES_GRID = 1 << 18
 
 
 def _truncated_coefficients(values: np.ndarray, degrees: Sequence[int]) -> tuple[np.ndarray, float]:
