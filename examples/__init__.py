@@ -1,0 +1,1 @@
+"""Worked examples built on momrisk-jax (not part of the installed package)."""

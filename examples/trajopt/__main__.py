@@ -1,0 +1,29 @@
+"""`python -m examples.trajopt --out DIR [--quick]`: run the trajectory-optimisation example."""
+
+import jax
+
+# Certified bounds are float64 only; this is a program, so it sets the flag itself,
+# before anything creates an array.
+jax.config.update("jax_enable_x64", True)
+
+import argparse  # noqa: E402
+import dataclasses  # noqa: E402
+
+from .experiment import Config, run  # noqa: E402
+
+
+def main(argv=None) -> None:
+    parser = argparse.ArgumentParser(prog="python -m examples.trajopt", description=__doc__)
+    parser.add_argument("--out", default="trajopt_out", help="output directory (default: trajopt_out)")
+    parser.add_argument("--quick", action="store_true", help="a small instance (20 steps, degree 16)")
+    parser.add_argument("--mc-samples", type=int, help="Monte Carlo runs per trajectory (default 100000)")
+    parser.add_argument("--degree", type=int, help="certificate degree (default 20, quick 16)")
+    args = parser.parse_args(argv)
+    config = Config.quick() if args.quick else Config.full()
+    overrides = {"mc_samples": args.mc_samples, "degree": args.degree}
+    config = dataclasses.replace(config, **{k: v for k, v in overrides.items() if v is not None})
+    run(config, args.out)
+
+
+if __name__ == "__main__":
+    main()
