@@ -224,7 +224,7 @@ def test_state_outside_workspace(model, belief):
         belief.bounds(PATH[0], 2 * L_BOUND)
     lower, upper, ok = jax.jit(belief.bounds_info)(PATH[0], 2 * L_BOUND)
     assert (float(lower), float(upper), bool(ok)) == (0.0, 1.0, False)
-    g = jax.jit(jax.grad(lambda l: belief.upper(outside, l)))(2 * L_BOUND)
+    g = jax.jit(jax.grad(lambda l: belief.upper(PATH[0], l)))(2 * L_BOUND)
     assert np.all(np.isfinite(g))
 
 
