@@ -234,17 +234,16 @@ class RiskModel:
         are clipped into range, so all numbers stay finite, and flagged.
         """
         names = list(self.state_variables)
+        if sqrt_cov is not None and self.sqrt_cov_bound is None:
+            raise MomriskError("sqrt_cov: build the model with sqrt_cov_bound= to use a square-root covariance")
+        if not isinstance(state, jax.core.Tracer):
+            self.problem.validate_state(state)  # the CLI's checks and messages
         if not names:
-            if state is not None or sqrt_cov is not None:
-                raise MomriskError("state: this problem has no [state] table; call bounds() without a state")
             return {}, {}, jnp.asarray(True)
-        if state is None:
-            raise MomriskError(f"state: this problem needs a state for {names}")
         s = jnp.asarray(state, dtype=jnp.float64)
         if s.shape != (len(names),):
             raise MomriskError(f"state must have shape ({len(names)},) for {names}, got {s.shape}")
         lo, hi = self.workspace
-        _check_concrete(s, lo, hi, lambda i: f"state[{i}] ({names[i]})", "widen [state] low/high")
         ok = jnp.all((s >= lo) & (s <= hi))
         shifts = dict(zip(names, _clip(s, lo, hi)))
         coefs = {}
@@ -259,8 +258,6 @@ class RiskModel:
             ok = ok & jnp.all(jnp.abs(L) <= b)
             L = _clip(L, -b, b)
             coefs = {v: L[i, np.flatnonzero(b[i] > 0)] for i, v in enumerate(names)}
-        elif sqrt_cov is not None:
-            raise MomriskError("sqrt_cov: build the model with sqrt_cov_bound= to use a square-root covariance")
         return shifts, coefs, ok
 
     def _raw_bounds(self, shifts, coefs) -> tuple[Array, Array]:

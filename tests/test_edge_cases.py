@@ -226,7 +226,7 @@ def test_gradient_at_a_workspace_corner_is_the_derivative_from_inside():
 
 def test_state_outside_the_workspace_raises_eagerly_and_is_flagged_under_jit():
     model = _corner_model()
-    with pytest.raises(MomriskError, match=r"outside \[-1.0, 1.0\]"):
+    with pytest.raises(MomriskError, match=r"outside the workspace \[-1.0, 1.0\]"):
         model.bounds(np.array([1.5]))
     lo, hi, ok = jax.jit(model.bounds_info)(jnp.array([1.5]))
     assert (float(lo), float(hi), bool(ok)) == (0.0, 1.0, False)
