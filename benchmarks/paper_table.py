@@ -69,9 +69,19 @@ def main(argv=None) -> None:
             model = mr.RiskModel(problem, d, cache=cache)
             build = time.perf_counter() - t
             cert = model.certificates[0]
-            bounds = jax.jit(model.bounds)
-            lo, hi = (float(b) for b in bounds())
-            online = median_time(lambda: jax.block_until_ready(bounds()), repeat=5)
+            lo, hi = (float(b) for b in model.bounds())
+            # Online cost: the moments and the two dot products. The centre is an
+            # argument so XLA cannot fold the whole computation into a constant.
+            sc = model.scalings[0]
+            plan = mr.plan_moments(problem.constraints[0].polynomial, problem.variables, d)
+
+            def online_fn(c):
+                m = plan.moments(c, sc.halfwidth)
+                return 1.0 - cert.outside @ m, cert.inside @ m
+
+            online_fn = jax.jit(online_fn)
+            jax.block_until_ready(online_fn(sc.center))
+            online = median_time(lambda: jax.block_until_ready(online_fn(sc.center)), repeat=3)
             alo, ahi = (float(b) for b in mr.RiskModel(auto, d, cache=cache).bounds())
             paper = PAPER[name].get(d)
             rows.append(
@@ -83,7 +93,7 @@ def main(argv=None) -> None:
             print("  ", rows[-1], flush=True)
     print()
     head = ("problem", "d", "bounds (scaling none)", "bounds (auto)", "paper", "solve s (2 LPs)",
-            "max lift", "build s", "online ms", "Monte Carlo")
+            "max lift", "build s", "online ms (moments + bounds)", "Monte Carlo")
     print("| " + " | ".join(head) + " |")
     print("|" + "|".join("---" for _ in head) + "|")
     for r in rows:
