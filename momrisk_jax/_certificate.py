@@ -47,7 +47,7 @@ MAX_DEGREE = 400
 """The highest certificate degree. Beyond it Chebyshev moments of a measure are no
 longer resolved in float64 and the LP's cost grows past interactive use."""
 
-FORMULATION_VERSION = "2"
+FORMULATION_VERSION = "3"
 """Version of the offline solve. Bump it whenever the solve changes, so cached
 certificates from the old solve are no longer found."""
 
@@ -89,7 +89,7 @@ def _check_float(value: Any, name: str) -> float:
         raise MomriskError(f"{name} must be a real number, got {value!r}")
     try:
         x = float(value)
-    except (TypeError, ValueError):
+    except (TypeError, ValueError, OverflowError):
         raise MomriskError(f"{name} must be a real number, got {value!r}") from None
     if not math.isfinite(x):
         raise MomriskError(f"{name} must be finite, got {x!r}")
@@ -124,7 +124,7 @@ def _check_request(lower: Any, upper: Any, degree: Any, formulation: Any) -> tup
 def _check_coefficients(coeffs: Any, name: str) -> np.ndarray:
     try:
         c = np.array(coeffs, dtype=np.float64)
-    except (TypeError, ValueError):
+    except (TypeError, ValueError, OverflowError):
         raise MomriskError(f"{name} must be a 1-D array of Chebyshev coefficients, got {coeffs!r}") from None
     if c.ndim != 1 or c.size == 0:
         raise MomriskError(f"{name} must be a non-empty 1-D array of Chebyshev coefficients, got shape {c.shape}")
@@ -169,10 +169,11 @@ def _evaluation_margin(c: np.ndarray) -> float:
 
     Clenshaw's recurrence has forward error about $(d+1)\,\epsilon \sum_k |c_k|$
     where $d$ is the degree; the factor 4 covers the few roundings of each step.
-    (The worst case over all $t$ is $O(d^2)$ larger; it is not attained by the
-    certificates, and `tests/test_certificate.py` checks the margin against
-    extended-precision evaluation.) A constant is evaluated exactly: margin 0, so
-    the closed-form certificates $p = 0$ and $p = 1$ verify as they are.
+    (A worst-case bound over all $t$ is $O(d)$ larger, near $t = \pm 1$; actual
+    errors are far below either, and `tests/test_certificate.py` checks this margin
+    against extended-precision evaluation up to $d = 400$.) A constant is
+    evaluated exactly: margin 0, so the closed-form certificates $p = 0$ and
+    $p = 1$ verify as they are.
     """
     nonzero = np.flatnonzero(c)
     degree = int(nonzero[-1]) if nonzero.size else 0

@@ -38,6 +38,7 @@ into linear equations on the Chebyshev coefficients.
 from __future__ import annotations
 
 import functools
+import itertools
 import platform
 import time
 import warnings
@@ -71,6 +72,8 @@ _GAP = 1e-9
 # finishes the job), the SDP has to be as accurate as it will go.
 _CLARABEL = {"tol_gap_abs": 1e-9, "tol_gap_rel": 1e-9, "tol_feas": 1e-9, "max_iter": 400}
 
+# Node sets Newton's method tries from one LP solution before the exchange goes on.
+_TRIES = 12
 # Pieces no longer than this count as points for Newton's method.
 _SHORT = 1e-9
 
@@ -296,17 +299,69 @@ def _newton_polish(
     pieces: list[_Piece],
     weights: np.ndarray,
 ) -> np.ndarray | None:
-    """Solve the KKT system from the LP's contact points; `None` if that fails.
+    r"""Solve the KKT system from the LP's contact points; `None` if that fails.
 
-    The LP's contact points can be one too many: a node whose multiplier comes out
-    negative, or that Newton's method drives into the end of its piece (where an
-    end node already is), is not a contact point of the optimum. It is dropped and
-    the system solved again.
+    The LP's contact points tend to be too many near the ends of the pieces, where
+    its grid is dense: an end node (at $\pm 1$ above all) and an interior node next
+    to it where the optimum has one of them or neither. The *index* of a node set
+    (1 per end node, 2 per interior node: the conditions it puts on $p$) is $d + 1$
+    or $d + 2$ at the optimum, so an excess is trimmed first, trying the cheapest
+    removals near the ends. Within a try, a node whose multiplier comes out negative, or
+    that Newton's method drives out of its piece, is dropped and the system solved
+    again.
     """
     nodes = _contact_points(c, dual, grid, owner, pieces)
     if nodes is None:
         return None
+    for t, bound, piece, lam in _trimmed(nodes, c.size)[:_TRIES]:
+        solved = _newton_dropping(c, t, bound, piece, lam, pieces, weights)
+        # A node set missing a contact point gives an optimum of a smaller problem,
+        # infeasible for this one: screened here (cheaply), checked exactly later.
+        if solved is not None and _rough_shortfall(solved, pieces) <= 1e-10:
+            return solved
+    return None
+
+
+def _rough_shortfall(c: np.ndarray, pieces: list[_Piece]) -> float:
+    """How far p falls below its bounds at its local minima on a fine grid and the ends of the pieces."""
+    t = np.concatenate([_local_minima(c), [x for a, b, _ in pieces for x in (a, b)]])
+    bounds = np.array([pieces[i][2] for i in _pieces_of(t, pieces)])
+    return float(np.max(bounds - C.chebval(t, c)))
+
+
+def _index(piece: np.ndarray) -> int:
+    return int(np.sum(np.where(piece >= 0, 2, 1)))
+
+
+def _trimmed(nodes, n):
+    """Node sets to try: `nodes` if its index is at most `n + 1`, else ways to trim it, cheapest first.
+
+    Optima have index $d + 1$ or $d + 2$ (`n` or `n + 1`). Removable are the end
+    nodes and, for each end node, the interior node nearest to it; at most three
+    at a time, ordered by the multiplier mass they take away.
+    """
     t, bound, piece, lam = nodes
+    if _index(piece) <= n + 1:
+        return [nodes]
+    ends = np.flatnonzero(piece < 0)
+    interior = np.flatnonzero(piece >= 0)
+    removable = set(ends.tolist())
+    if interior.size:
+        removable |= {int(interior[np.argmin(np.abs(t[interior] - t[e]))]) for e in ends}
+    options = []
+    for size in (1, 2, 3):
+        for drop in itertools.combinations(sorted(removable), size):
+            if _index(piece) - _index(piece[list(drop)]) in (n, n + 1):
+                options.append((float(np.sum(lam[list(drop)])), drop))
+    out = []
+    for _, drop in sorted(options):
+        keep = np.setdiff1d(np.arange(t.size), drop)
+        out.append((t[keep], bound[keep], piece[keep], lam[keep]))
+    return out + [nodes]
+
+
+def _newton_dropping(c, t, bound, piece, lam, pieces, weights):
+    """`_newton`, dropping a node with a negative multiplier or that leaves its piece, up to 4 times."""
     for _ in range(4):
         c_new, lam_new, t_new, blocked = _newton(c, t, bound, piece, lam, pieces, weights)
         if blocked is not None:
@@ -329,9 +384,12 @@ def _contact_points(c, dual, grid, owner, pieces):
     Candidates are the ends of each piece and the local minima of $p$ inside it.
     Each grid point's multiplier goes to the nearest candidate of its piece (a dip
     of $p$ between two grid points shares out the two points' multipliers); the
-    candidates that collect a share of the total mass are the nodes. This only
-    proposes a starting point for Newton's method, so the local minima come from a
-    fine grid (rigour is `exact_minimum`'s job, afterwards).
+    candidates that collect a share of the total mass are the nodes, with that
+    mass as $\lambda$ and, inside a piece, its centre of mass as position: the
+    discrete rule then keeps the first moment of the LP's, and starts Newton's
+    method closer than the minimum of $p$ would. This only proposes a starting
+    point, so the local minima come from a fine grid (rigour is `exact_minimum`'s
+    job, afterwards).
 
     **Returns:** `(t, bound, piece, lam)` arrays, or `None` when there are none.
     """
@@ -345,16 +403,18 @@ def _contact_points(c, dual, grid, owner, pieces):
         piece += [i] * (len(ends) + minima.size)
         interior += [False] * len(ends) + [True] * minima.size
     t, piece, interior = np.array(t), np.array(piece), np.array(interior)
-    mass = np.zeros(t.size)
+    mass, moment = np.zeros(t.size), np.zeros(t.size)
     for i in range(len(pieces)):
         mine = np.flatnonzero(piece == i)
         points = np.flatnonzero(owner == i)
         if points.size:
             nearest = mine[np.argmin(np.abs(grid[points, None] - t[None, mine]), axis=1)]
             np.add.at(mass, nearest, dual[points])
+            np.add.at(moment, nearest, dual[points] * grid[points])
     active = mass > 1e-6 * mass.max() if mass.max() > 0.0 else np.zeros(t.size, bool)
     if not active.any():
         return None
+    t = np.where(interior, moment / np.where(active, mass, 1.0), t)
     t, piece, lam = t[active], piece[active], mass[active]
     bound = np.array([pieces[i][2] for i in piece])
     # Interior nodes move with Newton's method; ends stay put and are coded -1 - piece.
@@ -428,6 +488,14 @@ def _newton(c, t, bound, piece, lam, pieces, weights, iterations=30):
         alpha = min(1.0, 0.9 * float(np.min(room, initial=np.inf)))
         if alpha < 1e-3:
             return None, None, None, int(moving[np.argmin(room)])
+        # Far from the solution a step may swap nodes; no node moves by more than a
+        # third of the distance to its nearest neighbour.
+        ordered = np.sort(t)
+        gap = np.diff(ordered)
+        near = np.minimum(np.concatenate([[np.inf], gap]), np.concatenate([gap, [np.inf]]))
+        reach = near[np.searchsorted(ordered, t[moving])] / 3.0
+        with np.errstate(divide="ignore", invalid="ignore"):
+            alpha = min(alpha, float(np.min(np.where(dt != 0, reach / np.abs(dt), np.inf), initial=np.inf)))
         c = c + alpha * step[:n]
         lam = lam + alpha * step[n : n + m]
         t[moving] += alpha * dt

@@ -111,6 +111,22 @@ def test_missing_offline_extra(tmp_path, monkeypatch):
         get_certificate(*K, 6, cache=cache)
 
 
+def test_runtime_does_not_import_cvxpy(tmp_path):
+    import subprocess
+
+    code = (
+        "import sys, momrisk_jax, momrisk_jax._certificate as m; "
+        "c = m.get_certificate(-0.1, 0.2, 5, cache=m.CertificateCache(sys.argv[1]), solve=False); "
+        "assert 'cvxpy' not in sys.modules and 'offline' not in sys.modules, sorted(sys.modules); print(c.degree)"
+    )
+    get_certificate(*K, 5, cache=CertificateCache(tmp_path))  # warm the cache here
+    root = os.path.dirname(os.path.dirname(os.path.abspath(__file__)))
+    env = {**os.environ, "PYTHONPATH": root}
+    out = subprocess.run([sys.executable, "-c", code, str(tmp_path)], capture_output=True, text=True, env=env, timeout=120)
+    assert out.returncode == 0, out.stderr
+    assert out.stdout.strip() == "5"
+
+
 # --- damaged entries ----------------------------------------------------------------
 
 
