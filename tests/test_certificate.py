@@ -337,3 +337,27 @@ def test_bad_formulation_and_solver():
 
 def test_numpy_integer_degree_is_fine():
     assert fit_certificate(-0.5, 0.5, np.int64(4)).degree == 4
+
+
+# --- solver failures ----------------------------------------------------------------
+
+
+def test_solver_failure_is_a_solver_error(monkeypatch):
+    import cvxpy as cp
+
+    from momrisk_jax._errors import SolverError
+
+    def infeasible(self, *args, **kwargs):
+        self._status = "infeasible"
+
+    monkeypatch.setattr(cp.Problem, "solve", infeasible)
+    monkeypatch.setattr(cp.Problem, "status", property(lambda self: self._status))
+    with pytest.raises(SolverError, match="infeasible"):
+        fit_certificate(-0.1, 0.2, 6)
+
+    def crash(self, *args, **kwargs):
+        raise cp.error.SolverError("numerical trouble")
+
+    monkeypatch.setattr(cp.Problem, "solve", crash)
+    with pytest.raises(SolverError, match="numerical trouble"):
+        fit_certificate(-0.1, 0.2, 6, formulation="sos")
