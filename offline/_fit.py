@@ -305,10 +305,11 @@ def _newton_polish(
     its grid is dense: an end node (at $\pm 1$ above all) and an interior node next
     to it where the optimum has one of them or neither. The *index* of a node set
     (1 per end node, 2 per interior node: the conditions it puts on $p$) is $d + 1$
-    or $d + 2$ at the optimum, so an excess is trimmed first, trying the cheapest
-    removals near the ends. Within a try, a node whose multiplier comes out negative, or
-    that Newton's method drives out of its piece, is dropped and the system solved
-    again.
+    or $d + 2$ at the optima met in practice, so an excess is trimmed first, trying
+    the cheapest removals near the ends. Within a try, a node whose multiplier
+    comes out negative, or that Newton's method drives out of its piece, is dropped
+    and the system solved again. Whatever fails here only costs another exchange
+    round: nothing is accepted without the exact check.
     """
     nodes = _contact_points(c, dual, grid, owner, pieces)
     if nodes is None:
@@ -336,7 +337,7 @@ def _index(piece: np.ndarray) -> int:
 def _trimmed(nodes, n):
     """Node sets to try: `nodes` if its index is at most `n + 1`, else ways to trim it, cheapest first.
 
-    Optima have index $d + 1$ or $d + 2$ (`n` or `n + 1`). Removable are the end
+    Optima met in practice have index $d + 1$ or $d + 2$ (`n` or `n + 1`). Removable are the end
     nodes and, for each end node, the interior node nearest to it; at most three
     at a time, ordered by the multiplier mass they take away.
     """
