@@ -47,7 +47,7 @@ MAX_DEGREE = 400
 """The highest certificate degree. Beyond it Chebyshev moments of a measure are no
 longer resolved in float64 and the LP's cost grows past interactive use."""
 
-FORMULATION_VERSION = "3"
+FORMULATION_VERSION = "4"
 """Version of the offline solve. Bump it whenever the solve changes, so cached
 certificates from the old solve are no longer found."""
 
@@ -167,11 +167,13 @@ def integral_weights(degree: int) -> np.ndarray:
 def _evaluation_margin(c: np.ndarray) -> float:
     r"""A bound on the rounding error of `chebval(t, c)` for $t \in [-1, 1]$.
 
-    Clenshaw's recurrence has forward error about $(d+1)\,\epsilon \sum_k |c_k|$
-    where $d$ is the degree; the factor 4 covers the few roundings of each step.
-    (A worst-case bound over all $t$ is $O(d)$ larger, near $t = \pm 1$; actual
-    errors are far below either, and `tests/test_certificate.py` checks this margin
-    against extended-precision evaluation up to $d = 400$.) A constant is
+    Clenshaw's recurrence has a typical forward error of $(d+1)\,\epsilon \sum_k |c_k|$
+    where $d$ is the degree, and a worst case over $t \in [-1, 1]$ that is $O(d)$
+    larger, near $t = \pm 1$. The margin takes the worst case,
+    $4 (d+1)^2 \epsilon \sum_k |c_k|$: certified means certified, and even at
+    $d = 400$ it is about $10^{-9}$, invisible in a risk bound. (Actual errors are
+    far below it; `tests/test_certificate.py` checks it against extended-precision
+    evaluation up to $d = 400$.) A constant is
     evaluated exactly: margin 0, so the closed-form certificates $p = 0$ and
     $p = 1$ verify as they are.
     """
@@ -179,7 +181,7 @@ def _evaluation_margin(c: np.ndarray) -> float:
     degree = int(nonzero[-1]) if nonzero.size else 0
     if degree == 0:
         return 0.0
-    return 4.0 * (degree + 1) * _EPS * float(np.sum(np.abs(c)))
+    return 4.0 * (degree + 1) ** 2 * _EPS * float(np.sum(np.abs(c)))
 
 
 def _critical_points(c: np.ndarray) -> np.ndarray:
@@ -219,7 +221,7 @@ def exact_minimum(coeffs: Any, a: float, b: float) -> float:
     The minimum is attained at $a$, $b$ or a root of $p'$ inside: all roots of
     $p'$ (`chebroots` of `chebder`, real parts, clipped into $[a, b]$, polished by
     Newton's method on $p'$) and both ends are evaluated, and a bound on the
-    evaluation's rounding error, $4 (d+1)\,\epsilon \sum_k |c_k|$, is subtracted.
+    evaluation's rounding error, $4 (d+1)^2 \epsilon \sum_k |c_k|$, is subtracted.
     No grid is involved, so no narrow dip can be missed.
 
     **Arguments:**
