@@ -393,7 +393,9 @@ def _integrate_2d(polys, dists, cont, fixed):
     points = points[(points > 0.0) & (points < 1.0)]
 
     def f(u):
-        return prob_1d(_conditioned(polys, inner, {**fixed, outer: float(od.ppf(u))}), dists[inner])
+        # Keep off the ends, where the normal's quantile is infinite (measure zero).
+        x = float(od.ppf(min(max(u, 1e-300), 1.0 - 2.0**-53)))
+        return prob_1d(_conditioned(polys, inner, {**fixed, outer: x}), dists[inner])
 
     return scipy.integrate.quad_vec(f, 0.0, 1.0, epsabs=1e-9, epsrel=0.0, limit=4000, points=points)
 
@@ -783,6 +785,7 @@ class Result:
     error: str | None = None  # "Type: message"
     invalid: str | None = None
     truth_disagrees: bool = False
+    truth_error: str | None = None  # the campaign's own truth failed (counted apart)
 
 
 def check_bounds(lower: float, upper: float, t: dict) -> str | None:
@@ -834,8 +837,13 @@ def run_case(case: Case, cache=None, jit: bool = True, timing=None) -> list[Resu
         finally:
             timing["bounds"] += time.perf_counter() - t0
         t0 = time.perf_counter()
-        r.truth, r.check = case_truths(case, r.evaluation)
-        timing["truth"] += time.perf_counter() - t0
+        try:
+            r.truth, r.check = case_truths(case, r.evaluation)
+        except Exception as e:  # noqa: BLE001 - a bug of the campaign, not of the library
+            r.truth_error = f"{type(e).__name__}: {e}"
+            continue
+        finally:
+            timing["truth"] += time.perf_counter() - t0
         t, c = r.truth, r.check
         if c is not None and (c["strict"] > t["loose"] + t["tol"] or c["loose"] < t["strict"] - t["tol"]):
             # The truth and its cross-check disagree: judge against what both allow.
@@ -892,10 +900,11 @@ def main(argv=None) -> int:
         timing.update(t)
         results.extend(rs)
         for r in rs:
-            if r.invalid or r.error or r.truth_disagrees or args.verbose:
-                tag = "INVALID" if r.invalid else "ERROR" if r.error else "TRUTH?" if r.truth_disagrees else "ok"
+            if r.invalid or r.error or r.truth_disagrees or r.truth_error or args.verbose:
+                tag = ("INVALID" if r.invalid else "ERROR" if r.error else "TRUTH?" if r.truth_disagrees
+                       else "TRUTH-ERROR" if r.truth_error else "ok")
                 print(f"{tag} {case.describe()} eval {r.evaluation}: ({r.lower}, {r.upper}) "
-                      f"truth {r.truth} check {r.check} {r.invalid or r.error or ''} "
+                      f"truth {r.truth} check {r.check} {r.invalid or r.error or r.truth_error or ''} "
                       f"[{elapsed:.2f}s]", flush=True)
         if (i + 1) % 100 == 0:
             print(f"... {i + 1} problems, {len(results)} evaluations, {time.perf_counter() - start:.0f} s", flush=True)
@@ -918,7 +927,7 @@ def main(argv=None) -> int:
 
 
 def summarise(results: list[Result], wall: float) -> dict:
-    done = [r for r in results if r.error is None]
+    done = [r for r in results if r.error is None and r.truth_error is None]
     widths = [r.upper - r.lower for r in done]
     errors = collections.Counter(r.error.split(":", 1)[0] for r in results if r.error)
     messages = collections.Counter(r.error[:90] for r in results if r.error)
@@ -932,6 +941,7 @@ def summarise(results: list[Result], wall: float) -> dict:
         "errors": dict(errors),
         "error_messages": dict(messages.most_common(10)),
         "truth_cross_check_failures": sum(r.truth_disagrees for r in results),
+        "truth_errors": sum(r.truth_error is not None for r in results),
         "median_width": float(np.median(widths)) if widths else None,
         "width_quartiles": [float(q) for q in np.percentile(widths, [25, 75])] if widths else None,
         "truth_methods": dict(methods),
@@ -954,7 +964,8 @@ def format_summary(s: dict) -> str:
     for m, k in s["error_messages"].items():
         lines.append(f"    {k:4d} x {m}")
     lines += [
-        f"truth cross-checks  {s['truth_cross_check_failures']} disagreements (1-D/2-D truth vs 100k MC)",
+        f"truth cross-checks  {s['truth_cross_check_failures']} disagreements (1-D/2-D truth vs 100k MC), "
+        f"{s['truth_errors']} truth failures",
         f"median width        {s['median_width']}  (quartiles {s['width_quartiles']})",
         f"truth methods       {s['truth_methods']}",
         f"distributions       {s['distribution_kinds']}",

@@ -125,6 +125,7 @@ def test_random_problem_bounds_bracket_the_truth(index):
     for r in run_case(case):
         where = f"{case.describe()} evaluation {r.evaluation}"
         assert r.error is None, f"{where}: {r.error}"
+        assert r.truth_error is None, f"{where}: the truth failed: {r.truth_error}"
         assert r.invalid is None, f"{where}: {r.invalid}"
         # The truth agrees with its own Monte Carlo cross-check (tests the truth, too).
         assert not r.truth_disagrees, f"{where}: truth {r.truth} vs check {r.check}"
