@@ -417,6 +417,27 @@ def _from_document(doc: dict) -> Problem:
     )
 
 
+# A problem file is a few dozen lines; these limits only stop adversarial input
+# before tomllib, whose time grows quadratically with the depth of a dotted key.
+_MAX_TOML_CHARS = 10_000_000
+_MAX_KEY_DEPTH = 64
+
+
+def _check_toml_size(text: str, source: str) -> None:
+    if len(text) > _MAX_TOML_CHARS:
+        raise MomriskError(f"{source}: the file has {len(text)} characters, more than the {_MAX_TOML_CHARS} allowed")
+    for number, line in enumerate(text.splitlines(), 1):
+        stripped = line.lstrip()
+        # The key of `key = value`, or a table header: values (numbers) hold dots too.
+        key = stripped if stripped.startswith("[") else stripped.split("=", 1)[0]
+        # A line of an array of numbers (a comma list) is no key, however many dots.
+        if "," not in key and key.count(".") > _MAX_KEY_DEPTH:
+            raise MomriskError(
+                f"{source}: line {number}: a key nested more than {_MAX_KEY_DEPTH} levels deep; "
+                "problem files use at most [variables.NAME]"
+            )
+
+
 def parse_problem(text: str, *, source: str = "<string>") -> Problem:
     """Read a problem from the text of a TOML file.
 
@@ -429,10 +450,14 @@ def parse_problem(text: str, *, source: str = "<string>") -> Problem:
 
     **Raises:** `MomriskError` naming the source and the field.
     """
+    _check_toml_size(text, source)
     try:
         doc = tomllib.loads(text)
     except tomllib.TOMLDecodeError as e:
         raise MomriskError(f"{source}: invalid TOML: {e}") from None
+    except RecursionError:
+        # tomllib parses nested arrays and inline tables recursively.
+        raise MomriskError(f"{source}: invalid TOML: arrays or tables nested too deeply") from None
     try:
         return _from_document(doc)
     except MomriskError as e:

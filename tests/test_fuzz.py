@@ -256,12 +256,6 @@ def test_adversarial_documents_are_momrisk_errors(text):
     assert isinstance(parses_or_refuses(parse_problem, text), MomriskError)
 
 
-@pytest.mark.xfail(
-    strict=True,
-    reason="BUG: parse_problem passes deeply nested TOML to tomllib, whose recursive parser raises "
-    "RecursionError (not a MomriskError; the CLI exits 1 with 'internal error') "
-    "(momrisk_jax/_problem.py, parse_problem: only tomllib.TOMLDecodeError is caught)",
-)
 @pytest.mark.parametrize("text", ["a = " + "[" * 10_000 + "]" * 10_000, "a = " + "{b = " * 3000 + "1" + "}" * 3000])
 def test_deeply_nested_toml_is_a_momrisk_error(text):
     assert isinstance(parses_or_refuses(parse_problem, text), MomriskError)
@@ -278,12 +272,6 @@ except MomriskError:
 """
 
 
-@pytest.mark.xfail(
-    strict=True,
-    reason="BUG: parse_problem has no size or depth limit before tomllib, which takes time "
-    "quadratic in the depth of dotted keys: an 80 kB file of 'a.a.a...= 1' takes over a minute, "
-    "a 200 kB one several (momrisk_jax/_problem.py, parse_problem / load_problem)",
-)
 def test_long_dotted_key_does_not_hang():
     # In a subprocess, so that the hang can be cut off.
     try:
