@@ -81,7 +81,11 @@ def main(argv=None) -> None:
 
             online_fn = jax.jit(online_fn)
             jax.block_until_ready(online_fn(sc.center))
-            online = median_time(lambda: jax.block_until_ready(online_fn(sc.center)), repeat=3)
+            t = time.perf_counter()
+            jax.block_until_ready(online_fn(sc.center))
+            online = time.perf_counter() - t
+            if online < 1.0:  # repeat only where it is cheap (Example 2 at d = 200 takes minutes)
+                online = median_time(lambda: jax.block_until_ready(online_fn(sc.center)), repeat=5)
             alo, ahi = (float(b) for b in mr.RiskModel(auto, d, cache=cache).bounds())
             paper = PAPER[name].get(d)
             rows.append(

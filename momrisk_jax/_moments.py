@@ -63,6 +63,10 @@ _TAIL = 1e-13
 # Up to this degree the moment recurrence is unrolled (see `_weighted_moments`);
 # compile time grows with it, to ~10 s at degree 400.
 _UNROLL = 128
+# ... and only for measures up to this many points: on large arrays the unrolled
+# sums re-read every T_k once more, and one matrix product (`chebyshev_moments`)
+# is several times faster (Example 2, d = 48: 2.0 s against 0.6 s).
+_UNROLL_POINTS = 1 << 13
 # Above this many grid shifts the state series (see `Expectation`) is not formed:
 # plan time and memory grow with it.
 _SERIES_GRID = 1 << 18
@@ -87,7 +91,7 @@ def _weighted_moments(z: Float[Array, " n"], w: Float[Array, " n"], degree: int)
     slower than these fused multiply-and-sum steps, and so is a `scan`. Unrolling
     costs compile time, so large degrees keep the `scan` of `chebyshev_moments`.
     """
-    if degree > _UNROLL:
+    if degree > _UNROLL or jnp.size(z) > _UNROLL_POINTS:
         return chebyshev_moments(z, w, degree)
     z, w = jnp.asarray(z), jnp.asarray(w)
     t_prev, t = jnp.ones_like(z), z
