@@ -315,3 +315,30 @@ def test_interval_holding_every_atom_has_upper_bound_one():
     model = RiskModel(problem({"x": D.discrete(values, weights)}, [(x, values[0], values[-1])]), 20)
     assert model.scalings[0].trivial is None
     assert float(model.bounds()[1]) >= 1.0
+
+
+# --- memory ---------------------------------------------------------------------------------
+
+
+@pytest.mark.xfail(
+    strict=True,
+    raises=jax.errors.JaxRuntimeError,
+    reason="BUG (since c322529): building this model asks XLA for 26 GB (RESOURCE_EXHAUSTED). "
+    "MomentPlan.expectation -> _state_series maps `nodal` over the 401 grid shifts with "
+    "lax.map(batch_size=4096), i.e. all at once, and _weighted_moments now takes the "
+    "chebyshev_moments (N x (d+1) Vandermonde) path for N = 201^2 > _UNROLL_POINTS nodes: "
+    "401 * 40401 * 101 * 8 bytes * 2 (momrisk_jax/_moments.py)",
+)
+def test_state_dependent_model_of_degree_100_builds_in_bounded_memory():
+    from tests.campaign import TruthDist, substitute, truth
+
+    state = StateSpec(("x1",), np.array([0.0]), np.array([1.0]))
+    p1, p2 = Polynomial.variable("x1"), Polynomial.variable("x2")
+    model = RiskModel(
+        problem({"x1": D.uniform(-0.1, 0.1), "x2": D.uniform(0.0, 1.0)}, [(p1**4 + p1 * p2**4, 0.1, 0.5)], state), 100
+    )
+    # The truth at s = 0.5: q(w, x2) = (0.5 + w)^4 + (0.5 + w) x2^4.
+    terms = [(1.0, {"x1": 4}), (1.0, {"x1": 1, "x2": 4})]
+    q = substitute(terms, ["x1", "x2"], {"x1": (0.5, {"x1": 1.0}), "x2": (0.0, {"x2": 1.0})}, ["x1", "x2"])
+    t = truth([(q, 0.1, 0.5, 0.0)], [TruthDist("uniform", -0.1, 0.1), TruthDist("uniform", 0.0, 1.0)], 0)
+    brackets(model.bounds(np.array([0.5])), t["strict"], tol=t["tol"])
