@@ -23,20 +23,11 @@ import scipy.linalg
 import scipy.special
 import scipy.stats
 
-from ._errors import MomriskError
-
-
-def _finite(name: str, value) -> float:
-    if isinstance(value, bool) or not isinstance(value, (int, float, np.floating, np.integer)):
-        raise MomriskError(f"{name} must be a number, got {value!r}")
-    value = float(value)
-    if not math.isfinite(value):
-        raise MomriskError(f"{name} must be finite, got {value!r}")
-    return value
+from ._errors import MomriskError, finite_number
 
 
 def _interval(low, high) -> tuple[float, float]:
-    low, high = _finite("low", low), _finite("high", high)
+    low, high = finite_number(low, "low"), finite_number(high, "high")
     if not low < high:
         raise MomriskError(
             f"low must be < high (got low={low!r}, high={high!r}); "
@@ -257,7 +248,7 @@ def uniform(low, high) -> Uniform:
 
 def beta(a, b, low=0.0, high=1.0) -> Beta:
     """The Beta(a, b) distribution mapped affinely onto `[low, high]`."""
-    a, b = _finite("a", a), _finite("b", b)
+    a, b = finite_number(a, "a"), finite_number(b, "b")
     for name, v in (("a", a), ("b", b)):
         if v <= 0:
             raise MomriskError(f"{name} must be > 0 (a Beta shape parameter), got {v!r}")
@@ -266,7 +257,7 @@ def beta(a, b, low=0.0, high=1.0) -> Beta:
 
 def truncated_normal(mean, std, low, high) -> TruncatedNormal:
     """The normal distribution N(mean, std^2) conditioned on `[low, high]`."""
-    mean, std = _finite("mean", mean), _finite("std", std)
+    mean, std = finite_number(mean, "mean"), finite_number(std, "std")
     if std <= 0:
         raise MomriskError(f"std must be > 0, got {std!r}")
     low, high = _interval(low, high)

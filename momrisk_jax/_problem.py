@@ -45,7 +45,7 @@ import numpy as np
 
 from . import _distributions
 from ._distributions import Distribution
-from ._errors import MomriskError
+from ._errors import MomriskError, finite_number
 from ._polynomial import Polynomial, _check_name, parse_polynomial
 
 SCALINGS = ("auto", "none")
@@ -156,20 +156,10 @@ class Problem:
 # ---------------------------------------------------------------------------------
 
 
-def _number(value, where: str) -> float:
-    # bool is an int in Python, but `lower = true` is a mistake, not 1.0.
-    if isinstance(value, bool) or not isinstance(value, (int, float, np.integer, np.floating)):
-        raise MomriskError(f"{where} must be a number, got {value!r}")
-    value = float(value)
-    if not math.isfinite(value):
-        raise MomriskError(f"{where} must be finite, got {value}")
-    return value
-
-
 def _numbers(value, where: str) -> list[float]:
     if isinstance(value, (str, bytes)) or not isinstance(value, (Sequence, np.ndarray)):
         raise MomriskError(f"{where} must be a list of numbers, got {value!r}")
-    return [_number(v, f"{where}[{i}]") for i, v in enumerate(value)]
+    return [finite_number(v, f"{where}[{i}]") for i, v in enumerate(value)]
 
 
 def _polynomial(value, where: str) -> Polynomial:
@@ -188,7 +178,7 @@ def _constraint(c, where: str) -> Constraint:
     if not isinstance(c, Constraint):
         raise MomriskError(f"{where} must be a Constraint(polynomial, lower, upper), got {type(c).__name__}")
     poly = _polynomial(c.polynomial, f"{where}.polynomial")
-    lower, upper = _number(c.lower, f"{where}.lower"), _number(c.upper, f"{where}.upper")
+    lower, upper = finite_number(c.lower, f"{where}.lower"), finite_number(c.upper, f"{where}.upper")
     if lower > upper:
         raise MomriskError(
             f"{where}: empty interval, lower must be <= upper (got lower = {lower}, upper = {upper})"
@@ -364,7 +354,7 @@ def _distribution(name: str, table: dict) -> Distribution:
     _check_keys(table, ("distribution",) + required + optional, f"in [{path}]")
     _require(table, required, path, f"a {kind} distribution")
     params = {
-        key: (_numbers if key in _LIST_PARAMETERS else _number)(table[key], f"{path}.{key}")
+        key: (_numbers if key in _LIST_PARAMETERS else finite_number)(table[key], f"{path}.{key}")
         for key in required + optional
         if key in table
     }
