@@ -368,7 +368,11 @@ class MomentPlan:
         grids = [c + h * lobatto_compression(n)[0] for (c, h), n in zip(ranges, degrees)]
         mesh = [g.ravel() for g in np.meshgrid(*grids, indexing="ij")]
         with jax.ensure_compile_time_eval():
-            f = jax.jit(lambda s: jax.lax.map(lambda t: nodal(dict(zip(names, t))), s, batch_size=4096))
+            # Each shift holds its groups' quadratures, up to (nodes x (order + 1)) floats
+            # on the matrix path: size the batch so a batch stays near 2^24 floats.
+            per_shift = sum(p.size * (plan.degree + 1) for plan in nodal.groups for p in plan.parts)
+            batch = max(1, min(4096, (1 << 24) // max(1, per_shift)))
+            f = jax.jit(lambda s: jax.lax.map(lambda t: nodal(dict(zip(names, t))), s, batch_size=batch))
             values = np.asarray(f(jnp.stack(mesh, axis=-1))).reshape(*(n + 1 for n in degrees), -1)
         tensor, truncation = _truncated_coefficients(values, degrees)
         return tensor, truncation, tuple((v, *r) for v, r in zip(names, ranges))

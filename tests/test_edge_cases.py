@@ -320,15 +320,6 @@ def test_interval_holding_every_atom_has_upper_bound_one():
 # --- memory ---------------------------------------------------------------------------------
 
 
-@pytest.mark.xfail(
-    strict=True,
-    raises=jax.errors.JaxRuntimeError,
-    reason="BUG (since c322529): building this model asks XLA for 26 GB (RESOURCE_EXHAUSTED). "
-    "MomentPlan.expectation -> _state_series maps `nodal` over the 401 grid shifts with "
-    "lax.map(batch_size=4096), i.e. all at once, and _weighted_moments now takes the "
-    "chebyshev_moments (N x (d+1) Vandermonde) path for N = 201^2 > _UNROLL_POINTS nodes: "
-    "401 * 40401 * 101 * 8 bytes * 2 (momrisk_jax/_moments.py)",
-)
 def test_state_dependent_model_of_degree_100_builds_in_bounded_memory():
     from tests.campaign import TruthDist, substitute, truth
 
