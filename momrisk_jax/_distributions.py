@@ -14,7 +14,6 @@ from __future__ import annotations
 
 import abc
 import dataclasses
-import math
 
 import jax
 import jax.numpy as jnp

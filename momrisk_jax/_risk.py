@@ -31,7 +31,6 @@ from __future__ import annotations
 
 import dataclasses
 import math
-from collections.abc import Mapping, Sequence
 
 import jax
 import jax.numpy as jnp
@@ -41,10 +40,9 @@ from jaxtyping import Array, ArrayLike, Bool, Float
 
 from ._certificate import Certificate, _check_degree, get_certificate
 from ._chebyshev import chebvander
-from ._distributions import Distribution
+from ._distributions import TruncatedNormal
 from ._enclosure import enclosure
 from ._errors import MomriskError
-from ._distributions import TruncatedNormal
 from ._moments import MomentPlan, Part, check_x64, plan_moments, rule_for
 from ._problem import Problem, load_problem
 
