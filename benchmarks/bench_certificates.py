@@ -27,7 +27,7 @@ sys.path.insert(0, str(Path(__file__).parent))
 from _common import machine  # noqa: E402
 
 from momrisk_jax._certificate import FORMULATION_VERSION  # noqa: E402
-from offline import fit_certificate  # noqa: E402
+from momrisk_jax.offline import fit_certificate  # noqa: E402
 
 
 def timed_fit(lower: float, upper: float, degree: int, formulation: str, repeat: int = 3):

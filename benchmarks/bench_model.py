@@ -8,9 +8,10 @@ q ~ Beta(4, 4), with the rover at x = s + w for uniform noise w ~ U[-0.05, 0.05]
 w_i ~ N(0, 0.02^2) truncated to [-0.06, 0.06], this prints a markdown table of the
 time per state of
 
-- `value`: `jit(vmap(model.bounds))` (one state: `jit(model.bounds)`; more than
-  1,000: `jit(model.batch_bounds)` in chunks of 1,000);
-- `value+grad`: `jit(vmap(value_and_grad(model.upper)))` (likewise `lax.map` in
+- `value`: `jit(vmap(lambda m, s: m.bounds(s)))` with the model passed as an
+  argument (one state: `jit` alone; more than 1,000: `m.batch_bounds` in chunks
+  of 1,000);
+- `value+grad`: the same for `value_and_grad(m.upper)` (likewise `lax.map` in
   chunks of 1,000 for more than 1,000 states);
 - `MC`: a JAX Monte Carlo estimate of the same risk with 10,000 noise samples
   drawn once and shifted by each state (value only), `jit(vmap(...))` in chunks;
@@ -114,21 +115,25 @@ def main(argv=None) -> None:
         mc = jax.jit(monte_carlo_fn(problem))
         for d in degrees:
             model = mr.RiskModel(problem, d, cache=cache)
-            value1 = jax.jit(model.bounds)
-            grad1 = jax.jit(jax.value_and_grad(model.upper))
-            value = jax.jit(jax.vmap(model.bounds))
-            grad = jax.jit(jax.vmap(jax.value_and_grad(model.upper)))
-            value_chunked = jax.jit(lambda s: model.batch_bounds(s, chunk_size=CHUNK))
-            grad_chunked = jax.jit(lambda s: jax.lax.map(jax.value_and_grad(model.upper), s, batch_size=CHUNK))
+            # The model is an argument (a pytree), as a planner passes it: its arrays
+            # are inputs of the compiled program, not constants folded into it.
+            bounds = lambda m, s: m.bounds(s)
+            value_grad = lambda m, s: jax.value_and_grad(m.upper)(s)
+            value1, grad1 = jax.jit(bounds), jax.jit(value_grad)
+            value = jax.jit(jax.vmap(bounds, in_axes=(None, 0)))
+            grad = jax.jit(jax.vmap(value_grad, in_axes=(None, 0)))
+            value_chunked = jax.jit(lambda m, s: m.batch_bounds(s, chunk_size=CHUNK))
+            grad_chunked = jax.jit(lambda m, s: jax.lax.map(lambda x: value_grad(m, x), s, batch_size=CHUNK))
             for n in batches:
                 states = jnp.asarray(lo + (hi - lo) * rng.uniform(size=(n, lo.size)))
                 if n == 1:
-                    t_value, t_grad = time_per_state(value1, (states[0],), 1), time_per_state(grad1, (states[0],), 1)
+                    t_value = time_per_state(value1, (model, states[0]), 1)
+                    t_grad = time_per_state(grad1, (model, states[0]), 1)
                 elif n <= CHUNK:
-                    t_value, t_grad = time_per_state(value, (states,), n), time_per_state(grad, (states,), n)
+                    t_value, t_grad = time_per_state(value, (model, states), n), time_per_state(grad, (model, states), n)
                 else:
-                    t_value = time_per_state(value_chunked, (states,), n)
-                    t_grad = time_per_state(grad_chunked, (states,), n)
+                    t_value = time_per_state(value_chunked, (model, states), n)
+                    t_grad = time_per_state(grad_chunked, (model, states), n)
                 t_mc = time_per_state(mc, (states,), n)
                 rows.append((noise, d, n, t_value, t_grad, t_mc))
                 print(f"  {noise} d={d} batch={n}: value {fmt(t_value)} us, value+grad {fmt(t_grad)} us, MC {fmt(t_mc)} us", flush=True)

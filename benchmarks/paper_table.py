@@ -66,13 +66,15 @@ def main(argv=None) -> None:
               f"[{z.min():.6f}, {z.max():.6f}] of 1e6 draws")
         for d in sorted(set(PAPER[name]) | set(extra)):
             t = time.perf_counter()
-            model = mr.RiskModel(problem, d, cache=cache)
+            scaling = mr.scale(problem)
+            built = mr.plan(scaling, mr.certify(scaling, d, cache=cache), d)
+            model = mr.RiskModel(built)
             build = time.perf_counter() - t
-            cert = model.certificates[0]
-            lo, hi = (float(b) for b in model.bounds())
+            cert = built.certificates[0]
+            lo, hi = float(model.lower()), float(model.upper())
             # Online cost: the moments and the two dot products. The centre is an
             # argument so XLA cannot fold the whole computation into a constant.
-            sc = model.scalings[0]
+            sc = scaling.scalings[0]
             plan = mr.plan_moments(problem.constraints[0].polynomial, problem.variables, d)
 
             def online_fn(c):
@@ -86,7 +88,8 @@ def main(argv=None) -> None:
             online = time.perf_counter() - t
             if online < 1.0:  # repeat only where it is cheap (Example 2 at d = 200 takes minutes)
                 online = median_time(lambda: jax.block_until_ready(online_fn(sc.center)), repeat=5)
-            alo, ahi = (float(b) for b in mr.RiskModel(auto, d, cache=cache).bounds())
+            auto_model = mr.RiskModel(auto, d, cache=cache)
+            alo, ahi = float(auto_model.lower()), float(auto_model.upper())
             paper = PAPER[name].get(d)
             rows.append(
                 (name, d, f"[{lo:.3f}, {hi:.3f}]", f"[{alo:.3f}, {ahi:.3f}]",

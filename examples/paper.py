@@ -26,8 +26,9 @@ def main() -> None:
     for name in ("illustrative", "example1", "example2"):
         problem = mr.load_problem(PROBLEMS / f"{name}.toml")
         t = time.perf_counter()
-        lo, hi = mr.RiskModel(problem).bounds()
-        alo, ahi = mr.RiskModel(dataclasses.replace(problem, scaling="auto")).bounds()
+        paper, auto = mr.RiskModel(problem), mr.RiskModel(dataclasses.replace(problem, scaling="auto"))
+        lo, hi = paper.lower(), paper.upper()
+        alo, ahi = auto.lower(), auto.upper()
         elapsed = time.perf_counter() - t
         est, se = mr.monte_carlo(problem, n_samples=10_000_000, seed=0)
         print(

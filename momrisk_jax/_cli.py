@@ -147,18 +147,19 @@ def _run_bounds(args) -> str:
 
     problem = load_problem(args.file)
     state = _state(problem, args.state)
-    from ._risk import RiskModel  # after the cheap checks: it pulls in the solver side
+    from ._model import RiskModel, certify, plan  # after the cheap checks: it pulls in the solver side
+    from ._scaling import scale
+    from ._validation import check_degree
 
-    model = RiskModel.from_problem(problem, degree=args.degree)
-    lower, upper = model.bounds(state)
-    info = model.describe()
-    result = {
-        "problem": args.file,
-        **info,
-        "lower": float(lower),
-        "upper": float(upper),
-        "degree": info.get("degree", model.degree),
-    }
+    if args.degree is None and problem.degree is None:
+        raise MomriskError("degree: not given; set `degree` in the problem file or pass degree=/--degree")
+    degree = check_degree(problem.degree if args.degree is None else args.degree)
+    scaling = scale(problem)
+    built = plan(scaling, certify(scaling, degree), degree)
+    # The state was checked above, so the bounds are for it: throw=True only guards that.
+    bounds = RiskModel(built).bounds(state, throw=True)
+    info = built.describe()
+    result = {"problem": args.file, **info, "lower": float(bounds.lower), "upper": float(bounds.upper)}
     if state is not None:
         result["state_value"] = state.tolist()
     if args.json:
@@ -194,7 +195,8 @@ def _run_mc(args) -> str:
 
 
 def _run_fit(args) -> str:
-    from ._certificate import get_certificate, save_certificate
+    from ._cache import get_certificate
+    from ._certificate import save_certificate
 
     # Checked before solving, which may take a while.
     if os.path.lexists(args.out) and not args.force:

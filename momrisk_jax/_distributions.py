@@ -21,8 +21,10 @@ import numpy as np
 import scipy.linalg
 import scipy.special
 import scipy.stats
+from jaxtyping import ArrayLike
 
-from ._errors import MomriskError, finite_number
+from ._errors import MomriskError
+from ._validation import finite_number
 
 
 def _interval(low, high) -> tuple[float, float]:
@@ -346,3 +348,22 @@ def moments(moments, low, high) -> Moments:
             "or too many raw moments); give fewer moments, or discrete(values, weights) for atoms"
         )
     return dist
+
+
+def gaussian_tail_mass(k: ArrayLike) -> float:
+    r"""$P(\xi \notin \prod_i [-k_i, k_i])$ for $\xi \sim N(0, I)$, one $k_i$ per dimension.
+
+    Computed as $-\mathrm{expm1}(\sum_i \log(1 - \mathrm{erfc}(k_i / \sqrt 2)))$, so a tail
+    of $10^{-20}$ is not lost to the cancellation in $1 - \prod_i \mathrm{erf}(k_i/\sqrt 2)$.
+
+    **Arguments:**
+
+    - `k`: the half-widths of the box in standard deviations, shape `(n,)` (or a scalar
+      for one dimension); each $\ge 0$.
+
+    **Returns:** the tail mass, a float in $[0, 1]$.
+    """
+    k = np.atleast_1d(np.asarray(k, dtype=np.float64))
+    if k.ndim != 1 or not np.all(np.isfinite(k)) or np.any(k < 0):
+        raise MomriskError("gaussian_tail_mass: k must be finite and >= 0, a scalar or a 1-D array")
+    return float(-np.expm1(np.sum(np.log1p(-scipy.special.erfc(k / np.sqrt(2.0))))))

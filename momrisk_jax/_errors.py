@@ -2,10 +2,6 @@
 
 from __future__ import annotations
 
-import math
-
-import numpy as np
-
 
 class MomriskError(ValueError):
     """Bad input to momrisk-jax: a problem file, a distribution, an interval, a degree.
@@ -16,16 +12,3 @@ class MomriskError(ValueError):
 
 class SolverError(RuntimeError):
     """The offline solver failed to produce a certificate (not a user-input problem)."""
-
-
-def finite_number(value, where: str) -> float:
-    """`value` as a finite float, or a `MomriskError` naming `where`.
-
-    bool is an int in Python, but `lower = true` in a problem file is a mistake, not 1.0.
-    """
-    if isinstance(value, bool) or not isinstance(value, (int, float, np.integer, np.floating)):
-        raise MomriskError(f"{where} must be a number, got {value!r}")
-    value = float(value)
-    if not math.isfinite(value):
-        raise MomriskError(f"{where} must be finite, got {value!r}")
-    return value

@@ -38,10 +38,10 @@ contraction per state. The bound on everything cut is reported
 
 from __future__ import annotations
 
-import dataclasses
 import math
 from collections.abc import Iterable, Mapping, Sequence
 
+import equinox as eqx
 import jax
 import jax.numpy as jnp
 import numpy as np
@@ -52,6 +52,7 @@ from ._chebyshev import chebvander, chebyshev_moments, lobatto_compression
 from ._distributions import Distribution
 from ._enclosure import enclosure
 from ._errors import MomriskError
+from ._polynomial import PolynomialFunction
 
 # Above this many tensor nodes a part is integrated in slices along its first
 # variable, so memory stays at about CHUNK * (d + 1) floats.
@@ -102,8 +103,7 @@ def _weighted_moments(z: Float[Array, " n"], w: Float[Array, " n"], degree: int)
     return jnp.stack(out)
 
 
-@dataclasses.dataclass(frozen=True, eq=False)
-class Part:
+class Part(eqx.Module):
     r"""One additively separable part $f_g$ of $P$ with the tensor Gauss rule over its inputs.
 
     The tensor axes are the independent *input* variables `variables` (rule
@@ -113,15 +113,18 @@ class Part:
     coefficients $L_{ub}$ supplied at evaluation time (the planned state and
     square-root covariance). `low`, `high` enclose $f_g$ over everything the
     shifts and coefficients may be.
+
+    A pytree: names, exponents and rule sizes are structure; coefficients, nodes,
+    weights and the enclosure are array leaves.
     """
 
-    poly: object
-    variables: tuple[str, ...]
-    nodes: tuple[np.ndarray, ...]
-    weights: tuple[np.ndarray, ...]
-    low: float
-    high: float
-    mixing: Mapping[str, tuple[str, ...]] = dataclasses.field(default_factory=dict)
+    poly: PolynomialFunction
+    variables: tuple[str, ...] = eqx.field(static=True)
+    nodes: tuple[Float[Array, " n"], ...]
+    weights: tuple[Float[Array, " n"], ...]
+    low: Float[Array, ""] = eqx.field(converter=jnp.asarray)
+    high: Float[Array, ""] = eqx.field(converter=jnp.asarray)
+    mixing: tuple[tuple[str, tuple[str, ...]], ...] = eqx.field(static=True, default=())
 
     @property
     def size(self) -> int:
@@ -136,68 +139,72 @@ class Part:
                     grids[b] = first
                     continue
                 i, k = i - 1, k - 1
-            grids[b] = jnp.asarray(x).reshape((1,) * i + (-1,) + (1,) * (k - i - 1))
-        values = {}
+            grids[b] = x.reshape((1,) * i + (-1,) + (1,) * (k - i - 1))
+        values, mixing = {}, dict(self.mixing)
         for u in self.poly.variables:
-            if u in self.mixing:
-                values[u] = shifts.get(u, 0.0) + sum(c * grids[b] for c, b in zip(coefs[u], self.mixing[u]))
+            if u in mixing:
+                values[u] = shifts.get(u, 0.0) + sum(c * grids[b] for c, b in zip(coefs[u], mixing[u]))
             else:
                 values[u] = grids[u] + shifts.get(u, 0.0)
         shape = tuple(n.size for n in self.nodes[0 if first is None else 1 :])
-        return jnp.broadcast_to(self.poly.evaluate(values), shape).ravel()
+        return jnp.broadcast_to(self.poly(values), shape).ravel()
 
-    def _tensor_weights(self, start: int = 0) -> np.ndarray:
-        w = np.ones(())
+    def _tensor_weights(self, start: int = 0) -> Array:
+        w = jnp.ones(())
         for wi in self.weights[start:]:
-            w = np.multiply.outer(w, wi)
+            w = w[..., None] * wi
         return w.ravel()
 
     def points(self, shifts: Mapping[str, Array], coefs: Mapping[str, Array]) -> tuple[Array, Array]:
         """Values of $f_g$ at all tensor nodes and their weights, flattened."""
-        return self._values(shifts, coefs), jnp.asarray(self._tensor_weights())
+        return self._values(shifts, coefs), self._tensor_weights()
 
     def moments(self, shifts, coefs, center, halfwidth, degree: int) -> Array:
         r"""$\sum_i w_i T_k((f_g(x_i) - c)/h)$, $k \le d$, integrated in slices when large."""
         if self.size <= _CHUNK or len(self.variables) == 1:
             vals, w = self.points(shifts, coefs)
             return _weighted_moments((vals - center) / halfwidth, w, degree)
-        w_rest = jnp.asarray(self._tensor_weights(1))
+        w_rest = self._tensor_weights(1)
 
         def one(args):
             x0, w0 = args
             vals = self._values(shifts, coefs, first=x0)
             return w0 * _weighted_moments((vals - center) / halfwidth, w_rest, degree)
 
-        return jax.lax.map(one, (jnp.asarray(self.nodes[0]), jnp.asarray(self.weights[0]))).sum(axis=0)
+        return jax.lax.map(one, (self.nodes[0], self.weights[0])).sum(axis=0)
 
     def at_degree(self, distributions: Mapping[str, Distribution], degree: int) -> "Part":
         """The same part with Gauss rules exact for the moments up to `degree`."""
-        return _part(self.poly, self.variables, distributions, degree, self.low, self.high, self.mixing)
+        return _part(self.poly, self.variables, distributions, degree, self.low, self.high, dict(self.mixing))
 
 
 def _part(poly, inputs, distributions, degree, low, high, mixing) -> Part:
+    fn = poly if isinstance(poly, PolynomialFunction) else poly.function
     # Degree of f in input b: each monomial prod u^e_u has degree sum_{u mixes b} e_u in b.
-    uses = np.array([[b in mixing.get(u, (u,)) for b in inputs] for u in poly.variables], dtype=np.int64)
-    degs = (poly.exponents @ uses).max(axis=0)
+    degs = [
+        max((sum(e for u, e in m if b in mixing.get(u, (u,))) for m in fn.monomials), default=0) for b in inputs
+    ]
     rules = [rule_for(distributions[b], int(k) * degree, b) for b, k in zip(inputs, degs)]
-    mix = {u: mixing[u] for u in poly.variables if u in mixing}
-    return Part(poly, tuple(inputs), tuple(r[0] for r in rules), tuple(r[1] for r in rules), low, high, mix)
+    mix = tuple((u, tuple(mixing[u])) for u in fn.variables if u in mixing)
+    nodes = tuple(jnp.asarray(r[0]) for r in rules)
+    weights = tuple(jnp.asarray(r[1]) for r in rules)
+    return Part(fn, tuple(inputs), nodes, weights, low, high, mix)
 
 
-def _lobatto(moments_fn, low: float, high: float, degree: int):
+def _lobatto(moments_fn, low, high, degree: int):
     """The signed measure on the d + 1 Lobatto points of [low, high] with the same first d moments.
 
     `moments_fn(c, h)` returns the Chebyshev moments of the measure in the map (x - c)/h.
     """
     c, h = _center_halfwidth(low, high)
     nodes, inverse = lobatto_compression(degree)
-    return jnp.asarray(c + h * nodes), jnp.asarray(inverse) @ moments_fn(c, h)
+    return c + h * jnp.asarray(nodes), jnp.asarray(inverse) @ moments_fn(c, h)
 
 
-def _center_halfwidth(low: float, high: float) -> tuple[float, float]:
+def _center_halfwidth(low, high):
     c = 0.5 * (high + low)
     # A range that is one point still gets a proper map: its values differ by rounding only.
-    return c, max(0.5 * (high - low), 1e-12 * (1.0 + abs(c)))
+    return c, jnp.maximum(0.5 * (high - low), 1e-12 * (1.0 + jnp.abs(c)))
 
 
 def _convolve(parts: Sequence[Part], degree: int, shifts, coefs, acc=None, compress_last: bool = False):
@@ -225,34 +232,37 @@ def _convolve(parts: Sequence[Part], degree: int, shifts, coefs, acc=None, compr
     return acc
 
 
-@dataclasses.dataclass(frozen=True, eq=False)
-class MomentPlan:
+class MomentPlan(eqx.Module):
     r"""How to integrate $T_k(z)$, $k \le d$, for one polynomial: its parts and their rules.
 
-    Built once (static, numpy); `moments` is a pure JAX function of the affine
-    scaling and of optional shifts of the variables (the planned state).
+    `moments` is a pure JAX function of the affine scaling and of optional shifts
+    of the variables (the planned state). A pytree: the parts' rules and the fixed
+    measure are leaves, so plans of one structure trace once.
 
     `parts` are the parts that move with the shifts or mixing coefficients;
     `fixed` is the measure of the sum of all other parts, `(values, weights)`
     with values in `fixed_range`, convolved (and compressed onto at most $d + 1$
-    points) when the plan was built.
+    points) when the plan was built. `moving` names the variables that may be
+    shifted (`None`: any). `shift_ranges` and `distributions` are what
+    `expectation` needs to re-plan at lower orders; they are empty in the plans
+    an `Expectation` keeps for evaluation.
     """
 
     parts: tuple[Part, ...]
-    constant: float
-    degree: int
-    fixed: tuple[np.ndarray, np.ndarray] | None = None
-    fixed_range: tuple[float, float] = (0.0, 0.0)
-    moving: frozenset[str] | None = None
-    shift_ranges: Mapping[str, tuple[float, float]] = dataclasses.field(default_factory=dict)
-    distributions: Mapping[str, Distribution] = dataclasses.field(default_factory=dict, repr=False)
+    constant: Float[Array, ""] = eqx.field(converter=jnp.asarray)
+    degree: int = eqx.field(static=True)
+    fixed: tuple[Float[Array, " n"], Float[Array, " n"]] | None = None
+    fixed_range: tuple[Float[Array, ""], Float[Array, ""]] = (jnp.zeros(()), jnp.zeros(()))
+    moving: frozenset[str] | None = eqx.field(static=True, default=None)
+    shift_ranges: tuple[tuple[str, float, float], ...] = eqx.field(static=True, default=())
+    distributions: tuple[tuple[str, Distribution], ...] = eqx.field(static=True, default=(), repr=False)
 
     @property
-    def low(self) -> float:
+    def low(self) -> Array:
         return self.constant + self.fixed_range[0] + sum(p.low for p in self.parts)
 
     @property
-    def high(self) -> float:
+    def high(self) -> Array:
         return self.constant + self.fixed_range[1] + sum(p.high for p in self.parts)
 
     def _check_moving(self, shifts, coefs) -> None:
@@ -291,10 +301,10 @@ class MomentPlan:
         self._check_moving(shifts, coefs)
         d = self.degree
         if self.fixed is None and not self.parts:
-            return chebvander(jnp.asarray((self.constant - center) / halfwidth), d)
+            return chebvander((self.constant - center) / halfwidth, d)
         if self.fixed is None and len(self.parts) == 1:
             return self.parts[0].moments(shifts, coefs, center - self.constant, halfwidth, d)
-        acc = None if self.fixed is None else (*map(jnp.asarray, self.fixed), *self.fixed_range)
+        acc = None if self.fixed is None else (*self.fixed, *self.fixed_range)
         vals, w, _, _ = _convolve(self.parts, d, shifts, coefs, acc)
         return _weighted_moments((vals + self.constant - center) / halfwidth, w, d)
 
@@ -305,7 +315,9 @@ class MomentPlan:
             return [(p,) for p in self.parts]
         return [self.parts[0::2], self.parts[1::2]]
 
-    def expectation(self, coeffs, center: float = 0.0, halfwidth: float = 1.0) -> "Expectation":
+    def expectation(
+        self, coeffs, center: float = 0.0, halfwidth: float = 1.0, *, orders: Sequence[int] | None = None
+    ) -> "Expectation":
         r"""$E[p_i((P - c)/h)]$ for the fixed Chebyshev series $p_i = \sum_k C_{ik} T_k$, $k \le d$.
 
         Much cheaper online than `coeffs @ moments(...)`: see `Expectation`.
@@ -314,6 +326,11 @@ class MomentPlan:
 
         - `coeffs`: shape `(r, d + 1)` (or `(d + 1,)`), the series' coefficients.
         - `center`, `halfwidth`: the affine map, as for `moments`.
+        - `orders`: the expansion's orders, as reported by `Expectation.orders`
+          (`None`: the lowest whose dropped tail is below `_TAIL`). Expectations
+          built with the same orders, from plans of the same structure, have one
+          pytree structure: they trace once and stack. Orders below the automatic
+          ones cut more, and the larger tail is bounded and reported all the same.
 
         **Returns:** an `Expectation`, called as `expectation(shifts, coefs)`.
         """
@@ -324,10 +341,12 @@ class MomentPlan:
         d = self.degree
         if coeffs.shape[1] != d + 1:
             raise MomriskError(f"coeffs must have {d + 1} columns (degree {d}), got shape {coeffs.shape}")
-        u, om = (np.zeros(1), np.ones(1)) if self.fixed is None else self.fixed
-        u = u + self.constant
+        center, halfwidth = float(center), float(halfwidth)
+        u, om = (np.zeros(1), np.ones(1)) if self.fixed is None else tuple(map(np.asarray, self.fixed))
+        u = u + float(self.constant)
         groups = self._groups()
-        scalings = [_center_halfwidth(sum(p.low for p in g), sum(p.high for p in g)) for g in groups]
+        scalings = [_center_halfwidth(float(sum(p.low for p in g)), float(sum(p.high for p in g))) for g in groups]
+        scalings = [(float(c), float(h)) for c, h in scalings]
         # The series with the fixed parts integrated out, at the tensor grid of the
         # groups' d + 1 Lobatto points: a polynomial of degree <= d in each group's
         # scaled value, so these values determine its Chebyshev coefficients exactly.
@@ -337,35 +356,42 @@ class MomentPlan:
             y = np.add.outer(y, c + h * nodes)
         z = (y[..., None] + u - center) / halfwidth
         values = np.moveaxis(np_chebyshev.chebval(z, coeffs.T) @ om, 0, -1)  # (*grid, r)
-        tensor, truncation = _truncated_coefficients(values, [d] * len(groups))
-        orders = [n - 1 for n in tensor.shape[1:]]
+        names = self._series_names(groups)
+        group_orders = None if orders is None or names is not None else orders
+        tensor, truncation = _truncated_coefficients(values, [d] * len(groups), group_orders)
+        distributions = dict(self.distributions)
         plans = tuple(
-            MomentPlan(tuple(p.at_degree(self.distributions, e) for p in g), 0.0, e, distributions=self.distributions)
-            for g, e in zip(groups, orders)
+            MomentPlan(tuple(p.at_degree(distributions, e) for p in g), 0.0, e)
+            for g, e in zip(groups, (n - 1 for n in tensor.shape[1:]))
         )
-        nodal = Expectation(plans, tuple(scalings), tensor, truncation)
-        series = self._state_series(groups, nodal)
+        result = Expectation(plans, tuple(scalings), tensor, truncation)
+        series = None if names is None else self._state_series(names, groups, result, orders)
         if series is not None:
             tensor, extra, shifts = series
-            nodal = dataclasses.replace(nodal, tensor=tensor, truncation=truncation + extra, series=shifts)
-        return nodal if not squeeze else dataclasses.replace(nodal, tensor=nodal.tensor[0])
+            result = Expectation((), (), tensor, truncation + extra, shifts)
+        return result if not squeeze else eqx.tree_at(lambda e: e.tensor, result, result.tensor[0])
 
-    def _state_series(self, groups, nodal: "Expectation"):
+    def _series_names(self, groups) -> list[str] | None:
         # When every group moves with one shift only (no mixing), its moments up to
-        # order e are polynomials of degree deg_v * e in that shift, and so is
-        # E[p(z)]: interpolate it once on a Lobatto grid of shifts and keep its
-        # Chebyshev coefficients in the scaled shifts instead of the groups' rules.
+        # order e are polynomials of degree deg_v * e in that shift, and so is E[p(z)].
         names = []
         for g in groups:
-            moving = {u for p in g for u in p.poly.variables} & set(self.shift_ranges)
+            moving = {u for p in g for u in p.poly.variables} & {v for v, _, _ in self.shift_ranges}
             if len(moving) != 1 or any(p.mixing for p in g):
                 return None
             names.append(moving.pop())
-        degrees = [max(p.poly.degree_in(v) for p in g) * plan.degree for v, g, plan in zip(names, groups, nodal.groups)]
-        if not names or math.prod(n + 1 for n in degrees) > _SERIES_GRID:
+        return names or None
+
+    def _state_series(self, names, groups, nodal: "Expectation", orders):
+        # Interpolate E[p(z)] once on a Lobatto grid of shifts and keep its Chebyshev
+        # coefficients in the scaled shifts instead of the groups' rules.
+        ranges = {v: (lo, hi) for v, lo, hi in self.shift_ranges}
+        degree_in = lambda v, g: max(max((e for m in p.poly.monomials for u, e in m if u == v), default=0) for p in g)
+        degrees = [degree_in(v, g) * plan.degree for v, g, plan in zip(names, groups, nodal.groups)]
+        if math.prod(n + 1 for n in degrees) > _SERIES_GRID:
             return None
-        ranges = [_center_halfwidth(*self.shift_ranges[v]) for v in names]
-        grids = [c + h * lobatto_compression(n)[0] for (c, h), n in zip(ranges, degrees)]
+        scalings = [tuple(map(float, _center_halfwidth(*ranges[v]))) for v in names]
+        grids = [c + h * lobatto_compression(n)[0] for (c, h), n in zip(scalings, degrees)]
         mesh = [g.ravel() for g in np.meshgrid(*grids, indexing="ij")]
         with jax.ensure_compile_time_eval():
             # Each shift holds its groups' quadratures, up to (nodes x (order + 1)) floats
@@ -374,18 +400,21 @@ class MomentPlan:
             batch = max(1, min(4096, (1 << 24) // max(1, per_shift)))
             f = jax.jit(lambda s: jax.lax.map(lambda t: nodal(dict(zip(names, t))), s, batch_size=batch))
             values = np.asarray(f(jnp.stack(mesh, axis=-1))).reshape(*(n + 1 for n in degrees), -1)
-        tensor, truncation = _truncated_coefficients(values, degrees)
-        return tensor, truncation, tuple((v, *r) for v, r in zip(names, ranges))
+        tensor, truncation = _truncated_coefficients(values, degrees, orders)
+        return tensor, truncation, Series(tuple(names), tuple(c for c, _ in scalings), tuple(h for _, h in scalings))
 
 
-def _truncated_coefficients(values: np.ndarray, degrees: Sequence[int]) -> tuple[np.ndarray, float]:
+def _truncated_coefficients(
+    values: np.ndarray, degrees: Sequence[int], orders: Sequence[int] | None = None
+) -> tuple[np.ndarray, float]:
     r"""Chebyshev coefficients from values on a Lobatto grid, cut where the tail is below `_TAIL`.
 
     `values` has shape `(n_1 + 1, ..., n_G + 1, r)`, on the tensor grid of the
     $n_g + 1$ Chebyshev–Lobatto points of each axis. Each axis is cut at the lowest
     order whose dropped coefficients, over every other index and series, sum to at
-    most `_TAIL / G`; the sum of all dropped $|C|$ bounds the error at any point of
-    $[-1, 1]^G$, since $|T_j| \le 1$ there.
+    most `_TAIL / G`, or at the given `orders` (padded with zero coefficients where
+    an order exceeds $n_g$); the sum of all dropped $|C|$ bounds the error at any
+    point of $[-1, 1]^G$, since $|T_j| \le 1$ there.
 
     **Returns:** `(tensor, dropped)`: shape `(r, e_1 + 1, ..., e_G + 1)`, and the largest
     (over the series) sum of the dropped coefficients' magnitudes.
@@ -395,15 +424,20 @@ def _truncated_coefficients(values: np.ndarray, degrees: Sequence[int]) -> tuple
     # V^{-1}; each contraction moves the new axis last, so the order is kept).
     for n in degrees:
         tensor = np.tensordot(tensor, lobatto_compression(n)[1], axes=([1], [0]))
-    orders = []
-    for g, n in enumerate(degrees):
-        mags = np.abs(np.moveaxis(tensor, g + 1, 1)).reshape(tensor.shape[0], n + 1, -1).sum(axis=2)
-        tails = np.cumsum(mags[:, ::-1], axis=1)[:, ::-1]  # tails[:, e] = sum over orders >= e
-        cut = np.append(tails.max(axis=0)[1:], 0.0) <= _TAIL / len(degrees)
-        orders.append(max(1, int(np.argmax(cut))))
+    if orders is None:
+        orders = []
+        for g, n in enumerate(degrees):
+            mags = np.abs(np.moveaxis(tensor, g + 1, 1)).reshape(tensor.shape[0], n + 1, -1).sum(axis=2)
+            tails = np.cumsum(mags[:, ::-1], axis=1)[:, ::-1]  # tails[:, e] = sum over orders >= e
+            cut = np.append(tails.max(axis=0)[1:], 0.0) <= _TAIL / len(degrees)
+            orders.append(max(1, int(np.argmax(cut))))
+    elif len(orders) != len(degrees) or not all(isinstance(e, int) and e >= 1 for e in orders):
+        raise MomriskError(f"orders must be {len(degrees)} integer(s) >= 1 (see Expectation.orders), got {orders!r}")
     kept = tensor[(slice(None), *(slice(0, e + 1) for e in orders))]
     axes = tuple(range(1, tensor.ndim))
     dropped = np.abs(tensor).sum(axis=axes) - np.abs(kept).sum(axis=axes)
+    # Zero coefficients beyond the computed ones: the same polynomial, the requested shape.
+    kept = np.pad(kept, [(0, 0)] + [(0, e + 1 - k) for e, k in zip(orders, kept.shape[1:])])
     return kept, float(max(dropped.max(initial=0.0), 0.0))
 
 
@@ -433,8 +467,15 @@ def _chebyshev_vector(x: Float[Array, ""], degree: int) -> Float[Array, " degree
     return jnp.concatenate(blocks, axis=-1)[..., : degree + 1]
 
 
-@dataclasses.dataclass(frozen=True, eq=False)
-class Expectation:
+class Series(eqx.Module):
+    """The shifts an `Expectation` expands in: names (structure), centres and half-widths (leaves)."""
+
+    names: tuple[str, ...] = eqx.field(static=True)
+    centers: tuple[Float[Array, ""], ...] = eqx.field(converter=lambda t: tuple(map(jnp.asarray, t)))
+    halfwidths: tuple[Float[Array, ""], ...] = eqx.field(converter=lambda t: tuple(map(jnp.asarray, t)))
+
+
+class Expectation(eqx.Module):
     r"""$E[p_i(z)]$ for fixed series $p_i$, as a pure JAX function of the shifts and coefficients.
 
     With the moving parts in (at most) two groups $A$, $B$ of scaled values
@@ -445,22 +486,29 @@ class Expectation:
     the dropped coefficients are negligible. Each group's moments come from a plan
     (`groups`) whose Gauss rules are exact for its order only.
 
-    With `series` (`(name, center, halfwidth)` per group), each group moves with one
-    shift $s_g$ only, and its moments are polynomials of degree $\deg_{s_g} \cdot e_g$
-    in it; so $E[p_i(z)]$ is too, and `tensor` holds its Chebyshev coefficients in the
-    scaled shifts $(s_g - c_g)/h_g \in [-1, 1]$, cut the same way: the online cost is
-    two short recurrences and a small tensor contraction.
+    With `series`, each group moves with one shift $s_g$ only, and its moments are
+    polynomials of degree $\deg_{s_g} \cdot e_g$ in it; so $E[p_i(z)]$ is too, and
+    `tensor` holds its Chebyshev coefficients in the scaled shifts
+    $(s_g - c_g)/h_g \in [-1, 1]$, cut the same way: the online cost is two short
+    recurrences and a small tensor contraction (`groups` is then empty).
 
     `truncation` bounds the error of every cut: the sum of the dropped $|C|$, since
     every $|\mu_j| \le 1$ and every $|T_j| \le 1$ on the ranges. With one group the
-    tensor is a matrix, with none a vector (no moving parts).
+    tensor is a matrix, with none a vector (no moving parts). A pytree whose
+    structure is the orders (`orders`) and the plans' structure.
     """
 
     groups: tuple[MomentPlan, ...]
-    scalings: tuple[tuple[float, float], ...]
-    tensor: np.ndarray
-    truncation: float
-    series: tuple[tuple[str, float, float], ...] | None = None
+    scalings: tuple[tuple[Float[Array, ""], Float[Array, ""]], ...]
+    tensor: Float[Array, "r *orders"] = eqx.field(converter=jnp.asarray)
+    truncation: Float[Array, ""] = eqx.field(converter=jnp.asarray)
+    series: Series | None = None
+
+    @property
+    def orders(self) -> tuple[int, ...]:
+        """The highest order kept along each expansion axis (pass to `MomentPlan.expectation`)."""
+        axes = len(self.series.names) if self.series is not None else len(self.groups)
+        return tuple(n - 1 for n in self.tensor.shape[self.tensor.ndim - axes :])
 
     def __call__(
         self, shifts: Mapping[str, Array] | None = None, coefs: Mapping[str, Array] | None = None
@@ -472,11 +520,14 @@ class Expectation:
         """
         shifts = {} if shifts is None else shifts
         if self.series is not None:
-            orders = self.tensor.shape[self.tensor.ndim - len(self.series) :]
-            vectors = [_chebyshev_vector((shifts[v] - c) / h, n - 1) for (v, c, h), n in zip(self.series, orders)]
+            s = self.series
+            vectors = [
+                _chebyshev_vector((shifts[v] - c) / h, n)
+                for v, c, h, n in zip(s.names, s.centers, s.halfwidths, self.orders)
+            ]
         else:
             vectors = [g.moments(c, h, shifts, coefs) for g, (c, h) in zip(self.groups, self.scalings)]
-        out = jnp.asarray(self.tensor)
+        out = self.tensor
         # The first contractions are with the fixed tensor (a plain matrix product even
         # under vmap); the last is a multiply-and-sum, as a product of two batched
         # operands is slow on CPU.
@@ -554,7 +605,20 @@ def plan_moments(
         with jax.ensure_compile_time_eval():
             vals, w, low, high = _convolve(fixed, degree, {}, {}, compress_last=True)
             measure, fixed_range = (np.asarray(vals), np.asarray(w)), (low, high)
-    return MomentPlan(tuple(parts), float(constant), degree, measure, fixed_range, moving, ranges, dict(variables))
+    if measure is not None:
+        measure, fixed_range = tuple(map(jnp.asarray, measure)), tuple(map(jnp.asarray, fixed_range))
+    else:
+        fixed_range = (jnp.zeros(()), jnp.zeros(()))
+    return MomentPlan(
+        tuple(parts),
+        float(constant),
+        degree,
+        measure,
+        fixed_range,
+        moving,
+        tuple((v, lo, hi) for v, (lo, hi) in ranges.items()),
+        tuple(variables.items()),
+    )
 
 
 def z_moments(

@@ -25,12 +25,15 @@ import numbers
 import re
 from collections.abc import Callable, Iterable, Mapping
 
+import equinox as eqx
 import jax
 import jax.numpy as jnp
 import numpy as np
 from jax.typing import ArrayLike
+from jaxtyping import Array, Float
 
 from ._errors import MomriskError
+from ._validation import MAX_DEGREE
 
 Monomial = tuple[tuple[str, int], ...]
 Terms = dict[Monomial, float]
@@ -40,7 +43,6 @@ Terms = dict[Monomial, float]
 # bound is a clear MomriskError rather than a RecursionError, MemoryError or hang.
 MAX_TEXT_LENGTH = 1_000_000
 MAX_NESTING = 200
-MAX_DEGREE = 400
 MAX_TERMS = 100_000
 # Coefficient products (term pairs) one parse may spend expanding products and powers.
 MAX_WORK = 1_000_000
@@ -315,37 +317,47 @@ class Polynomial:
     def evaluate(self, values: Mapping[str, ArrayLike]) -> jax.Array:
         """Evaluate with JAX, broadcasting over the arrays given for the variables.
 
+        The same as `self.function(values)`; see `PolynomialFunction`.
+
         **Arguments:**
 
         - `values`: an array (or scalar) for each variable of the polynomial; extra
             entries are ignored, so one mapping can serve several polynomials.
 
-        **Returns:** $P$ at the broadcast points. Powers use `jax.lax.integer_pow`, so
-        the result can be differentiated (with finite derivatives at 0) and traced
-        under `jax.jit`.
+        **Returns:** $P$ at the broadcast points.
         """
-        arrays = {}
-        for name in self._variables:
-            try:
-                arrays[name] = jnp.asarray(values[name])
-            except KeyError:
-                raise MomriskError(
-                    f"polynomial evaluation: no value for variable {name!r}; "
-                    f"pass one for each of {', '.join(self._variables)}"
-                ) from None
-        powers: dict[tuple[str, int], jax.Array] = {}
-        total = None
+        return self.function(values)
+
+    @property
+    def function(self) -> "PolynomialFunction":
+        """This polynomial as a pytree: static monomials, the coefficients an array leaf."""
+        return PolynomialFunction(tuple(self._terms), np.fromiter(self._terms.values(), np.float64, len(self._terms)))
+
+    def substitute(self, values: Mapping[str, "Polynomial | float"]) -> "Polynomial":
+        r"""The composition $P(\dots, v \mapsto q_v, \dots)$: variables replaced by polynomials or numbers.
+
+        Exact in the sense of float arithmetic on the terms: nothing is dropped, so a
+        term that cancels on paper (a rotation by 45 degrees, say) may remain as a
+        coefficient of size $10^{-17}$. Variables not listed are kept.
+
+        **Arguments:**
+
+        - `values`: `{name: Polynomial or number}`.
+
+        **Returns:** the composed `Polynomial`.
+        """
+        subs = {}
+        for name, q in values.items():
+            subs[name] = q._terms if isinstance(q, Polynomial) else Polynomial._coerce(q)
+            if subs[name] is None:
+                raise MomriskError(f"substitute: the value for {name!r} must be a Polynomial or a number, got {q!r}")
+        out: Terms = {}
         for m, c in self._terms.items():
-            term = None
+            term: Terms = {(): c}
             for name, e in m:
-                p = powers.get((name, e))
-                if p is None:
-                    p = powers[(name, e)] = jax.lax.integer_pow(arrays[name], e)
-                term = p if term is None else term * p
-            # Multiplying by c (even 1.0) also promotes integer inputs to floating point.
-            term = jnp.asarray(c) if term is None else c * term
-            total = term if total is None else total + term
-        return jnp.asarray(0.0) if total is None else total
+                term = _mul_terms(term, _pow_terms(subs[name], e) if name in subs else {((name, e),): 1.0})
+            _add_into(out, term)
+        return Polynomial._from_terms(out)
 
     def separable_parts(self) -> tuple[float, tuple[Polynomial, ...]]:
         r"""Split $P = c + \sum_g f_g$ into parts in pairwise disjoint sets of variables.
@@ -809,3 +821,55 @@ def parse_polynomial(text: str) -> Polynomial:
     if len(text) > MAX_TEXT_LENGTH:
         raise MomriskError(f"polynomial: input longer than {MAX_TEXT_LENGTH} characters")
     return Polynomial._from_terms(_Parser(text).parse())
+
+
+class PolynomialFunction(eqx.Module):
+    r"""A polynomial as a JAX function and a pytree: the monomials are structure, the coefficients data.
+
+    Two polynomials with the same monomials and other coefficients have the same
+    tree structure, so a function traced for one runs for the other without
+    compiling again, and they can be stacked and `vmap`ped over.
+
+    **Fields:**
+
+    - `monomials`: static; each a tuple of `(variable, exponent)` pairs.
+    - `coeffs`: float64 array of shape `(n_terms,)`.
+    """
+
+    monomials: tuple[tuple[tuple[str, int], ...], ...] = eqx.field(static=True)
+    coeffs: Float[Array, " terms"] = eqx.field(converter=jnp.asarray)
+
+    @property
+    def variables(self) -> tuple[str, ...]:
+        return tuple(sorted({name for m in self.monomials for name, _ in m}))
+
+    def __call__(self, values: Mapping[str, ArrayLike]) -> jax.Array:
+        r"""$\sum_k c_k \prod_v v^{e_{kv}}$ at the broadcast `values` (extra names ignored).
+
+        Powers use `jax.lax.integer_pow`, so the result can be differentiated (with
+        finite derivatives at 0) and traced under `jax.jit`.
+        """
+        arrays = {}
+        for name in self.variables:
+            try:
+                arrays[name] = jnp.asarray(values[name])
+            except KeyError:
+                raise MomriskError(
+                    f"polynomial evaluation: no value for variable {name!r}; "
+                    f"pass one for each of {', '.join(self.variables)}"
+                ) from None
+        powers: dict[tuple[str, int], jax.Array] = {}
+        total = None
+        for k, m in enumerate(self.monomials):
+            term = None
+            for name, e in m:
+                p = powers.get((name, e))
+                if p is None:
+                    p = powers[(name, e)] = jax.lax.integer_pow(arrays[name], e)
+                term = p if term is None else term * p
+            # Multiplying by c (even 1.0) also promotes integer inputs to floating point.
+            c = self.coeffs[k]
+            term = c if term is None else c * term
+            total = term if total is None else total + term
+        return jnp.zeros_like(self.coeffs, shape=()) if total is None else total
+

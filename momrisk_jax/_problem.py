@@ -45,7 +45,8 @@ import numpy as np
 
 from . import _distributions
 from ._distributions import Distribution
-from ._errors import MomriskError, finite_number
+from ._errors import MomriskError
+from ._validation import finite_number
 from ._polynomial import Polynomial, _check_name, parse_polynomial
 
 SCALINGS = ("auto", "none")

@@ -1,6 +1,7 @@
 """Offline solves of the indicator certificates (needs cvxpy and Clarabel: the `offline` extra).
 
-The runtime package `momrisk_jax` imports this only on a certificate-cache miss.
+Installed as `momrisk_jax.offline` (the source lives in the repository's `offline/`).
+The runtime imports it only on a certificate-cache miss.
 """
 
 from ._fit import fit_certificate as fit_certificate

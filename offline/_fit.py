@@ -48,19 +48,9 @@ import cvxpy as cp
 import numpy as np
 from numpy.polynomial import chebyshev as C
 
-from momrisk_jax._certificate import (
-    FORMULATION_VERSION,
-    Certificate,
-    _check_request,
-    _critical_points,
-    _deficit,
-    _evaluation_margin,
-    _lift,
-    ge1_pieces,
-    integral,
-    integral_weights,
-)
-from momrisk_jax._errors import MomriskError, SolverError
+from .._certificate import FORMULATION_VERSION, Certificate, check_request
+from .._errors import MomriskError, SolverError
+from .._verification import critical_points, deficit, evaluation_margin, ge1_pieces, integral, integral_weights, lift
 
 
 # The exchange stops once p misses its bounds by no more than this.
@@ -106,7 +96,7 @@ def fit_certificate(
     **Returns:** a verified `Certificate`. Raises `MomriskError` for bad input and
     `SolverError` when the solver fails.
     """
-    lo, hi, d, form = _check_request(lower, upper, degree, formulation)
+    lo, hi, d, form = check_request(lower, upper, degree, formulation)
     if not isinstance(solver, str) or solver.upper() not in cp.installed_solvers():
         raise MomriskError(f"solver must be one of the installed cvxpy solvers {cp.installed_solvers()}, got {solver!r}")
     solver = solver.upper()
@@ -118,7 +108,7 @@ def fit_certificate(
         raw, critical = _closed_form(ge1, d), None
         if raw is None:
             raw, critical = solve(ge1, d, solver)
-        polys[side] = _lift(raw, ge1, critical=critical)
+        polys[side] = lift(raw, ge1, critical=critical)
     seconds = time.perf_counter() - start
     (inside, lift_in), (outside, lift_out) = polys["inside"], polys["outside"]
     return Certificate(
@@ -278,8 +268,8 @@ def _shortfall(c: np.ndarray, ge1: tuple[_Interval, ...]) -> tuple[float, np.nda
     The shortfall is the lift `verify_and_lift` would need less its rounding
     margin: what more solving could still remove.
     """
-    critical = _critical_points(c)
-    return _deficit(c, critical, ge1, (-1.0, 1.0)) - _evaluation_margin(c), critical
+    critical = critical_points(c)
+    return deficit(c, critical, ge1, (-1.0, 1.0)) - evaluation_margin(c), critical
 
 
 def _violations(c: np.ndarray, critical: np.ndarray, pieces: list[_Piece]) -> np.ndarray:

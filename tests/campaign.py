@@ -730,7 +730,7 @@ def library_polynomial(terms):
 def build_model(case: Case, cache=None):
     from momrisk_jax import _distributions as D
     from momrisk_jax._problem import Constraint, Problem, StateSpec
-    from momrisk_jax._risk import RiskModel
+    from momrisk_jax import RiskModel
 
     variables = {v: getattr(D, kind)(**kw) for v, (kind, kw) in case.library.items()}
     constraints = tuple(Constraint(library_polynomial(t), lo, hi) for t, lo, hi in case.constraints)
@@ -821,16 +821,19 @@ def run_case(case: Case, cache=None, jit: bool = True, timing=None) -> list[Resu
     timing["build"] += time.perf_counter() - t0
     # jit: one compilation per model is cheaper than eager dispatch, and it is how
     # the bounds are used online.
-    bounds = jax.jit(model.bounds_info) if jit else model.bounds_info
+    from momrisk_jax import RESULTS
+
+    bounds = jax.jit(model.bounds) if jit else model.bounds
     for r in results:
         t0 = time.perf_counter()
         try:
             if case.state_vars:
                 L = None if case.sqrt_covs is None else case.sqrt_covs[r.evaluation]
-                lower, upper, ok = bounds(case.states[r.evaluation], L)
+                b = bounds(case.states[r.evaluation], L)
             else:
-                lower, upper, ok = bounds()
-            r.lower, r.upper, r.valid_flag = float(lower), float(upper), bool(ok)
+                b = bounds()
+            r.lower, r.upper = float(b.lower), float(b.upper)
+            r.valid_flag = bool(b.result == RESULTS.successful)
         except Exception as e:  # noqa: BLE001
             r.error = f"{type(e).__name__}: {e}"
             continue

@@ -10,17 +10,17 @@ import warnings
 import numpy as np
 import pytest
 
-import offline
-from momrisk_jax._certificate import (
-    FORMULATION_VERSION,
+import momrisk_jax.offline as offline
+from momrisk_jax import (
     Certificate,
     CertificateCache,
     CertificateCacheWarning,
     get_certificate,
     load_certificate,
     save_certificate,
-    verify,
+    verify_certificate as verify,
 )
+from momrisk_jax._certificate import FORMULATION_VERSION
 from momrisk_jax._errors import MomriskError
 
 
@@ -103,7 +103,7 @@ def test_missing_offline_extra(tmp_path, monkeypatch):
     # Simulate an install without cvxpy: the runtime still serves cached certificates.
     cache = CertificateCache(tmp_path)
     cached = get_certificate(*K, 5, cache=cache)
-    for name in [m for m in sys.modules if m == "offline" or m.startswith("offline.")]:
+    for name in [m for m in sys.modules if m == "momrisk_jax.offline" or m.startswith("momrisk_jax.offline.")]:
         monkeypatch.delitem(sys.modules, name)
     monkeypatch.setitem(sys.modules, "cvxpy", None)
     assert get_certificate(*K, 5, cache=cache) == cached
@@ -115,7 +115,7 @@ def test_runtime_does_not_import_cvxpy(tmp_path):
     import subprocess
 
     code = (
-        "import sys, momrisk_jax, momrisk_jax._certificate as m; "
+        "import sys, momrisk_jax, momrisk_jax as m; "
         "c = m.get_certificate(-0.1, 0.2, 5, cache=m.CertificateCache(sys.argv[1]), solve=False); "
         "assert 'cvxpy' not in sys.modules and 'offline' not in sys.modules, sorted(sys.modules); print(c.degree)"
     )

@@ -10,16 +10,16 @@ import scipy.optimize
 import scipy.stats
 from numpy.polynomial import chebyshev as C
 
-from momrisk_jax._certificate import (
+from momrisk_jax import (
     MAX_DEGREE,
     Certificate,
     exact_minimum,
     get_certificate,
-    verify,
     verify_and_lift,
+    verify_certificate as verify,
 )
 from momrisk_jax._errors import MomriskError
-from offline import fit_certificate
+from momrisk_jax.offline import fit_certificate
 
 
 INTERVALS = [(-0.1, 0.2), (-0.4, 0.0), (0.84, 1.0), (-1.0, -0.3), (0.3, 0.3)]
@@ -240,7 +240,7 @@ def test_exact_minimum_margin_covers_rounding():
     t = np.linspace(-1.0, 1.0, 4001)
     for degree in (50, 400):
         c = rng.normal(size=degree + 1)
-        from momrisk_jax._certificate import _evaluation_margin
+        from momrisk_jax._verification import evaluation_margin as _evaluation_margin
 
         error = np.max(np.abs(C.chebval(t, c) - clenshaw_longdouble(c, t).astype(float)))
         assert error <= _evaluation_margin(c)

@@ -160,12 +160,12 @@ def test_internal_error_is_one_line(capsys, monkeypatch, write):
 
 
 def test_solver_error_exits_1(capsys, monkeypatch, tmp_path):
-    import momrisk_jax._certificate
+    import momrisk_jax._cache
 
     def fail(*args, **kwargs):
         raise SolverError("the LP solver failed: infeasible")
 
-    monkeypatch.setattr(momrisk_jax._certificate, "get_certificate", fail)
+    monkeypatch.setattr(momrisk_jax._cache, "get_certificate", fail)
     rc, _, err = cli(capsys, "fit", "--lower", "0", "--upper", "0.5", "--degree", "4", "--out", tmp_path / "c")
     assert (rc, err) == (1, ["error: the LP solver failed: infeasible"])
 
@@ -198,7 +198,7 @@ def test_bounds_with_state(capsys):
 
 
 def test_fit_writes_and_refuses_to_overwrite(capsys, tmp_path):
-    from momrisk_jax._certificate import load_certificate
+    from momrisk_jax import load_certificate
 
     out = tmp_path / "cert.json"
     args = ["fit", "--lower", "-0.4", "--upper", "0", "--degree", "8", "--out", out]

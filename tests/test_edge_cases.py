@@ -19,7 +19,7 @@ import pytest
 import momrisk_jax as mr
 from momrisk_jax import Constraint, MomriskError, Polynomial, Problem, RiskModel, StateSpec
 from momrisk_jax import _distributions as D
-from momrisk_jax._certificate import MAX_DEGREE
+from momrisk_jax import MAX_DEGREE
 
 REPO = os.path.dirname(os.path.dirname(os.path.abspath(__file__)))
 EPS = np.finfo(np.float64).eps
@@ -36,8 +36,13 @@ def problem(variables, constraints, state=None):
         return Problem(variables=variables, constraints=tuple(Constraint(*c) for c in constraints), state=state)
 
 
+def values(bounds):
+    """`[lower, upper]` of a `Bounds` as Python floats."""
+    return [float(bounds.lower), float(bounds.upper)]
+
+
 def brackets(bounds, truth, tol=TOL):
-    lower, upper = (float(b) for b in bounds)
+    lower, upper = values(bounds)
     assert 0.0 <= lower <= upper <= 1.0
     assert lower - tol <= truth <= upper + tol, (lower, truth, upper)
 
@@ -55,10 +60,11 @@ _RANGE = mr.enclosure(x**2, {"x": (-1.0, 1.0)})  # [0, 1] widened by a rounding 
 )
 def test_interval_covering_or_missing_the_enclosure_gives_exact_bounds(lower, upper, expected):
     # x^2 for x ~ U(-1, 1) ranges over [0, 1].
-    model = RiskModel(problem({"x": D.uniform(-1, 1)}, [(x**2, lower, upper)]), 10)
-    lo, hi = model.bounds()
-    assert float(lo) == float(hi) == expected
-    assert model.describe()["constraints"][0]["trivial_risk"] == expected
+    p = problem({"x": D.uniform(-1, 1)}, [(x**2, lower, upper)])
+    scaling = mr.scale(p)
+    lo, hi = values(RiskModel(mr.plan(scaling, mr.certify(scaling, 10), 10)).bounds())
+    assert lo == hi == expected
+    assert mr.plan(scaling, mr.certify(scaling, 10), 10).describe()["constraints"][0]["trivial_risk"] == expected
 
 
 def test_a_missed_constraint_makes_the_intersection_zero_and_a_covering_one_drops_out():
@@ -66,8 +72,8 @@ def test_a_missed_constraint_makes_the_intersection_zero_and_a_covering_one_drop
     single = RiskModel(problem({"x": U}, [(x**2, 0.1, 0.5)]), 10).bounds()
     missed = RiskModel(problem({"x": U, "y": U}, [(x**2, 0.1, 0.5), (y, 2.0, 3.0)]), 10).bounds()
     covered = RiskModel(problem({"x": U, "y": U}, [(x**2, 0.1, 0.5), (y, -2.0, 3.0)]), 10).bounds()
-    assert [float(b) for b in missed] == [0.0, 0.0]
-    assert [float(b) for b in covered] == [float(b) for b in single]
+    assert values(missed) == [0.0, 0.0]
+    assert values(covered) == values(single)
     brackets(single, math.sqrt(0.5) - math.sqrt(0.1))
 
 
@@ -75,7 +81,7 @@ def test_covering_interval_at_every_state():
     state = StateSpec(("x",), np.array([-1.0]), np.array([1.0]))
     model = RiskModel(problem({"x": D.uniform(-0.1, 0.1)}, [(x, -1.2, 1.2)], state), 10)
     for s in (-1.0, 0.0, 1.0):
-        assert [float(b) for b in model.bounds(np.array([s]))] == [1.0, 1.0]
+        assert values(model.bounds(np.array([s]))) == [1.0, 1.0]
 
 
 # --- K narrower than 1e-6 -----------------------------------------------------------
@@ -96,9 +102,9 @@ def test_narrow_interval_with_a_continuous_distribution_brackets_its_tiny_mass()
 
 def test_narrow_interval_missing_every_atom_brackets_zero():
     dist = D.discrete([0.3, 0.7], [0.4, 0.6])
-    lower, upper = model_bounds = RiskModel(problem({"x": dist}, [(x, 0.5, 0.5 + 1e-7)]), 20).bounds()
+    model_bounds = RiskModel(problem({"x": dist}, [(x, 0.5, 0.5 + 1e-7)]), 20).bounds()
     brackets(model_bounds, 0.0)
-    assert float(lower) == 0.0
+    assert float(model_bounds.lower) == 0.0
 
 
 # --- point masses ---------------------------------------------------------------------
@@ -106,9 +112,9 @@ def test_narrow_interval_missing_every_atom_brackets_zero():
 
 def test_one_point_discrete_distribution_alone_is_an_exact_risk():
     model = RiskModel(problem({"x": D.discrete([0.5])}, [(x**2, 0.0, 0.3)]), 10)
-    assert [float(b) for b in model.bounds()] == [1.0, 1.0]
+    assert values(model.bounds()) == [1.0, 1.0]
     model = RiskModel(problem({"x": D.discrete([0.5])}, [(x**2, 0.3, 1.0)]), 10)
-    assert [float(b) for b in model.bounds()] == [0.0, 0.0]
+    assert values(model.bounds()) == [0.0, 0.0]
 
 
 def test_one_point_discrete_distribution_next_to_a_continuous_one():
@@ -193,8 +199,7 @@ def test_states_at_the_workspace_corners_give_valid_bounds_and_finite_gradients(
         for f in (model.lower, model.upper):
             g = jax.grad(f)(jnp.array([s]))
             assert np.all(np.isfinite(np.asarray(g)))
-        lo, hi, ok = jax.jit(model.bounds_info)(jnp.array([s]))
-        assert bool(ok)
+        assert jax.jit(model.bounds)(jnp.array([s])).result == mr.RESULTS.successful
 
 
 def test_two_dimensional_workspace_corners_against_quadrature():
@@ -224,14 +229,12 @@ def test_gradient_at_a_workspace_corner_is_the_derivative_from_inside():
     assert abs(g - fd) <= 10 * abs(f0 - 2 * f1 + f2) / h + 1e-6 * abs(fd)
 
 
-def test_state_outside_the_workspace_raises_eagerly_and_is_flagged_under_jit():
+def test_state_outside_the_workspace_is_flagged_the_same_eagerly_and_under_jit():
     model = _corner_model()
-    with pytest.raises(MomriskError, match=r"outside the workspace \[-1.0, 1.0\]"):
-        model.bounds(np.array([1.5]))
-    lo, hi, ok = jax.jit(model.bounds_info)(jnp.array([1.5]))
-    assert (float(lo), float(hi), bool(ok)) == (0.0, 1.0, False)
-    lo, hi, ok = jax.jit(model.bounds_info)(jnp.array([jnp.nan]))
-    assert (float(lo), float(hi), bool(ok)) == (0.0, 1.0, False)
+    for bounds in (model.bounds, jax.jit(model.bounds)):
+        for s in (1.5, jnp.nan):
+            b = bounds(jnp.array([s]))
+            assert values(b) == [0.0, 1.0] and b.result == mr.RESULTS.state_outside_workspace
 
 
 # --- float32 ---------------------------------------------------------------------------
@@ -245,10 +248,10 @@ def test_float32_state_is_upcast_exactly_when_x64_is_on():
     s32 = np.array([0.9], dtype=np.float32)
     b32 = model.bounds(s32)
     b64 = model.bounds(s32.astype(np.float64))
-    assert all(b.dtype == jnp.float64 for b in b32)
-    assert [float(b) for b in b32] == [float(b) for b in b64]
+    assert b32.lower.dtype == b32.upper.dtype == jnp.float64
+    assert values(b32) == values(b64)
     b32j = model.bounds(jnp.asarray(s32))  # a jax float32 array: the same
-    assert [float(b) for b in b32j] == [float(b) for b in b64]
+    assert values(b32j) == values(b64)
 
 
 _X64_OFF = """
@@ -276,10 +279,9 @@ jax.config.update("jax_enable_x64", True)
 model = mr.RiskModel(problem, 10)
 jax.config.update("jax_enable_x64", False)
 report("bounds", lambda: model.bounds(s32))
-report("bounds_info", lambda: model.bounds_info(jax.numpy.asarray(s32)))
 report("upper", lambda: model.upper(s32))
 report("batch_bounds", lambda: model.batch_bounds(s32[None]))
-report("moments", lambda: model.moments(s32))
+report("moments", lambda: mr.plan_moments(x, {"x": mr.uniform(-1, 1)}, 4).moments())
 report("z_moments", lambda: mr.z_moments(x, {"x": mr.uniform(-1, 1)}, 4))
 """
 
@@ -292,7 +294,7 @@ def test_float32_input_with_x64_off_is_a_clear_error_never_a_float32_bound():
     )
     assert run.returncode == 0, run.stderr
     lines = dict(line.split(" ", 1) for line in run.stdout.strip().splitlines())
-    assert set(lines) == {"build", "bounds", "bounds_info", "upper", "batch_bounds", "moments", "z_moments"}
+    assert set(lines) == {"build", "bounds", "upper", "batch_bounds", "moments", "z_moments"}
     for name, outcome in lines.items():
         assert outcome == "MomriskError True", f"{name}: {outcome}"
 
@@ -303,7 +305,7 @@ def test_float32_input_with_x64_off_is_a_clear_error_never_a_float32_bound():
 @pytest.mark.parametrize("degree", [10, 40])
 def test_zero_width_interval_of_a_continuous_variable_has_lower_bound_zero(degree):
     # P(x = 0.3) = 0 exactly for x ~ U(0, 1).
-    lower, _ = RiskModel(problem({"x": D.uniform(0, 1)}, [(x, 0.3, 0.3)]), degree).bounds()
+    lower = RiskModel(problem({"x": D.uniform(0, 1)}, [(x, 0.3, 0.3)]), degree).lower()
     assert float(lower) <= 0.0
 
 
@@ -312,9 +314,9 @@ def test_interval_holding_every_atom_has_upper_bound_one():
     # keeps K from covering it, so a certificate is used.
     values = [-0.789009440859541, -0.6009691120635734, -0.2697796635103429, 0.34398975591271874, 0.8842262210129956]
     weights = [0.1294957593808738, 0.31539265297457925, 0.09469582551078502, 0.40490675593208997, 0.05550900620167199]
-    model = RiskModel(problem({"x": D.discrete(values, weights)}, [(x, values[0], values[-1])]), 20)
-    assert model.scalings[0].trivial is None
-    assert float(model.bounds()[1]) >= 1.0
+    p = problem({"x": D.discrete(values, weights)}, [(x, values[0], values[-1])])
+    assert mr.scale(p).scalings[0].trivial is None
+    assert float(RiskModel(p, 20).upper()) >= 1.0
 
 
 # --- memory ---------------------------------------------------------------------------------

@@ -36,9 +36,26 @@ def problem():
     return mr.load_problem(EX1)
 
 
+def build(problem, degree, **kwargs):
+    """The staged build: `(plan, model)`, the plan for its inspectable parts."""
+    scaling = mr.scale(problem, **kwargs)
+    built = mr.plan(scaling, mr.certify(scaling, degree), degree)
+    return built, mr.RiskModel(built)
+
+
+def pair(b):
+    """`(lower, upper)` of a `Bounds`, stacked (for comparisons and derivatives)."""
+    return jnp.stack([b.lower, b.upper])
+
+
 @pytest.fixture(scope="module")
-def model(problem):
-    return mr.RiskModel(problem, D)
+def built(problem):
+    return build(problem, D)
+
+
+@pytest.fixture(scope="module")
+def model(built):
+    return built[1]
 
 
 @pytest.fixture(scope="module")
@@ -54,13 +71,18 @@ def belief_problem(problem):
 
 
 @pytest.fixture(scope="module")
-def belief(belief_problem):
-    return mr.RiskModel(belief_problem, 12, sqrt_cov_bound=L_BOUND, gaussian_tail=True)
+def belief_built(belief_problem):
+    return build(belief_problem, 12, sqrt_cov_bound=L_BOUND, gaussian_tail=True)
+
+
+@pytest.fixture(scope="module")
+def belief(belief_built):
+    return belief_built[1]
 
 
 @pytest.fixture(scope="module")
 def jitted(model):
-    return jax.jit(model.bounds)
+    return jax.jit(lambda s: pair(model.bounds(s)))
 
 
 def _in_range(values, lo=1e-3, hi=1 - 1e-3):
@@ -82,13 +104,16 @@ def _reference_moments(d, s, c, h, noise=0.05):
     return w.ravel() @ C.chebvander(z.ravel(), d)
 
 
-def test_bounds_and_moments_match_full_tensor_rule(model):
-    s, cert = model.scalings[0], model.certificates[0]
-    assert model._expectation.truncation < 1e-12
+def test_bounds_and_moments_match_full_tensor_rule(built):
+    plan, model = built
+    s, cert = plan.scaling.scalings[0], plan.certificates[0]
+    assert plan.expectation.truncation < 1e-12
     for state in [(-0.15, -0.58), (-0.3, -0.7), (0.05, -0.47), (0.45, -0.25), (-0.5, -0.8)]:
         ref = _reference_moments(D, state, s.center, s.halfwidth)
-        np.testing.assert_allclose(model.moments(jnp.asarray(state)), ref, atol=1e-13)
-        lower, upper = model.bounds(jnp.asarray(state))
+        shifts = dict(zip(("x1", "x2"), jnp.asarray(state)))
+        np.testing.assert_allclose(plan.moments.moments(s.center, s.halfwidth, shifts), ref, atol=1e-13)
+        b = model.bounds(jnp.asarray(state))
+        lower, upper = b.lower, b.upper
         np.testing.assert_allclose(lower, np.clip(1 - cert.outside @ ref, 0, 1), atol=1e-12)
         np.testing.assert_allclose(upper, np.clip(cert.inside @ ref, 0, 1), atol=1e-12)
 
@@ -121,19 +146,21 @@ def test_expectation_paths_match_moments(d):
         assert np.abs(series(shifts) - exact).max() <= series.truncation + 1e-13
 
 
-def test_belief_bounds_match_full_tensor_rule(belief):
+def test_belief_bounds_match_full_tensor_rule(belief_built):
     # x = s + L xi with a full L: one part in (xi1, xi2), against a numpy tensor rule.
+    plan, belief = belief_built
     state, d = np.array([-0.15, -0.58]), belief.degree
-    s, cert = belief.scalings[0], belief.certificates[0]
+    s, cert = plan.scaling.scalings[0], plan.certificates[0]
     xi, w = mr.truncated_normal(0.0, 1.0, -3.0, 3.0).gauss_rule(2 * d + 4)
     q, wq = scipy.special.roots_jacobi(d // 2 + 4, 3.0, 3.0)
     a, b = xi[:, None, None], xi[None, :, None]
     x1, x2 = state[0] + L0[0, 0] * a + L0[0, 1] * b, state[1] + L0[1, 0] * a + L0[1, 1] * b
     z = (-(x1**4) + 0.5 * (x1**2 - x2**2) + 0.1 * 0.5 * (q + 1) - s.center) / s.halfwidth
     ref = (w[:, None, None] * w[None, :, None] * (wq / wq.sum())).ravel() @ C.chebvander(z.ravel(), d)
-    np.testing.assert_allclose(belief.moments(state, L0), ref, atol=1e-13)
-    p = 1.0 - belief.describe()["truncated_mass"]
-    lower, upper = belief.bounds(state, L0)
+    shifts, coefs = dict(zip(("x1", "x2"), state)), {"x1": L0[0], "x2": L0[1]}
+    np.testing.assert_allclose(plan.moments.moments(s.center, s.halfwidth, shifts, coefs), ref, atol=1e-13)
+    p = 1.0 - plan.describe()["truncated_mass"]
+    lower, upper = pair(belief.bounds(state, L0))
     np.testing.assert_allclose(lower, p * np.clip(1 - cert.outside @ ref, 0, 1), atol=1e-12)
     np.testing.assert_allclose(upper, p * np.clip(cert.inside @ ref, 0, 1) + 1 - p, atol=1e-12)
 
@@ -143,27 +170,29 @@ def test_belief_bounds_match_full_tensor_rule(belief):
 
 def test_jit_equals_eager(model, jitted, belief):
     for state in PATH[::3]:
-        np.testing.assert_allclose(jitted(state), model.bounds(state), rtol=0, atol=1e-14)
-    np.testing.assert_allclose(jax.jit(belief.bounds)(PATH[3], L0), belief.bounds(PATH[3], L0), rtol=0, atol=1e-14)
+        np.testing.assert_allclose(jitted(state), pair(model.bounds(state)), rtol=0, atol=1e-14)
+    f = jax.jit(lambda s, l: pair(belief.bounds(s, l)))
+    np.testing.assert_allclose(f(PATH[3], L0), pair(belief.bounds(PATH[3], L0)), rtol=0, atol=1e-14)
 
 
 def test_vmap_and_batch_bounds_equal_loop(problem, model, jitted):
     states = np.random.default_rng(0).uniform(problem.state.low, problem.state.high, size=(1000, 2))
-    lower, upper = jax.jit(jax.vmap(model.bounds))(states)
+    b = jax.jit(jax.vmap(model.bounds))(states)
+    lower, upper = b.lower, b.upper
     assert lower.shape == upper.shape == (1000,)
     loop = np.array([jitted(s) for s in states[:50]])
     np.testing.assert_allclose(np.stack([lower[:50], upper[:50]], axis=1), loop, rtol=0, atol=1e-14)
-    np.testing.assert_allclose(model.batch_bounds(states, chunk_size=128), (lower, upper), rtol=0, atol=1e-14)
+    np.testing.assert_allclose(pair(model.batch_bounds(states, chunk_size=128)), (lower, upper), rtol=0, atol=1e-14)
 
 
 def test_vmap_over_states_and_sqrt_covs(belief):
     rng = np.random.default_rng(1)
     states = rng.uniform([-0.5, -0.8], [0.5, -0.2], size=(40, 2))
     ls = L0 * rng.uniform(0.5, 1.5, size=(40, 2, 2))
-    batched = jax.jit(jax.vmap(belief.bounds))(states, ls)
-    single = jax.jit(belief.bounds)
-    np.testing.assert_allclose(np.stack(batched, 1)[:8], [single(s, l) for s, l in zip(states[:8], ls[:8])], atol=1e-14)
-    np.testing.assert_allclose(belief.batch_bounds(states, ls, chunk_size=16), batched, rtol=0, atol=1e-14)
+    batched = pair(jax.jit(jax.vmap(belief.bounds))(states, ls))
+    single = jax.jit(lambda s, l: pair(belief.bounds(s, l)))
+    np.testing.assert_allclose(batched.T[:8], [single(s, l) for s, l in zip(states[:8], ls[:8])], atol=1e-14)
+    np.testing.assert_allclose(pair(belief.batch_bounds(states, ls, chunk_size=16)), batched, rtol=0, atol=1e-14)
 
 
 # -- derivatives ----------------------------------------------------------------------
@@ -191,15 +220,15 @@ def test_derivatives_in_the_state(model, gaussian_problem):
     gaussian = mr.RiskModel(gaussian_problem, D)
     for m in (model, gaussian):
         for state in (np.array([-0.15, -0.58]), np.array([-0.08, -0.55])):
-            f = jax.jit(lambda s, m=m: jnp.stack(m.bounds(s)))
+            f = jax.jit(lambda s, m=m: pair(m.bounds(s)))
             assert _in_range(f(state))
             _check_derivatives(f, state, scale=1.0)
 
 
 def test_derivatives_in_the_state_and_sqrt_cov(belief):
     state = np.array([-0.1, -0.55])
-    f_s = jax.jit(lambda s: jnp.stack(belief.bounds(s, L0)))
-    f_l = jax.jit(lambda l: jnp.stack(belief.bounds(state, l)))
+    f_s = jax.jit(lambda s: pair(belief.bounds(s, L0)))
+    f_l = jax.jit(lambda l: pair(belief.bounds(state, l)))
     assert _in_range(f_s(state))
     _check_derivatives(f_s, state, scale=1.0)
     # L has a zero: its finite differences step inside the bound's box of L.
@@ -209,30 +238,50 @@ def test_derivatives_in_the_state_and_sqrt_cov(belief):
 # -- validity ---------------------------------------------------------------------------
 
 
-def test_state_outside_workspace(model, belief):
+def _status(b):
+    return (float(b.lower), float(b.upper), mr.RESULTS[b.result])
+
+
+@pytest.mark.parametrize("transform", ["eager", "jit"])
+def test_out_of_range_inputs_are_data(model, belief, transform):
+    # The same (0, 1) and the same status eagerly and under jit; finite gradients.
+    t = (lambda f: f) if transform == "eager" else jax.jit
     outside = np.array([0.7, -0.5])
-    with pytest.raises(mr.MomriskError, match="outside"):
-        model.bounds(outside)
-    lower, upper, ok = jax.jit(model.bounds_info)(outside)
-    assert (float(lower), float(upper), bool(ok)) == (0.0, 1.0, False)
-    g = jax.jit(jax.grad(lambda s: model.upper(s) + model.lower(s)))(outside)
+    assert _status(t(model.bounds)(outside)) == (0.0, 1.0, mr.RESULTS[mr.RESULTS.state_outside_workspace])
+    assert _status(t(model.bounds)(np.array([np.nan, -0.5])))[:2] == (0.0, 1.0)
+    g = t(jax.grad(lambda s: model.upper(s) + model.lower(s)))(outside)
     assert np.all(np.isfinite(g))
-    lower, upper, ok = jax.jit(model.bounds_info)(PATH[0])
-    assert bool(ok) and np.isfinite(lower) and np.isfinite(upper)
-    # An L above its bound, under jit: flagged, trivial, finite gradients.
+    b = t(model.bounds)(PATH[0])
+    assert b.result == mr.RESULTS.successful and np.isfinite(b.lower) and np.isfinite(b.upper)
+    # An L above its bound: flagged, trivial, finite gradients.
+    assert _status(t(belief.bounds)(PATH[0], 2 * L_BOUND)) == (0.0, 1.0, mr.RESULTS[mr.RESULTS.sqrt_cov_above_bound])
+    g = t(jax.grad(lambda l: belief.upper(PATH[0], l)))(2 * L_BOUND)
+    assert np.all(np.isfinite(g))
+
+
+@pytest.mark.parametrize("transform", ["eager", "jit"])
+def test_throw_raises_under_every_transform(model, transform):
+    t = (lambda f: f) if transform == "eager" else jax.jit
+    with pytest.raises(Exception, match="outside the workspace"):
+        jax.block_until_ready(t(lambda s: model.bounds(s, throw=True))(np.array([0.7, -0.5])))
+    b = t(lambda s: model.bounds(s, throw=True))(PATH[0])
+    assert b.result == mr.RESULTS.successful
+
+
+def test_static_mistakes_raise_at_trace_time(model, belief):
+    with pytest.raises(mr.MomriskError, match=r"shape \(2,\)"):
+        jax.jit(model.bounds)(np.zeros(3))
+    with pytest.raises(mr.MomriskError, match="takes a state"):
+        model.bounds()
     with pytest.raises(mr.MomriskError, match="sqrt_cov"):
-        belief.bounds(PATH[0], 2 * L_BOUND)
-    lower, upper, ok = jax.jit(belief.bounds_info)(PATH[0], 2 * L_BOUND)
-    assert (float(lower), float(upper), bool(ok)) == (0.0, 1.0, False)
-    g = jax.jit(jax.grad(lambda l: belief.upper(PATH[0], l)))(2 * L_BOUND)
-    assert np.all(np.isfinite(g))
+        jax.jit(belief.bounds)(PATH[0])
 
 
 # -- Monte Carlo brackets --------------------------------------------------------------
 
 
 def _bracket(bounds, estimate, se):
-    lower, upper = map(float, bounds)
+    lower, upper = (float(bounds.lower), float(bounds.upper)) if isinstance(bounds, mr.Bounds) else map(float, bounds)
     assert lower - 3 * se - 1e-12 <= estimate <= upper + 3 * se + 1e-12, (lower, estimate, upper, se)
 
 
@@ -261,7 +310,7 @@ def test_gaussian_belief_brackets_untruncated_gaussian(belief):
     key = jax.random.key(7)
     n = jax.random.normal(jax.random.fold_in(key, 0), (MC_SAMPLES, 2))
     q = jax.random.beta(jax.random.fold_in(key, 1), 4.0, 4.0, (MC_SAMPLES,))
-    mass = belief.describe()["truncated_mass"]
+    mass = float(belief.tail_mass)
     np.testing.assert_allclose(mass, 1 - scipy.special.erf(3 / np.sqrt(2)) ** 2, rtol=1e-12)
     for state in PATH[2:7]:
         x = state + n @ L0.T
@@ -276,7 +325,7 @@ def test_union_of_two_obstacles_brackets_monte_carlo(problem, model):
     disc = mr.Constraint(mr.parse_polynomial("(x1 - 0.2)^2 + (x2 + 0.55)^2 - 0.01*r"), -0.01, 0.0)
     variables = {"x1": problem.variables["x1"], "x2": problem.variables["x2"], "r": mr.beta(2, 2)}
     other = mr.RiskModel(dataclasses.replace(problem, variables=variables, constraints=(disc,)), D)
-    both = jax.jit(lambda s: mr.union_bounds(*zip(model.bounds(s), other.bounds(s))))
+    both = jax.jit(lambda s: mr.union_bounds(*zip(pair(model.bounds(s)), pair(other.bounds(s)))))
     key = jax.random.key(3)
     w = jax.random.uniform(jax.random.fold_in(key, 0), (MC_SAMPLES, 2), minval=-0.05, maxval=0.05)
     q = jax.random.beta(jax.random.fold_in(key, 1), 4.0, 4.0, (MC_SAMPLES,))

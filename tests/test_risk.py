@@ -21,9 +21,10 @@ def _problem(constraints, scaling="auto", **variables):
 def test_two_linear_constraints_closed_form(d):
     # {0 <= x + y <= 1} ∩ {|x - y| <= 0.5} is a rectangle of area 1/2 inside [-1, 1]^2: P = 1/8.
     p = _problem([("x + y", 0.0, 1.0), ("x - y", -0.5, 0.5)])
-    lower, upper = mr.RiskModel(p, d).bounds()
+    bounds = mr.RiskModel(p, d).bounds()
+    lower, upper = bounds.lower, bounds.upper
     assert lower <= 0.125 <= upper
-    singles = [mr.RiskModel(dataclasses.replace(p, constraints=(c,)), d).bounds()[1] for c in p.constraints]
+    singles = [mr.RiskModel(dataclasses.replace(p, constraints=(c,)), d).upper() for c in p.constraints]
     assert upper <= min(singles) + 1e-12  # the product bound never loses to a single constraint
 
 
@@ -31,10 +32,12 @@ def test_two_nonlinear_constraints_half_disc():
     # {x^2 + y^2 <= 1/2} ∩ {x >= 0}: half a disc of radius sqrt(1/2): P = pi/16.
     p = _problem([("x^2 + y^2", 0.0, 0.5), ("x", 0.0, 1.0)])
     model = mr.RiskModel(p, 16)
-    lower, upper = model.bounds()
+    bounds = model.bounds()
+    lower, upper = bounds.lower, bounds.upper
     assert lower <= math.pi / 16 <= upper
     assert upper - lower < 0.5
-    np.testing.assert_allclose(jax.jit(model.bounds)(), (lower, upper), atol=1e-14)
+    jitted = jax.jit(model.bounds)()
+    np.testing.assert_allclose((jitted.lower, jitted.upper), (lower, upper), atol=1e-14)
 
 
 def test_scalings_agree_on_validity_and_auto_is_tighter():
@@ -43,18 +46,20 @@ def test_scalings_agree_on_validity_and_auto_is_tighter():
     truth = 0.5 * (1 / 3) * (1 + math.log(3))
     widths = {}
     for scaling in ("none", "auto"):
-        lower, upper = mr.RiskModel(_problem([("0.3*x*y", 0.0, 0.1)], scaling), 20).bounds()
+        bounds = mr.RiskModel(_problem([("0.3*x*y", 0.0, 0.1)], scaling), 20).bounds()
+        lower, upper = bounds.lower, bounds.upper
         assert lower <= truth <= upper
         widths[scaling] = float(upper - lower)
     assert widths["auto"] < widths["none"]
 
 
 def test_trivial_intervals():
-    assert tuple(map(float, mr.RiskModel(_problem([("x*y", -2.0, 2.0)]), 10).bounds())) == (1.0, 1.0)
-    assert tuple(map(float, mr.RiskModel(_problem([("x*y", 1.5, 2.0)]), 10).bounds())) == (0.0, 0.0)
+    values = lambda m: (float(m.lower()), float(m.upper()))
+    assert values(mr.RiskModel(_problem([("x*y", -2.0, 2.0)]), 10)) == (1.0, 1.0)
+    assert values(mr.RiskModel(_problem([("x*y", 1.5, 2.0)]), 10)) == (0.0, 0.0)
     # One impossible constraint makes the intersection impossible.
     p = _problem([("x + y", 0.0, 1.0), ("x", 3.0, 4.0)])
-    assert tuple(map(float, mr.RiskModel(p, 10).bounds())) == (0.0, 0.0)
+    assert values(mr.RiskModel(p, 10)) == (0.0, 0.0)
 
 
 def test_scaling_none_errors_name_the_field():
@@ -88,6 +93,6 @@ def test_x64_off_is_a_clear_error():
 def test_describe_is_json_serialisable():
     import json
 
-    model = mr.RiskModel(_problem([("x + y", 0.0, 1.0)]), 8)
-    info = json.loads(json.dumps(model.describe()))
+    scaling = mr.scale(_problem([("x + y", 0.0, 1.0)]))
+    info = json.loads(json.dumps(mr.plan(scaling, mr.certify(scaling, 8), 8).describe()))
     assert info["degree"] == 8 and info["constraints"][0]["enclosure"][0] <= -2.0

@@ -22,17 +22,18 @@ SCRIPT = textwrap.dedent(
     problem = mr.load_problem(r"{path}")
     model = mr.RiskModel(problem, 12)
     states = np.random.default_rng(0).uniform(problem.state.low, problem.state.high, size=(64, 2))
-    f = jax.jit(jax.vmap(model.bounds))
+    # The model is an argument, replicated; the states are sharded along the batch.
+    f = jax.jit(jax.vmap(lambda m, s: m.bounds(s), in_axes=(None, 0)))
 
-    single = f(jax.device_put(states, devices[0]))
+    single = f(model, jax.device_put(states, devices[0]))
     mesh = Mesh(np.array(devices), ("batch",))
     sharded_states = jax.device_put(states, NamedSharding(mesh, PartitionSpec("batch")))
-    sharded = f(sharded_states)
-    assert len(sharded[0].sharding.device_set) == 4, sharded[0].sharding
-    assert {{s.data.shape for s in sharded[1].addressable_shards}} == {{(16,)}}
-    for a, b in zip(sharded, single):
+    sharded = f(model, sharded_states)
+    assert len(sharded.lower.sharding.device_set) == 4, sharded.lower.sharding
+    assert {{s.data.shape for s in sharded.upper.addressable_shards}} == {{(16,)}}
+    for a, b in zip((sharded.lower, sharded.upper), (single.lower, single.upper)):
         np.testing.assert_array_equal(np.asarray(a), np.asarray(b))
-    assert 0.0 < float(np.asarray(single[1]).mean()) < 1.0
+    assert 0.0 < float(np.asarray(single.upper).mean()) < 1.0
     print("ok")
     """
 )

@@ -1,0 +1,553 @@
+r"""The risk model: built in stages, evaluated as a pytree.
+
+problem $\to$ `scale` (enclosures, maps into $[-1, 1]$) $\to$ `certify`
+(certificates, from the cache or solved offline) $\to$ `plan` (Gauss rules and
+the online expansion) $\to$ `RiskModel` (an `equinox.Module`). Each stage
+returns an object that can be inspected and reused; the last holds only arrays
+and static structure, so a model passes into `jax.jit` as an argument, a new
+model of the same structure does not compile again, and models of one structure
+stack (`jax.tree_util.tree_map(jnp.stack, ...)`) and `vmap`.
+
+With indicator certificates $p_{K_j} \ge \mathbb 1_{K_j}$ and
+$\bar p_{K_j} \ge \mathbb 1_{[-1,1] \setminus K_j}$ (both $\ge 0$ on $[-1,1]$):
+
+- $\ell = 1$: $1 - \bar c \cdot m \le P(z \in K) \le c \cdot m$, $m_k = E[T_k(z)]$.
+- $\ell > 1$: $P(\cap_j \{z_j \in K_j\}) \le E[\prod_j p_{K_j}(z_j)]$ (the tensor
+  Chebyshev moments of $Z$ against the product of coefficients), also $\le$ each
+  single-constraint upper bound; and $\ge 1 - \sum_j E[\bar p_{K_j}(z_j)]$
+  (a union bound over the complements).
+
+Gaussian beliefs (`gaussian_tail=True`, $\xi_i \sim N(0, 1)$ truncated to
+$[-k_i, k_i]$): with $B = \{\xi \in \prod_i [-k_i, k_i]\}$ and the truncated law
+being the law of $\xi$ given $B$,
+$P(B)\,\mathrm{lower} \le P(\text{hit}) \le P(B)\,\mathrm{upper} + (1 - P(B))$
+for the untruncated Gaussian.
+
+Validity is data: `RiskModel.bounds` returns `Bounds(lower, upper, result)`,
+the same eagerly and under every transform. Inputs outside what the model was
+built for (a state outside the workspace, an $L$ above its bound) give the
+trivial bounds $(0, 1)$ and say so in `result`; `throw=True` raises instead,
+through `equinox.error_if`, under `jit` too.
+"""
+
+from __future__ import annotations
+
+import dataclasses
+import math
+from collections.abc import Sequence
+
+import equinox as eqx
+import jax
+import jax.numpy as jnp
+import numpy as np
+from jaxtyping import Array, ArrayLike, Float
+
+from ._cache import CertificateCache, Solver, get_certificate
+from ._certificate import Certificate
+from ._chebyshev import chebvander
+from ._errors import MomriskError
+from ._moments import Expectation, MomentPlan, Part, check_x64, plan_moments, rule_for
+from ._problem import Problem, load_problem
+from ._scaling import ProblemScaling, scale
+from ._validation import EPS, check_degree
+
+
+# --- stage 2: certificates ------------------------------------------------------------
+
+
+def certify(
+    scaling: ProblemScaling,
+    degree: int,
+    *,
+    cache: CertificateCache | None | bool = None,
+    solve: bool | Solver = True,
+) -> tuple[Certificate | None, ...]:
+    """Stage 2: a verified certificate for each constraint that needs one (`None` for the others).
+
+    **Arguments:**
+
+    - `scaling`: the result of `scale`.
+    - `degree`: the certificates' degree $d$.
+    - `cache`, `solve`: as for `get_certificate`.
+
+    **Returns:** one entry per constraint.
+    """
+    d = check_degree(degree)
+    return tuple(
+        None if s.trivial is not None else get_certificate(*s.interval, d, cache=cache, solve=solve)
+        for s in scaling.scalings
+    )
+
+
+# --- stage 3: the plan ----------------------------------------------------------------
+
+
+def _rounding_margin(size: float, degree: int) -> float:
+    r"""An outward margin for rounding in $\sum_k c_k m_k$, so a bound is never an ulp inside.
+
+    Each moment carries an error of a few $(k + 1)\,\varepsilon$ (the recurrence
+    and the quadrature sums, with $|T_k| \le 1$ and weights summing to one) and the
+    dot product adds $(d + 1)\,\varepsilon \sum_k |c_k|$; 64 covers both with room.
+    `size` is $\sum_k |c_k|$, or for a product of certificates the product of theirs
+    (a bound on the product's sup norm); the caller multiplies by the number of factors.
+    """
+    return 64.0 * (degree + 1) * EPS * size
+
+
+@dataclasses.dataclass(frozen=True, eq=False)
+class ModelPlan:
+    r"""Stage 3: everything the online bounds need, with the stages before it.
+
+    **Fields:**
+
+    - `scaling`: the `ProblemScaling` (stage 1).
+    - `certificates`: one per constraint (stage 2).
+    - `degree`: $d$.
+    - `moments`: for exactly one active constraint, the `MomentPlan` of its full
+      moment vector (`moments.moments(center, halfwidth, shifts, coefs)`), else `None`.
+    - `expectation`: for one active constraint, the `Expectation` of
+      $(E[\bar p(z)], E[p(z)])$ the bounds evaluate, else `None`.
+    - `joint`: for several, the parts of each constraint on one tensor rule, else `None`.
+    - `margin_lower`, `margin_upper`: the outward rounding margins of the final sums.
+    """
+
+    scaling: ProblemScaling
+    certificates: tuple[Certificate | None, ...]
+    degree: int
+    moments: MomentPlan | None
+    expectation: Expectation | None
+    joint: tuple[Part, ...] | None
+    margin_lower: float
+    margin_upper: float
+
+    def describe(self) -> dict:
+        """A JSON-serialisable summary: degree, scalings, certificate lifts."""
+        problem = self.scaling.problem
+        out = {"degree": self.degree, "scaling": problem.scaling, "constraints": []}
+        for j, (c, s, cert) in enumerate(zip(problem.constraints, self.scaling.scalings, self.certificates)):
+            out["constraints"].append(
+                {
+                    "index": j,
+                    "polynomial": str(c.polynomial),
+                    "interval": [c.lower, c.upper],
+                    "enclosure": list(s.enclosure),
+                    "center": s.center,
+                    "halfwidth": s.halfwidth,
+                    "scaled_interval": list(s.interval),
+                    "trivial_risk": s.trivial,
+                    "lift_inside": None if cert is None else cert.lift_inside,
+                    "lift_outside": None if cert is None else cert.lift_outside,
+                }
+            )
+        out["truncated_mass"] = self.scaling.tail_mass
+        if self.scaling.state_variables:
+            out["state"] = {
+                "variables": list(self.scaling.state_variables),
+                "low": self.scaling.workspace[0].tolist(),
+                "high": self.scaling.workspace[1].tolist(),
+            }
+        if self.expectation is not None:
+            out["orders"] = list(self.expectation.orders)
+            out["truncation"] = float(self.expectation.truncation)
+        return out
+
+
+def plan(
+    scaling: ProblemScaling,
+    certificates: Sequence[Certificate | None],
+    degree: int,
+    *,
+    orders: Sequence[int] | None = None,
+) -> ModelPlan:
+    r"""Stage 3: the Gauss rules and the online expansion of the bounds.
+
+    **Arguments:**
+
+    - `scaling`, `certificates`: stages 1 and 2.
+    - `degree`: $d$, the certificates' degree.
+    - `orders`: the orders of the online expansion (one active constraint); `None`
+      for the lowest whose dropped tail is below $10^{-13}$. Pass another model's
+      `ModelPlan.expectation.orders` (or `RiskModel.orders`) to give a model the same
+      structure, so that both trace once and stack: the cut's bound is added either way.
+
+    **Returns:** a `ModelPlan`.
+    """
+    d = check_degree(degree)
+    problem = scaling.problem
+    active = scaling.active
+    certs = [certificates[j] for j in active]
+    for j, c in zip(active, certs):
+        if not isinstance(c, Certificate) or c.degree != d:
+            raise MomriskError(f"certificates[{j}]: need a degree-{d} Certificate for constraint {j}")
+        s = scaling.scalings[j]
+        if (c.lower, c.upper) != s.interval:
+            raise MomriskError(
+                f"certificates[{j}] is for K = [{c.lower}, {c.upper}], but constraint {j} scales to "
+                f"[{s.interval[0]}, {s.interval[1]}]; use certify(scaling, degree)"
+            )
+    if scaling.zero or not active:
+        return ModelPlan(scaling, tuple(certificates), d, None, None, None, 0.0, 0.0)
+    size = lambda c: float(np.abs(c).sum())
+    margin_upper = len(certs) * _rounding_margin(math.prod(size(c.inside) for c in certs), d)
+    margin_lower = sum(_rounding_margin(size(c.outside), d) for c in certs)
+    if len(active) == 1:
+        (j,) = active
+        c, s, cert = problem.constraints[j], scaling.scalings[j], certs[0]
+        # The state moves its variables over the workspace; everything else is fixed.
+        moving = {v: (scaling.workspace[0][i], scaling.workspace[1][i]) for i, v in enumerate(scaling.state_variables)}
+        moments = plan_moments(c.polynomial, problem.variables, d, scaling.box, scaling.mixing, moving)
+        # The bounds need E[p(z)] for the two certificates only: far cheaper than the moments.
+        coeffs = np.stack([cert.outside, cert.inside])
+        expectation = moments.expectation(coeffs, s.center, s.halfwidth, orders=orders)
+        return ModelPlan(scaling, tuple(certificates), d, moments, expectation, None, margin_lower, margin_upper)
+    if orders is not None:
+        raise MomriskError("orders: only a model with one non-trivial constraint has an expansion to order")
+    return ModelPlan(scaling, tuple(certificates), d, None, None, _joint_rule(scaling, d), margin_lower, margin_upper)
+
+
+def _joint_rule(scaling: ProblemScaling, degree: int) -> tuple[Part, ...]:
+    # One tensor rule over every input of the coupled constraints, exact for the
+    # product of the certificates: degree sum_j deg_b(P_j) * d in input b.
+    problem = scaling.problem
+    polys = [problem.constraints[j].polynomial for j in scaling.active]
+    inputs_of = lambda u: scaling.mixing.get(u, (u,))
+    names = sorted({b for p in polys for u in p.variables for b in inputs_of(u)})
+    degs = [
+        sum(max((sum(e for u, e in zip(p.variables, row) if b in inputs_of(u)) for row in p.exponents), default=0)
+            for p in polys)
+        for b in names
+    ]
+    rules = [rule_for(problem.variables[b], k * degree, b) for b, k in zip(names, degs)]
+    size = math.prod(r[0].size for r in rules)
+    if size > 20_000_000:
+        raise MomriskError(
+            f"degree {degree} with {len(polys)} coupled constraints needs a tensor rule of {size} nodes; "
+            "lower the degree"
+        )
+    nodes = tuple(jnp.asarray(r[0]) for r in rules)
+    weights = tuple(jnp.asarray(r[1]) for r in rules)
+    parts = []
+    for p, j in zip(polys, scaling.active):
+        mix = tuple((u, scaling.mixing[u]) for u in p.variables if u in scaling.mixing)
+        parts.append(Part(p.function, tuple(names), nodes, weights, *scaling.scalings[j].enclosure, mix))
+    return tuple(parts)
+
+
+# --- stage 4: the model ---------------------------------------------------------------
+
+
+class RESULTS(eqx.Enumeration):
+    """What `RiskModel.bounds` found about its inputs."""
+
+    successful = ""
+    state_outside_workspace = (
+        "the state is outside the workspace the model was built for (the bounds are the trivial (0, 1)); "
+        "widen the [state] box low/high"
+    )
+    sqrt_cov_above_bound = (
+        "some |sqrt_cov[i, j]| exceeds sqrt_cov_bound[i, j] (the bounds are the trivial (0, 1)); "
+        "build the model with a larger sqrt_cov_bound"
+    )
+
+
+class Bounds(eqx.Module):
+    r"""Certified bounds: `lower` $\le P(\text{unsafe}) \le$ `upper`, both in $[0, 1]$, and `result`.
+
+    `result` is a `RESULTS` item: `RESULTS.successful`, or why the inputs were out
+    of range (then the bounds are the trivial, always valid $(0, 1)$). Under `vmap`
+    each field gains the batch axes.
+    """
+
+    lower: Float[Array, "*batch"]
+    upper: Float[Array, "*batch"]
+    result: RESULTS
+
+
+class _Joint(eqx.Module):
+    # Several constraints on one tensor rule: the parts, their maps and certificates.
+    parts: tuple[Part, ...]
+    centers: Float[Array, " l"]
+    halfwidths: Float[Array, " l"]
+    inside: Float[Array, "l d+1"]
+    outside: Float[Array, "l d+1"]
+
+
+class RiskModel(eqx.Module):
+    r"""Certified bounds on $P(l_j \le P_j(x, q) \le u_j \ \forall j)$ as JAX functions of the state.
+
+    An `equinox.Module`: arrays are leaves and the structure (degree, state names,
+    which constraints are active, the expansion's orders) is static. So a model can
+    be passed into a jitted function as an argument, and models of one structure
+    share one compilation and can be stacked and `vmap`ped over.
+
+    Build it from a problem (`RiskModel(problem, degree, ...)`, which runs the stages
+    `scale`, `certify`, `plan`) or from a `ModelPlan` (`RiskModel(plan)`).
+    """
+
+    degree: int = eqx.field(static=True)
+    state_variables: tuple[str, ...] = eqx.field(static=True)
+    # The sparsity of L: for each state variable, the inputs it mixes (None: additive noise).
+    mixing: tuple[tuple[int, ...], ...] | None = eqx.field(static=True)
+    constant: float | None = eqx.field(static=True)
+    workspace_low: Float[Array, " n"] | None
+    workspace_high: Float[Array, " n"] | None
+    sqrt_cov_bound: Float[Array, "n n"] | None
+    tail_mass: Float[Array, ""]
+    margin_lower: Float[Array, ""]
+    margin_upper: Float[Array, ""]
+    expectation: Expectation | None
+    joint: _Joint | None
+
+    def __init__(
+        self,
+        problem: Problem | ModelPlan,
+        degree: int | None = None,
+        *,
+        cache: CertificateCache | None | bool = None,
+        solve: bool | Solver = True,
+        sqrt_cov_bound: ArrayLike | None = None,
+        gaussian_tail: bool = False,
+        orders: Sequence[int] | None = None,
+    ):
+        r"""**Arguments:**
+
+        - `problem`: a `Problem` (see `load_problem` for the file format), or a
+          `ModelPlan` from `plan` (then no other argument).
+        - `degree`: the certificates' degree $d$; defaults to `problem.degree`.
+        - `cache`, `solve`: where certificates come from (see `get_certificate`).
+        - `sqrt_cov_bound`: turns the state noise into $x = s + L\xi$: a bound
+          $\bar L$ (scalar or `(n, n)`) on $|L_{ij}|$; zeros fix the sparsity of $L$.
+        - `gaussian_tail`: the $\xi_i$ are `truncated_normal(0, 1, -k, k)` stand-ins
+          for standard normals; add the truncated mass to the upper bound.
+        - `orders`: the online expansion's orders (see `plan`); `like.orders` of
+          another model gives this one the same structure.
+        """
+        check_x64()
+        if isinstance(problem, ModelPlan):
+            if degree is not None or sqrt_cov_bound is not None or gaussian_tail or orders is not None:
+                raise MomriskError("RiskModel(plan): the plan fixes degree, sqrt_cov_bound, gaussian_tail and orders")
+            p = problem
+        else:
+            if not isinstance(problem, Problem):
+                raise MomriskError(f"problem must be a Problem or a ModelPlan, got {type(problem).__name__}")
+            degree = problem.degree if degree is None else degree
+            if degree is None:
+                raise MomriskError("degree: not given; set `degree` in the problem file or pass degree=/--degree")
+            # Checked here too: a problem whose constraints are all trivial asks for no certificate.
+            degree = check_degree(degree)
+            s = scale(problem, sqrt_cov_bound=sqrt_cov_bound, gaussian_tail=gaussian_tail)
+            p = plan(s, certify(s, degree, cache=cache, solve=solve), degree, orders=orders)
+        sc = p.scaling
+        f64 = lambda x: jnp.asarray(x, dtype=jnp.float64)
+        self.degree = p.degree
+        self.state_variables = sc.state_variables
+        lmax = sc.sqrt_cov_bound
+        self.mixing = None if lmax is None else tuple(tuple(np.flatnonzero(row > 0).tolist()) for row in lmax)
+        self.constant = 0.0 if sc.zero else (1.0 if not sc.active else None)
+        self.workspace_low = None if sc.workspace is None else f64(sc.workspace[0])
+        self.workspace_high = None if sc.workspace is None else f64(sc.workspace[1])
+        self.sqrt_cov_bound = None if lmax is None else f64(lmax)
+        self.tail_mass = f64(sc.tail_mass)
+        self.margin_lower = f64(p.margin_lower)
+        self.margin_upper = f64(p.margin_upper)
+        self.expectation = p.expectation
+        if p.joint is None:
+            self.joint = None
+        else:
+            scalings = [sc.scalings[j] for j in sc.active]
+            certs = [p.certificates[j] for j in sc.active]
+            self.joint = _Joint(
+                p.joint,
+                f64([s.center for s in scalings]),
+                f64([s.halfwidth for s in scalings]),
+                f64(np.stack([c.inside for c in certs])),
+                f64(np.stack([c.outside for c in certs])),
+            )
+
+    # `jax.jit(model.bounds)` hashes the bound method, and with it the model: by
+    # identity, as for any closure (its arrays are then constants of that program).
+    # Passing the model as an argument instead shares one compilation between models.
+    def __hash__(self) -> int:
+        return id(self)
+
+    def __eq__(self, other) -> bool:
+        return self is other
+
+    @classmethod
+    def from_toml(cls, path, degree: int | None = None, **kwargs) -> "RiskModel":
+        """Load a problem file (see the README for the format) and build its model."""
+        return cls(load_problem(path), degree, **kwargs)
+
+    @property
+    def orders(self) -> tuple[int, ...] | None:
+        """The online expansion's orders (pass as `orders=` to build a model of the same structure)."""
+        return None if self.expectation is None else self.expectation.orders
+
+    # -- the pure functions -------------------------------------------------------
+    def _inputs(self, state, sqrt_cov):
+        """Shifts and mixing coefficients, clipped into range, and the `RESULTS` of the check.
+
+        Wrong shapes and missing arguments are static: they raise here, at trace time.
+        Values are data: out of range, they are clipped (so all numbers stay finite)
+        and reported.
+        """
+        names = list(self.state_variables)
+        if sqrt_cov is not None and self.sqrt_cov_bound is None:
+            raise MomriskError("sqrt_cov: build the model with sqrt_cov_bound= to use a square-root covariance")
+        result = RESULTS.successful
+        if not names:
+            if state is not None:
+                raise MomriskError("state: this model has no [state] table, so it takes no state; pass None")
+            return {}, {}, result
+        if state is None:
+            raise MomriskError(f"state: this model takes a state; pass an array of shape ({len(names)},) for {names}")
+        s = jnp.asarray(state)
+        if s.shape != (len(names),):
+            raise MomriskError(f"state must have shape ({len(names)},) for {names}, got {s.shape}")
+        s = s.astype(jnp.float64)
+        lo, hi = self.workspace_low, self.workspace_high
+        inside = jnp.all((s >= lo) & (s <= hi))
+        shifts = dict(zip(names, _clip(s, lo, hi)))
+        coefs = {}
+        if self.sqrt_cov_bound is not None:
+            n = len(names)
+            if sqrt_cov is None:
+                raise MomriskError(f"sqrt_cov: this model mixes the state noise; pass an ({n}, {n}) L")
+            L = jnp.asarray(sqrt_cov)
+            if L.shape != (n, n):
+                raise MomriskError(f"sqrt_cov must have shape ({n}, {n}), got {L.shape}")
+            L = L.astype(jnp.float64)
+            b = self.sqrt_cov_bound
+            below = jnp.all(jnp.abs(L) <= b)
+            L = _clip(L, -b, b)
+            coefs = {v: L[i, np.asarray(self.mixing[i], dtype=int)] for i, v in enumerate(names)}
+            result = RESULTS.where(below, result, RESULTS.sqrt_cov_above_bound)
+        result = RESULTS.where(inside, result, RESULTS.state_outside_workspace)
+        return shifts, coefs, result
+
+    def _raw_bounds(self, shifts, coefs) -> tuple[Array, Array]:
+        if self.constant is not None:
+            v = jnp.asarray(self.constant, dtype=jnp.float64)
+            return v, v
+        if self.expectation is not None:
+            # Adding the bound on the expansion's dropped tail keeps both bounds certified.
+            outside, inside = self.expectation(shifts, coefs) + self.expectation.truncation
+            return 1.0 - outside - self.margin_lower, inside + self.margin_upper
+        j = self.joint
+        vanders, w = [], None
+        for i, part in enumerate(j.parts):
+            vals, w = part.points(shifts, coefs)
+            vanders.append(chebvander((vals - j.centers[i]) / j.halfwidths[i], self.degree))
+        # E[prod_j p_j(z_j)] = sum_n w_n prod_j (V_j c_j)_n is the tensor-moment
+        # contraction sum_{i_1..i_l} c_{1,i_1} ... c_{l,i_l} E[T_{i_1}(z_1) ... T_{i_l}(z_l)].
+        inside = jnp.stack([v @ j.inside[i] for i, v in enumerate(vanders)])
+        outside = sum(w @ (v @ j.outside[i]) for i, v in enumerate(vanders))
+        upper = jnp.minimum(w @ jnp.prod(inside, axis=0), jnp.min(inside @ w))
+        return 1.0 - outside - self.margin_lower, upper + self.margin_upper
+
+    def bounds(self, state: ArrayLike | None = None, sqrt_cov: ArrayLike | None = None, *, throw: bool = False) -> Bounds:
+        r"""Certified bounds at a state: `Bounds(lower, upper, result)`.
+
+        **Arguments:**
+
+        - `state`: the planned state `s`, shape `(n_state,)`, for a problem with a
+          `[state]` table; `None` otherwise.
+        - `sqrt_cov`: the square-root covariance `L`, shape `(n_state, n_state)`, for a
+          model built with `sqrt_cov_bound`.
+        - `throw`: raise (through `equinox.error_if`, so under `jit` too) when the
+          inputs are out of range, instead of returning `(0, 1)` with the reason in
+          `result`.
+
+        **Returns:** a `Bounds`; `lower` and `upper` are float64 scalars in $[0, 1]$.
+        Both are differentiable almost everywhere in `state` and `sqrt_cov`; at the
+        workspace boundary the derivative is the one-sided one from inside.
+        """
+        check_x64()
+        shifts, coefs, result = self._inputs(state, sqrt_cov)
+        lower, upper = self._raw_bounds(shifts, coefs)
+        tail = self.tail_mass
+        lower = (1.0 - tail) * jnp.clip(lower, 0.0, 1.0)
+        upper = (1.0 - tail) * jnp.clip(upper, 0.0, 1.0) + tail
+        ok = result == RESULTS.successful
+        lower, upper = jnp.where(ok, lower, 0.0), jnp.where(ok, upper, 1.0)
+        if throw:
+            lower, upper = result.error_if((lower, upper), ~ok)
+        return Bounds(lower, upper, result)
+
+    def upper(self, state: ArrayLike | None = None, sqrt_cov: ArrayLike | None = None) -> Float[Array, ""]:
+        """The certified upper bound alone (what a chance constraint needs); 1 out of range."""
+        return self.bounds(state, sqrt_cov).upper
+
+    def lower(self, state: ArrayLike | None = None, sqrt_cov: ArrayLike | None = None) -> Float[Array, ""]:
+        """The certified lower bound alone; 0 out of range."""
+        return self.bounds(state, sqrt_cov).lower
+
+    def batch_bounds(
+        self, states: ArrayLike, sqrt_covs: ArrayLike | None = None, *, chunk_size: int = 4096
+    ) -> Bounds:
+        """`bounds` over a batch of states (and L's), `chunk_size` at a time.
+
+        `jax.vmap` over the whole batch at once holds every state's quadrature in
+        memory together; this maps over chunks (`jax.lax.map(..., batch_size=)`) so a
+        batch of any length runs in bounded memory. Same numbers as `vmap`.
+
+        **Arguments:**
+
+        - `states`: shape `(batch, n_state)`.
+        - `sqrt_covs`: shape `(batch, n_state, n_state)` for a mixed-noise model.
+        - `chunk_size`: states evaluated together.
+
+        **Returns:** a `Bounds` whose fields have shape `(batch,)`.
+        """
+        states = jnp.asarray(states, dtype=jnp.float64)
+        if sqrt_covs is None:
+            return jax.lax.map(lambda s: self.bounds(s), states, batch_size=chunk_size)
+        return jax.lax.map(lambda a: self.bounds(*a), (states, jnp.asarray(sqrt_covs)), batch_size=chunk_size)
+
+
+def _clip(x: Array, lo, hi) -> Array:
+    # The value of clip, the derivative of the identity: at the workspace boundary the
+    # bound's gradient is the one-sided derivative from inside, not jnp.clip's half of it.
+    return x + jax.lax.stop_gradient(jnp.clip(x, lo, hi) - x)
+
+
+def union_bounds(lowers: ArrayLike, uppers: ArrayLike, axis: int = 0) -> tuple[Array, Array]:
+    r"""Bounds on the probability of a union (e.g. of hitting any of several obstacles).
+
+    $\max_i \mathrm{lower}_i \le P(\cup_i A_i) \le \min(1, \sum_i \mathrm{upper}_i)$ (Boole).
+
+    **Arguments:**
+
+    - `lowers`, `uppers`: the events' bounds stacked along `axis`.
+
+    **Returns:** `(lower, upper)` of the union.
+    """
+    return jnp.max(jnp.asarray(lowers), axis=axis), jnp.minimum(1.0, jnp.sum(jnp.asarray(uppers), axis=axis))
+
+
+def stack_models(models: Sequence[RiskModel]) -> RiskModel:
+    """Stack models of one structure along a new leading axis, for `jax.vmap` over them.
+
+    The same as `jax.tree_util.tree_map(lambda *x: jnp.stack(x), *models)`, with a
+    clear error where the structures differ (build the others with
+    `orders=models[0].orders`).
+
+    **Arguments:**
+
+    - `models`: one or more `RiskModel`s of the same structure.
+
+    **Returns:** a `RiskModel` whose array leaves have a leading axis of `len(models)`;
+    `jax.vmap(lambda m, s: m.bounds(s))(stacked, states)` gives each model's bounds.
+    """
+    models = list(models)
+    if not models:
+        raise MomriskError("stack_models: give at least one model")
+    shapes = [jax.tree_util.tree_map(jnp.shape, m) for m in models]
+    for i, (m, sh) in enumerate(zip(models[1:], shapes[1:]), start=1):
+        if jax.tree_util.tree_structure(m) != jax.tree_util.tree_structure(models[0]) or sh != shapes[0]:
+            raise MomriskError(
+                f"stack_models: models[{i}] has another structure than models[0] (degree, state, active "
+                f"constraints or expansion orders {m.orders} vs {models[0].orders}); build them with "
+                "orders=models[0].orders"
+            )
+    return jax.tree_util.tree_map(lambda *x: jnp.stack(x), *models)
