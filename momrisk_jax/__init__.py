@@ -65,6 +65,7 @@ from ._model import (
     union_bounds as union_bounds,
 )
 from ._scaling import ProblemScaling as ProblemScaling, Scaling as Scaling, scale as scale
+from ._trajectory import per_step_bounds as per_step_bounds
 
 try:
     __version__ = _version("momrisk-jax")

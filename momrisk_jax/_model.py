@@ -542,7 +542,7 @@ def stack_models(models: Sequence[RiskModel]) -> RiskModel:
     models = list(models)
     if not models:
         raise MomriskError("stack_models: give at least one model")
-    shapes = [jax.tree_util.tree_map(jnp.shape, m) for m in models]
+    shapes = [[jnp.shape(x) for x in jax.tree_util.tree_leaves(m)] for m in models]
     for i, (m, sh) in enumerate(zip(models[1:], shapes[1:]), start=1):
         if jax.tree_util.tree_structure(m) != jax.tree_util.tree_structure(models[0]) or sh != shapes[0]:
             raise MomriskError(

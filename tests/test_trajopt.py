@@ -1,20 +1,90 @@
-"""The trajectory-optimisation example (examples/trajopt), end to end on its quick instance."""
+"""The trajectory-optimisation example (examples/trajopt), end to end on its quick instance.
+
+The plan's risk is checked by a Monte Carlo written here in numpy and scipy, with its
+own seed: the error dynamics simulated step by step, the obstacles' parameters drawn
+by scipy, the polynomials evaluated from their coefficients. None of the example's
+or the library's samplers or evaluators is involved.
+"""
 
 import json
 
 import jax
 import numpy as np
 import pytest
+import scipy.stats
 
+import momrisk_jax as mr
 from examples.trajopt.experiment import METHODS, Config, run
-from examples.trajopt.scenario import STATE, make_scenario, substitute
-from momrisk_jax._polynomial import Polynomial, parse_polynomial
+from examples.trajopt.scenario import STATE, make_scenario
+
+MC_SAMPLES = 40_000
 
 
 @pytest.fixture(scope="module")
 def quick(tmp_path_factory):
     out = tmp_path_factory.mktemp("trajopt")
     return run(Config.quick(), out, verbose=False), out
+
+
+def _scipy_law(dist):
+    kind = type(dist).__name__
+    if kind == "Uniform":
+        return scipy.stats.uniform(dist.low, dist.high - dist.low)
+    if kind == "Beta":
+        return scipy.stats.beta(dist.a, dist.b, loc=dist.low, scale=dist.high - dist.low)
+    raise NotImplementedError(kind)
+
+
+def _evaluate(poly, values):
+    # From the coefficients, in numpy: sum_k c_k prod_v v^e_kv.
+    out = 0.0
+    for row, c in poly.to_dict().items():
+        term = c
+        for v, e in zip(poly.variables, row):
+            term = term * values[v] ** e
+        out = out + term
+    return out
+
+
+def independent_monte_carlo(scenario, positions, samples, seed):
+    """Per-step and total collision frequencies of the mean path `positions`, with standard errors."""
+    rng = np.random.default_rng(seed)
+    dt = scenario.dt
+    a = np.block([[np.eye(2), dt * np.eye(2)], [np.zeros((2, 2)), np.eye(2)]])
+    b = np.vstack([0.5 * dt**2 * np.eye(2), dt * np.eye(2)])
+    e = rng.multivariate_normal(np.zeros(4), scenario.initial_cov, size=samples)
+    params = [{v: _scipy_law(d).rvs(size=samples, random_state=rng) for v, d in o.parameters.items()} for o in scenario.obstacles]
+    references = np.stack([o.reference(scenario.times) for o in scenario.obstacles], axis=1)
+    hits = np.zeros((scenario.steps + 1, samples), bool)
+    for t in range(scenario.steps + 1):
+        x = positions[t] + e[:, :2]
+        for o, p, ref in zip(scenario.obstacles, params, references[t]):
+            values = {STATE[0]: x[:, 0] - ref[0], STATE[1]: x[:, 1] - ref[1], **p}
+            inside = np.ones(samples, bool)
+            for c in o.constraints:
+                f = _evaluate(c.polynomial, values)
+                inside &= (f >= c.lower) & (f <= c.upper)
+            hits[t] |= inside
+        w = rng.multivariate_normal(np.zeros(2), scenario.accel_cov, size=samples)
+        e = e @ a.T + w @ b.T
+    step, total = hits.mean(axis=1), hits.any(axis=0).mean()
+    se = lambda p: np.sqrt(p * (1 - p) / samples)
+    return step, se(step), total, se(total)
+
+
+def test_momrisk_plan_is_certified_against_an_independent_monte_carlo(quick):
+    summary, _ = quick
+    scenario = make_scenario(steps=summary["config"]["steps"], degree=summary["config"]["degree"])
+    positions = np.array(summary["methods"]["momrisk"]["positions"])
+    step, step_se, total, total_se = independent_monte_carlo(scenario, positions, MC_SAMPLES, seed=2024)
+    upper = np.array(summary["momrisk_per_step"]["upper"])
+    lower = np.array(summary["momrisk_per_step"]["lower"])
+    # The certified per-step bounds bracket what is seen, up to 3 standard errors.
+    assert np.all(upper >= step - 3.0 * step_se - 1e-12)
+    assert np.all(lower <= step + 3.0 * step_se + 1e-12)
+    # Boole over the steps: the plan's total risk is below its summed bounds and so the budget.
+    assert upper.sum() <= summary["delta"] + 1e-9
+    assert total <= upper.sum() + 3.0 * total_se
 
 
 def test_writes_summary_and_figures(quick):
@@ -67,10 +137,14 @@ def test_hulls_hold_every_unsafe_point():
         assert np.all((x[unsafe] >= lo) & (x[unsafe] <= hi)), o.name
 
 
-def test_substitute_composes():
-    p = parse_polynomial("-x1^4 + 0.5*(x1^2 - x2^2) + 0.1*q")
-    x1, x2 = Polynomial.variable("x1"), Polynomial.variable("x2")
-    moved = substitute(p, {"x1": (x2 - 1.0) * 0.5, "x2": x1 + 2.0 * x2})
+def test_substitute_composes_exactly():
+    p = mr.parse_polynomial("-x1^4 + 0.5*(x1^2 - x2^2) + 0.1*q")
+    x1, x2 = mr.Polynomial.variable("x1"), mr.Polynomial.variable("x2")
+    moved = p.substitute({"x1": (x2 - 1.0) * 0.5, "x2": x1 + 2.0 * x2})
     a, b, q = 0.3, -0.7, 0.4
-    expected = p.evaluate({"x1": (b - 1.0) * 0.5, "x2": a + 2.0 * b, "q": q})
-    assert float(moved.evaluate({"x1": a, "x2": b, "q": q})) == pytest.approx(float(expected), rel=1e-12)
+    # By hand: u1 = (b - 1) / 2, u2 = a + 2 b.
+    u1, u2 = (b - 1.0) * 0.5, a + 2.0 * b
+    expected = -(u1**4) + 0.5 * (u1**2 - u2**2) + 0.1 * q
+    assert float(moved.evaluate({"x1": a, "x2": b, "q": q})) == pytest.approx(expected, rel=1e-14)
+    assert p.substitute({"x1": 2.0}).variables == ("q", "x2")
+    assert p.substitute({}) == p

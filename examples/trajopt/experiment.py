@@ -9,7 +9,7 @@ import time
 
 import numpy as np
 
-from momrisk_jax._risk import union_bounds
+from momrisk_jax import union_bounds
 
 from . import plots
 from .planner import Planner, warm_start

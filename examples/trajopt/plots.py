@@ -5,10 +5,6 @@ from __future__ import annotations
 from collections.abc import Mapping
 
 import jax
-import matplotlib
-
-matplotlib.use("Agg")  # files only; no display is needed (or present) where this runs
-
 import matplotlib.pyplot as plt
 import numpy as np
 from matplotlib.patches import Ellipse

@@ -26,7 +26,6 @@ certificate never reaches zero far from its set, and neither does Cantelli.
 from __future__ import annotations
 
 import dataclasses
-import math
 from collections.abc import Callable
 
 import jax
@@ -34,8 +33,7 @@ import jax.numpy as jnp
 import numpy as np
 from jaxtyping import Array, Float
 
-from momrisk_jax._distributions import truncated_normal
-from momrisk_jax._risk import RiskModel
+import momrisk_jax as mr
 
 from .scenario import STATE, Obstacle, Scenario
 
@@ -122,10 +120,8 @@ class RiskMethod:
     ) -> tuple[Float[Array, "T1 n"], Float[Array, "T1 n"], Float[Array, "T1 n 2"]]:
         """`(lower, upper)` for every step and obstacle, and the derivatives of `upper`.
 
-        Step $t$'s risk depends on $s_t$ only, so the Jacobian is block diagonal:
-        forward mode over the two coordinates of each step (`vmap` of `jacfwd`) costs
-        about two evaluations, where `jacfwd` through the whole plan would cost one
-        per decision variable.
+        Step $t$'s risk depends on $s_t$ only, so the Jacobian is block diagonal
+        (`momrisk_jax.per_step_bounds`).
 
         **Arguments:**
 
@@ -136,17 +132,9 @@ class RiskMethod:
         **Returns:** `(lower, upper, d upper / d position)`, of shapes `(T + 1, n)`,
         `(T + 1, n)` and `(T + 1, n, 2)`.
         """
-
-        def with_jacobian(w):
-            def f(p, L, r):
-                lower, upper = self._step(w)(p, L, r)
-                return upper, (lower, upper)
-
-            # has_aux hands back the values from the same forward pass.
-            return jax.vmap(lambda p, L, r: (lambda jac, aux: (*aux, jac))(*jax.jacfwd(f, has_aux=True)(p, L, r)))
-
         parts = [
-            with_jacobian(w)(positions[a:b], sqrt_covs[a:b], references[a:b]) for w, (a, b) in enumerate(self.windows)
+            mr.per_step_bounds(self._step(w), positions[a:b], sqrt_covs[a:b], references[a:b])
+            for w, (a, b) in enumerate(self.windows)
         ]
         return tuple(jnp.concatenate(p) for p in zip(*parts))
 
@@ -157,11 +145,6 @@ def windows(steps: int, count: int) -> tuple[tuple[int, int], ...]:
     return tuple((int(a), int(b)) for a, b in zip(edges[:-1], edges[1:]))
 
 
-def tail_mass(sigmas: float, dims: int = 2) -> float:
-    """$P(\\xi \\notin [-k, k]^n)$ for $\\xi \\sim N(0, I_n)$."""
-    return 1.0 - math.erf(sigmas / math.sqrt(2.0)) ** dims
-
-
 def sqrt_cov_bound(sqrt_covs: np.ndarray) -> np.ndarray:
     """$\\bar L_{ij} = \\max_t |L_{t,ij}|$: its zeros tell the model which entries of $L$ are zero."""
     return np.abs(np.asarray(sqrt_covs)).max(axis=0)
@@ -169,7 +152,7 @@ def sqrt_cov_bound(sqrt_covs: np.ndarray) -> np.ndarray:
 
 def localisations(scenario: Scenario, width: float) -> tuple[Localisation, ...]:
     """One `Localisation` per obstacle of `scenario`."""
-    tail = tail_mass(scenario.sigmas)
+    tail = mr.gaussian_tail_mass([scenario.sigmas] * 2)
     return tuple(Localisation(o.hull, scenario.sigmas, width, tail) for o in scenario.obstacles)
 
 
@@ -184,7 +167,7 @@ def _noise_radius(sigmas: float, lmax: np.ndarray) -> np.ndarray:
 
 def momrisk_models(
     scenario: Scenario, window: tuple[int, int], width: float = 0.3
-) -> tuple[RiskModel, ...]:
+) -> tuple[mr.RiskModel, ...]:
     """One `RiskModel` per obstacle for the steps of `window`.
 
     Its square-root-covariance bound is the largest $|L_t|$ of the window, and its
@@ -193,11 +176,11 @@ def momrisk_models(
     the certificate tight: a quartic grows fast.
     """
     lmax = sqrt_cov_bound(scenario.sqrt_covs()[window[0] : window[1]])
-    noise = truncated_normal(0.0, 1.0, -scenario.sigmas, scenario.sigmas)
+    noise = mr.truncated_normal(0.0, 1.0, -scenario.sigmas, scenario.sigmas)
     models = []
     for o, loc in zip(scenario.obstacles, localisations(scenario, width)):
         problem = o.problem(noise, *loc.workspace(_noise_radius(scenario.sigmas, lmax)))
-        models.append(RiskModel(problem, scenario.degree, sqrt_cov_bound=lmax, gaussian_tail=True))
+        models.append(mr.RiskModel(problem, scenario.degree, sqrt_cov_bound=lmax, gaussian_tail=True))
     return tuple(models)
 
 
@@ -205,8 +188,9 @@ def momrisk_method(scenario: Scenario, n_windows: int = 3, width: float = 0.3) -
     """The certified chance constraint: `RiskModel.bounds(s, sqrt_cov=L)` per obstacle and window."""
     spans = windows(scenario.steps, n_windows)
     models = [momrisk_models(scenario, span, width) for span in spans]
+    pair = lambda m: lambda p, L: (lambda b: (b.lower, b.upper))(m.bounds(p, L))
     return RiskMethod(
-        "momrisk", spans, tuple(tuple(m.bounds for m in ms) for ms in models), localisations(scenario, width), True
+        "momrisk", spans, tuple(tuple(pair(m) for m in ms) for ms in models), localisations(scenario, width), True
     )
 
 

@@ -24,40 +24,12 @@ from collections.abc import Mapping
 
 import numpy as np
 
-from momrisk_jax._distributions import Distribution, beta, uniform
-from momrisk_jax._polynomial import Polynomial, parse_polynomial
-from momrisk_jax._problem import Constraint, Problem, StateSpec
+from momrisk_jax import Constraint, Distribution, Polynomial, Problem, StateSpec, beta, parse_polynomial, uniform
 
 STATE = ("x1", "x2")
 
 # The paper's Example 1 obstacle, verbatim: -0.1 <= P <= 0.2 with q ~ Beta(4, 4) on [0, 1].
 EXAMPLE1 = "-x1^4 + 0.5*(x1^2 - x2^2) + 0.1*q"
-
-
-def substitute(poly: Polynomial, values: Mapping[str, Polynomial | float]) -> Polynomial:
-    """Replace variables of `poly` by polynomials (or numbers), e.g. to move and scale a shape.
-
-    **Arguments:**
-
-    - `poly`: the polynomial.
-    - `values`: `{name: replacement}`; variables not listed are kept.
-
-    **Returns:** the composed `Polynomial`.
-    """
-    names = poly.variables
-    subs = [values.get(v, Polynomial.variable(v)) for v in names]
-    out = Polynomial.constant(0.0)
-    for exponents, c in poly.to_dict().items():
-        term = Polynomial.constant(c)
-        for s, e in zip(subs, exponents):
-            if e:
-                term = term * s**e
-        out = out + term
-    # Terms that cancel exactly on paper (a rotation by 45 degrees, say) leave
-    # rounding residue of relative size 1e-16; dropped, so that they do not couple
-    # variables the shape does not couple (which would cost tensor quadrature).
-    terms = {e: c for e, c in out.to_dict().items() if abs(c) > 1e-13 * np.abs(out.coeffs).max()}
-    return Polynomial(out.variables, np.array(list(terms)), np.array(list(terms.values())))
 
 
 def _frame(angle: float, scale: float) -> tuple[Polynomial, Polynomial]:
@@ -129,7 +101,7 @@ def example1_obstacle(centre, scale: float = 1.5, angle: float = math.pi / 2) ->
     as $-u_1^4 + \frac12 u_1^2 \le 1/16$, $\frac12 u_2^2 \le 0.2 + 1/16$.
     """
     u1, u2 = _frame(angle, scale)
-    poly = substitute(parse_polynomial(EXAMPLE1), {"x1": u1, "x2": u2})
+    poly = parse_polynomial(EXAMPLE1).substitute({"x1": u1, "x2": u2})
     half = np.array([math.sqrt((0.5 + math.sqrt(1.05)) / 2.0), math.sqrt(2.0 * (0.2 + 1.0 / 16.0))])
     return Obstacle(
         "Example 1 (q ~ Beta(4,4))",
@@ -189,8 +161,8 @@ def dumbbell_obstacle(
     o = Polynomial.variable("o")
     x1, x2 = Polynomial.variable("x1"), Polynomial.variable("x2")
     shifted = {"x1": x1 - float(direction[0]) * o, "x2": x2 - float(direction[1]) * o}
-    u1, u2 = (substitute(u, shifted) for u in _frame(angle, scale))
-    poly = substitute((u1**2 - 1.0) ** 2 + 4.0 * u2**2, {})
+    u1, u2 = (u.substitute(shifted) for u in _frame(angle, scale))
+    poly = (u1**2 - 1.0) ** 2 + 4.0 * u2**2
     half = np.array([math.sqrt(1.0 + math.sqrt(level)), math.sqrt(level) / 2.0])
     hull = _box_of_rotated(half, angle, scale) + np.stack([-1.0, 1.0])[:, None] * offset * np.abs(direction)
     return Obstacle(
