@@ -23,8 +23,9 @@ import numpy as np
 import scipy.special
 
 from ._errors import MomriskError
+from ._validation import EPS
 
-_EPS = np.finfo(np.float64).eps
+
 
 
 def _dense(poly) -> np.ndarray:
@@ -124,6 +125,6 @@ def enclosure(
         lo_total += _minimum(dense, lo, hi, atol, max_boxes)
         hi_total -= _minimum(-dense, lo, hi, atol, max_boxes)
         # Each Bernstein coefficient is a sum of at most prod(n_i + 1)^2 terms of size <= size.
-        margin += 8.0 * dense.size * _EPS * size
-    margin += 4.0 * _EPS * (abs(lo_total) + abs(hi_total))
+        margin += 8.0 * dense.size * EPS * size
+    margin += 4.0 * EPS * (abs(lo_total) + abs(hi_total))
     return lo_total - margin, hi_total + margin

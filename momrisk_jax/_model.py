@@ -104,7 +104,7 @@ class ModelPlan:
     - `certificates`: one per constraint (stage 2).
     - `degree`: $d$.
     - `moments`: for exactly one active constraint, the `MomentPlan` of its full
-      moment vector (`moments.moments(center, halfwidth, shifts, coefs)`), else `None`.
+      moment vector (`moments.moments(center, halfwidth, shifts, loadings)`), else `None`.
     - `expectation`: for one active constraint, the `Expectation` of
       $(E[\bar p(z)], E[p(z)])$ the bounds evaluate, else `None`.
     - `joint`: for several, the parts of each constraint on one tensor rule, else `None`.
@@ -408,7 +408,7 @@ class RiskModel(eqx.Module):
         lo, hi = self.workspace_low, self.workspace_high
         inside = jnp.all((s >= lo) & (s <= hi))
         shifts = dict(zip(names, _clip(s, lo, hi)))
-        coefs = {}
+        loadings = {}
         if self.sqrt_cov_bound is not None:
             n = len(names)
             if sqrt_cov is None:
@@ -420,23 +420,23 @@ class RiskModel(eqx.Module):
             b = self.sqrt_cov_bound
             below = jnp.all(jnp.abs(L) <= b)
             L = _clip(L, -b, b)
-            coefs = {v: L[i, np.asarray(self.mixing[i], dtype=int)] for i, v in enumerate(names)}
+            loadings = {v: L[i, np.asarray(self.mixing[i], dtype=int)] for i, v in enumerate(names)}
             result = RESULTS.where(below, result, RESULTS.sqrt_cov_above_bound)
         result = RESULTS.where(inside, result, RESULTS.state_outside_workspace)
-        return shifts, coefs, result
+        return shifts, loadings, result
 
-    def _raw_bounds(self, shifts, coefs) -> tuple[Array, Array]:
+    def _raw_bounds(self, shifts, loadings) -> tuple[Array, Array]:
         if self.constant is not None:
             v = jnp.asarray(self.constant, dtype=jnp.float64)
             return v, v
         if self.expectation is not None:
             # Adding the bound on the expansion's dropped tail keeps both bounds certified.
-            outside, inside = self.expectation(shifts, coefs) + self.expectation.truncation
+            outside, inside = self.expectation(shifts, loadings) + self.expectation.truncation
             return 1.0 - outside - self.margin_lower, inside + self.margin_upper
         j = self.joint
         vanders, w = [], None
         for i, part in enumerate(j.parts):
-            vals, w = part.points(shifts, coefs)
+            vals, w = part.points(shifts, loadings)
             vanders.append(chebvander((vals - j.centers[i]) / j.halfwidths[i], self.degree))
         # E[prod_j p_j(z_j)] = sum_n w_n prod_j (V_j c_j)_n is the tensor-moment
         # contraction sum_{i_1..i_l} c_{1,i_1} ... c_{l,i_l} E[T_{i_1}(z_1) ... T_{i_l}(z_l)].
@@ -463,8 +463,8 @@ class RiskModel(eqx.Module):
         workspace boundary the derivative is the one-sided one from inside.
         """
         check_x64()
-        shifts, coefs, result = self._inputs(state, sqrt_cov)
-        lower, upper = self._raw_bounds(shifts, coefs)
+        shifts, loadings, result = self._inputs(state, sqrt_cov)
+        lower, upper = self._raw_bounds(shifts, loadings)
         tail = self.tail_mass
         lower = (1.0 - tail) * jnp.clip(lower, 0.0, 1.0)
         upper = (1.0 - tail) * jnp.clip(upper, 0.0, 1.0) + tail

@@ -130,7 +130,7 @@ class Part(eqx.Module):
     def size(self) -> int:
         return math.prod(n.size for n in self.nodes)
 
-    def _values(self, shifts, coefs, first=None) -> Array:
+    def _values(self, shifts, loadings, first=None) -> Array:
         # Inputs as broadcastable grids; with `first`, axis 0 is one node (a slice).
         grids, k = {}, len(self.variables)
         for i, (b, x) in enumerate(zip(self.variables, self.nodes)):
@@ -143,7 +143,7 @@ class Part(eqx.Module):
         values, mixing = {}, dict(self.mixing)
         for u in self.poly.variables:
             if u in mixing:
-                values[u] = shifts.get(u, 0.0) + sum(c * grids[b] for c, b in zip(coefs[u], mixing[u]))
+                values[u] = shifts.get(u, 0.0) + sum(c * grids[b] for c, b in zip(loadings[u], mixing[u]))
             else:
                 values[u] = grids[u] + shifts.get(u, 0.0)
         shape = tuple(n.size for n in self.nodes[0 if first is None else 1 :])
@@ -155,20 +155,20 @@ class Part(eqx.Module):
             w = w[..., None] * wi
         return w.ravel()
 
-    def points(self, shifts: Mapping[str, Array], coefs: Mapping[str, Array]) -> tuple[Array, Array]:
+    def points(self, shifts: Mapping[str, Array], loadings: Mapping[str, Array]) -> tuple[Array, Array]:
         """Values of $f_g$ at all tensor nodes and their weights, flattened."""
-        return self._values(shifts, coefs), self._tensor_weights()
+        return self._values(shifts, loadings), self._tensor_weights()
 
-    def moments(self, shifts, coefs, center, halfwidth, degree: int) -> Array:
+    def moments(self, shifts, loadings, center, halfwidth, degree: int) -> Array:
         r"""$\sum_i w_i T_k((f_g(x_i) - c)/h)$, $k \le d$, integrated in slices when large."""
         if self.size <= _CHUNK or len(self.variables) == 1:
-            vals, w = self.points(shifts, coefs)
+            vals, w = self.points(shifts, loadings)
             return _weighted_moments((vals - center) / halfwidth, w, degree)
         w_rest = self._tensor_weights(1)
 
         def one(args):
             x0, w0 = args
-            vals = self._values(shifts, coefs, first=x0)
+            vals = self._values(shifts, loadings, first=x0)
             return w0 * _weighted_moments((vals - center) / halfwidth, w_rest, degree)
 
         return jax.lax.map(one, (self.nodes[0], self.weights[0])).sum(axis=0)
@@ -207,7 +207,7 @@ def _center_halfwidth(low, high):
     return c, jnp.maximum(0.5 * (high - low), 1e-12 * (1.0 + jnp.abs(c)))
 
 
-def _convolve(parts: Sequence[Part], degree: int, shifts, coefs, acc=None, compress_last: bool = False):
+def _convolve(parts: Sequence[Part], degree: int, shifts, loadings, acc=None, compress_last: bool = False):
     """The measure of `acc` plus the sum of the parts' values, as `(values, weights, low, high)`.
 
     Convolved one part at a time; a part, and the running sum before the next part
@@ -217,9 +217,9 @@ def _convolve(parts: Sequence[Part], degree: int, shifts, coefs, acc=None, compr
     d = degree
     for i, p in enumerate(parts):
         if p.size > d + 1:
-            vals, w = _lobatto(lambda c, h, p=p: p.moments(shifts, coefs, c, h, d), p.low, p.high, d)
+            vals, w = _lobatto(lambda c, h, p=p: p.moments(shifts, loadings, c, h, d), p.low, p.high, d)
         else:
-            vals, w = p.points(shifts, coefs)
+            vals, w = p.points(shifts, loadings)
         if acc is None:
             acc = (vals, w, p.low, p.high)
         else:
@@ -265,10 +265,10 @@ class MomentPlan(eqx.Module):
     def high(self) -> Array:
         return self.constant + self.fixed_range[1] + sum(p.high for p in self.parts)
 
-    def _check_moving(self, shifts, coefs) -> None:
+    def _check_moving(self, shifts, loadings) -> None:
         if self.moving is None:
             return
-        fixed = sorted((set(shifts) | set(coefs)) - self.moving)
+        fixed = sorted((set(shifts) | set(loadings)) - self.moving)
         if fixed:
             raise MomriskError(
                 f"shifts for {fixed}: the plan integrated these variables once, when it was built; "
@@ -280,7 +280,7 @@ class MomentPlan(eqx.Module):
         center: float = 0.0,
         halfwidth: float = 1.0,
         shifts: Mapping[str, Array] | None = None,
-        coefs: Mapping[str, Array] | None = None,
+        loadings: Mapping[str, Array] | None = None,
     ) -> Float[Array, " degree+1"]:
         r"""$m_k = E[T_k((P - c)/h)]$ for $k = 0..d$.
 
@@ -290,22 +290,23 @@ class MomentPlan(eqx.Module):
           on the plan's box.
         - `shifts`: `{name: scalar}` added to a variable (its distribution is then the
           noise around the shift). Shifts must stay inside the box the plan was built for.
-        - `coefs`: `{name: vector}`, the mixing coefficients of each mixed variable over
-          its inputs (a row of the square-root covariance); bounded as planned.
+        - `loadings`: `{name: vector}`, the mixing coefficients of each mixed variable over
+          its inputs (its row of the square-root covariance, the inputs' loadings);
+          bounded as planned.
 
         **Returns:** the Chebyshev moment vector, shape `(d + 1,)`.
         """
         check_x64()
         shifts = {} if shifts is None else shifts
-        coefs = {} if coefs is None else coefs
-        self._check_moving(shifts, coefs)
+        loadings = {} if loadings is None else loadings
+        self._check_moving(shifts, loadings)
         d = self.degree
         if self.fixed is None and not self.parts:
             return chebvander((self.constant - center) / halfwidth, d)
         if self.fixed is None and len(self.parts) == 1:
-            return self.parts[0].moments(shifts, coefs, center - self.constant, halfwidth, d)
+            return self.parts[0].moments(shifts, loadings, center - self.constant, halfwidth, d)
         acc = None if self.fixed is None else (*self.fixed, *self.fixed_range)
-        vals, w, _, _ = _convolve(self.parts, d, shifts, coefs, acc)
+        vals, w, _, _ = _convolve(self.parts, d, shifts, loadings, acc)
         return _weighted_moments((vals + self.constant - center) / halfwidth, w, d)
 
     def _groups(self) -> list[tuple[Part, ...]]:
@@ -332,7 +333,7 @@ class MomentPlan(eqx.Module):
           pytree structure: they trace once and stack. Orders below the automatic
           ones cut more, and the larger tail is bounded and reported all the same.
 
-        **Returns:** an `Expectation`, called as `expectation(shifts, coefs)`.
+        **Returns:** an `Expectation`, called as `expectation(shifts, loadings)`.
         """
         check_x64()
         coeffs = np.asarray(coeffs, dtype=np.float64)
@@ -511,9 +512,9 @@ class Expectation(eqx.Module):
         return tuple(n - 1 for n in self.tensor.shape[self.tensor.ndim - axes :])
 
     def __call__(
-        self, shifts: Mapping[str, Array] | None = None, coefs: Mapping[str, Array] | None = None
+        self, shifts: Mapping[str, Array] | None = None, loadings: Mapping[str, Array] | None = None
     ) -> Float[Array, " r"]:
-        """**Arguments:** `shifts`, `coefs` as for `MomentPlan.moments`.
+        """**Arguments:** `shifts`, `loadings` as for `MomentPlan.moments`.
 
         **Returns:** $E[p_i(z)]$, shape `(r,)` (a scalar for one series), within
         `truncation` (plus rounding) of the exact value.
@@ -526,7 +527,7 @@ class Expectation(eqx.Module):
                 for v, c, h, n in zip(s.names, s.centers, s.halfwidths, self.orders)
             ]
         else:
-            vectors = [g.moments(c, h, shifts, coefs) for g, (c, h) in zip(self.groups, self.scalings)]
+            vectors = [g.moments(c, h, shifts, loadings) for g, (c, h) in zip(self.groups, self.scalings)]
         out = self.tensor
         # The first contractions are with the fixed tensor (a plain matrix product even
         # under vmap); the last is a multiply-and-sum, as a product of two batched

@@ -157,8 +157,8 @@ def test_belief_bounds_match_full_tensor_rule(belief_built):
     x1, x2 = state[0] + L0[0, 0] * a + L0[0, 1] * b, state[1] + L0[1, 0] * a + L0[1, 1] * b
     z = (-(x1**4) + 0.5 * (x1**2 - x2**2) + 0.1 * 0.5 * (q + 1) - s.center) / s.halfwidth
     ref = (w[:, None, None] * w[None, :, None] * (wq / wq.sum())).ravel() @ C.chebvander(z.ravel(), d)
-    shifts, coefs = dict(zip(("x1", "x2"), state)), {"x1": L0[0], "x2": L0[1]}
-    np.testing.assert_allclose(plan.moments.moments(s.center, s.halfwidth, shifts, coefs), ref, atol=1e-13)
+    shifts, loadings = dict(zip(("x1", "x2"), state)), {"x1": L0[0], "x2": L0[1]}
+    np.testing.assert_allclose(plan.moments.moments(s.center, s.halfwidth, shifts, loadings), ref, atol=1e-13)
     p = 1.0 - plan.describe()["truncated_mass"]
     lower, upper = pair(belief.bounds(state, L0))
     np.testing.assert_allclose(lower, p * np.clip(1 - cert.outside @ ref, 0, 1), atol=1e-12)
