@@ -65,6 +65,11 @@ from ._model import (
     union_bounds as union_bounds,
 )
 from ._scaling import ProblemScaling as ProblemScaling, Scaling as Scaling, scale as scale
+from ._support import (
+    LocalSupport as LocalSupport,
+    local_support as local_support,
+    support_weights as support_weights,
+)
 from ._trajectory import per_step_bounds as per_step_bounds
 
 try:

@@ -40,24 +40,29 @@ def _along(tensor: np.ndarray, matrix: np.ndarray, axis: int) -> np.ndarray:
     return np.moveaxis(np.tensordot(matrix, tensor, axes=([1], [axis])), 0, axis)
 
 
-def _bernstein(dense: np.ndarray, lo: np.ndarray, hi: np.ndarray) -> np.ndarray:
-    r"""Bernstein coefficients of the polynomial on the box $\prod_i [lo_i, hi_i]$.
+def bernstein_matrix(n1: int, lo: float, hi: float) -> np.ndarray:
+    r"""The map from the monomial coefficients of a degree-$(n_1 - 1)$ polynomial on $[lo, hi]$ to its Bernstein ones.
 
-    Substitute $x_i = lo_i + (hi_i - lo_i) t_i$, then
-    $b_I = \sum_{J \le I} \prod_i \binom{I_i}{J_i} / \binom{n_i}{J_i} \, a_J$.
+    Substitute $x = lo + (hi - lo) t$, then
+    $b_i = \sum_{j \le i} \binom{i}{j} / \binom{n}{j} \, a'_j$ for the coefficients $a'$ in $t$.
     """
+    j = np.arange(n1)
+    binom = scipy.special.comb(j[None, :], j[:, None])  # C(j, k) at [k, j]
+    width = hi - lo
+    with np.errstate(invalid="ignore"):
+        power = np.where(j[None, :] >= j[:, None], lo ** np.clip(j[None, :] - j[:, None], 0, None), 0.0)
+    shift = binom * power * width ** j[:, None]
+    to_bernstein = np.where(
+        j[:, None] >= j[None, :], scipy.special.comb(j[:, None], j[None, :]) / scipy.special.comb(n1 - 1, j[None, :]), 0.0
+    )
+    return to_bernstein @ shift
+
+
+def _bernstein(dense: np.ndarray, lo: np.ndarray, hi: np.ndarray) -> np.ndarray:
+    r"""Bernstein coefficients of the polynomial on the box $\prod_i [lo_i, hi_i]$ (`bernstein_matrix` per axis)."""
     out = dense
     for axis, n1 in enumerate(dense.shape):
-        j = np.arange(n1)
-        binom = scipy.special.comb(j[None, :], j[:, None])  # C(j, k) at [k, j]
-        width = hi[axis] - lo[axis]
-        with np.errstate(invalid="ignore"):
-            power = np.where(j[None, :] >= j[:, None], lo[axis] ** np.clip(j[None, :] - j[:, None], 0, None), 0.0)
-        shift = binom * power * width ** j[:, None]
-        to_bernstein = np.where(
-            j[:, None] >= j[None, :], scipy.special.comb(j[:, None], j[None, :]) / scipy.special.comb(n1 - 1, j[None, :]), 0.0
-        )
-        out = _along(out, to_bernstein @ shift, axis)
+        out = _along(out, bernstein_matrix(n1, lo[axis], hi[axis]), axis)
     return out
 
 

@@ -49,6 +49,8 @@ from ._errors import MomriskError
 from ._moments import Expectation, MomentPlan, Part, check_x64, plan_moments, rule_for
 from ._problem import Problem, load_problem
 from ._scaling import ProblemScaling, scale
+from ._support import LocalSupport, support_weights
+from ._support import local_support as build_support
 from ._validation import EPS, check_degree
 
 
@@ -109,6 +111,8 @@ class ModelPlan:
       $(E[\bar p(z)], E[p(z)])$ the bounds evaluate, else `None`.
     - `joint`: for several, the parts of each constraint on one tensor rule, else `None`.
     - `margin_lower`, `margin_upper`: the outward rounding margins of the final sums.
+    - `supports`: for a state model, the `LocalSupport` of each active constraint
+      (the range of its polynomial over one state's own box), else `None`.
     """
 
     scaling: ProblemScaling
@@ -119,6 +123,7 @@ class ModelPlan:
     joint: tuple[Part, ...] | None
     margin_lower: float
     margin_upper: float
+    supports: tuple[LocalSupport, ...] | None = None
 
     def describe(self) -> dict:
         """A JSON-serialisable summary: degree, scalings, certificate lifts."""
@@ -158,6 +163,7 @@ def plan(
     degree: int,
     *,
     orders: Sequence[int] | None = None,
+    local_support: bool = True,
 ) -> ModelPlan:
     r"""Stage 3: the Gauss rules and the online expansion of the bounds.
 
@@ -169,6 +175,10 @@ def plan(
       for the lowest whose dropped tail is below $10^{-13}$. Pass another model's
       `ModelPlan.expectation.orders` (or `RiskModel.orders`) to give a model the same
       structure, so that both trace once and stack: the cut's bound is added either way.
+    - `local_support`: for a state model, also enclose each polynomial over the
+      state's own box (`LocalSupport`), so the bounds are exactly 0 (or 1) where
+      $K$ misses (or covers) everything $P$ can be at that state. `False` leaves the
+      certificate's bounds alone (for comparisons).
 
     **Returns:** a `ModelPlan`.
     """
@@ -190,6 +200,13 @@ def plan(
     size = lambda c: float(np.abs(c).sum())
     margin_upper = len(certs) * _rounding_margin(math.prod(size(c.inside) for c in certs), d)
     margin_lower = sum(_rounding_margin(size(c.outside), d) for c in certs)
+    supports = None
+    if scaling.state_variables and local_support:
+        own = {v: (dist.low, dist.high) for v, dist in problem.variables.items()}
+        mixing = scaling.mixing if scaling.sqrt_cov_bound is not None else None
+        supports = tuple(
+            build_support(problem.constraints[j].polynomial, own, scaling.state_variables, mixing) for j in active
+        )
     if len(active) == 1:
         (j,) = active
         c, s, cert = problem.constraints[j], scaling.scalings[j], certs[0]
@@ -199,10 +216,13 @@ def plan(
         # The bounds need E[p(z)] for the two certificates only: far cheaper than the moments.
         coeffs = np.stack([cert.outside, cert.inside])
         expectation = moments.expectation(coeffs, s.center, s.halfwidth, orders=orders)
-        return ModelPlan(scaling, tuple(certificates), d, moments, expectation, None, margin_lower, margin_upper)
+        return ModelPlan(
+            scaling, tuple(certificates), d, moments, expectation, None, margin_lower, margin_upper, supports
+        )
     if orders is not None:
         raise MomriskError("orders: only a model with one non-trivial constraint has an expansion to order")
-    return ModelPlan(scaling, tuple(certificates), d, None, None, _joint_rule(scaling, d), margin_lower, margin_upper)
+    joint = _joint_rule(scaling, d)
+    return ModelPlan(scaling, tuple(certificates), d, None, None, joint, margin_lower, margin_upper, supports)
 
 
 def _joint_rule(scaling: ProblemScaling, degree: int) -> tuple[Part, ...]:
@@ -297,6 +317,9 @@ class RiskModel(eqx.Module):
     margin_upper: Float[Array, ""]
     expectation: Expectation | None
     joint: _Joint | None
+    # The local support of each active constraint and its interval [l_j, u_j] (state models).
+    supports: tuple[LocalSupport, ...] | None
+    intervals: Float[Array, "l 2"] | None
 
     def __init__(
         self,
@@ -308,6 +331,7 @@ class RiskModel(eqx.Module):
         sqrt_cov_bound: ArrayLike | None = None,
         gaussian_tail: bool = False,
         orders: Sequence[int] | None = None,
+        local_support: bool = True,
     ):
         r"""**Arguments:**
 
@@ -321,11 +345,14 @@ class RiskModel(eqx.Module):
           for standard normals; add the truncated mass to the upper bound.
         - `orders`: the online expansion's orders (see `plan`); `like.orders` of
           another model gives this one the same structure.
+        - `local_support`: see `plan` (default on).
         """
         check_x64()
         if isinstance(problem, ModelPlan):
-            if degree is not None or sqrt_cov_bound is not None or gaussian_tail or orders is not None:
-                raise MomriskError("RiskModel(plan): the plan fixes degree, sqrt_cov_bound, gaussian_tail and orders")
+            if degree is not None or sqrt_cov_bound is not None or gaussian_tail or orders is not None or not local_support:
+                raise MomriskError(
+                    "RiskModel(plan): the plan fixes degree, sqrt_cov_bound, gaussian_tail, orders and local_support"
+                )
             p = problem
         else:
             if not isinstance(problem, Problem):
@@ -336,7 +363,7 @@ class RiskModel(eqx.Module):
             # Checked here too: a problem whose constraints are all trivial asks for no certificate.
             degree = check_degree(degree)
             s = scale(problem, sqrt_cov_bound=sqrt_cov_bound, gaussian_tail=gaussian_tail)
-            p = plan(s, certify(s, degree, cache=cache, solve=solve), degree, orders=orders)
+            p = plan(s, certify(s, degree, cache=cache, solve=solve), degree, orders=orders, local_support=local_support)
         sc = p.scaling
         f64 = lambda x: jnp.asarray(x, dtype=jnp.float64)
         self.degree = p.degree
@@ -351,6 +378,11 @@ class RiskModel(eqx.Module):
         self.margin_lower = f64(p.margin_lower)
         self.margin_upper = f64(p.margin_upper)
         self.expectation = p.expectation
+        self.supports = p.supports
+        self.intervals = None
+        if p.supports is not None:
+            cs = [sc.problem.constraints[j] for j in sc.active]
+            self.intervals = f64([[c.lower, c.upper] for c in cs])
         if p.joint is None:
             self.joint = None
         else:
@@ -398,7 +430,7 @@ class RiskModel(eqx.Module):
         if not names:
             if state is not None:
                 raise MomriskError("state: this model has no [state] table, so it takes no state; pass None")
-            return {}, {}, result
+            return None, None, {}, {}, result
         if state is None:
             raise MomriskError(f"state: this model takes a state; pass an array of shape ({len(names)},) for {names}")
         s = jnp.asarray(state)
@@ -407,8 +439,9 @@ class RiskModel(eqx.Module):
         s = s.astype(jnp.float64)
         lo, hi = self.workspace_low, self.workspace_high
         inside = jnp.all((s >= lo) & (s <= hi))
-        shifts = dict(zip(names, _clip(s, lo, hi)))
-        loadings = {}
+        s = _clip(s, lo, hi)
+        shifts = dict(zip(names, s))
+        loadings, L = {}, None
         if self.sqrt_cov_bound is not None:
             n = len(names)
             if sqrt_cov is None:
@@ -423,7 +456,7 @@ class RiskModel(eqx.Module):
             loadings = {v: L[i, np.asarray(self.mixing[i], dtype=int)] for i, v in enumerate(names)}
             result = RESULTS.where(below, result, RESULTS.sqrt_cov_above_bound)
         result = RESULTS.where(inside, result, RESULTS.state_outside_workspace)
-        return shifts, loadings, result
+        return s, L, shifts, loadings, result
 
     def _raw_bounds(self, shifts, loadings) -> tuple[Array, Array]:
         if self.constant is not None:
@@ -463,11 +496,20 @@ class RiskModel(eqx.Module):
         workspace boundary the derivative is the one-sided one from inside.
         """
         check_x64()
-        shifts, loadings, result = self._inputs(state, sqrt_cov)
+        s, L, shifts, loadings, result = self._inputs(state, sqrt_cov)
         lower, upper = self._raw_bounds(shifts, loadings)
+        lower, upper = jnp.clip(lower, 0.0, 1.0), jnp.clip(upper, 0.0, 1.0)
+        if self.supports is not None:
+            # Where K misses the range P can take at this state the (truncated) risk is
+            # 0, where it covers it 1: blended in smoothly, both bounds stay valid.
+            touch, cover = 1.0, 1.0
+            for support, (lo, hi) in zip(self.supports, self.intervals):
+                t, c = support_weights(*support(s, L), lo, hi)
+                touch, cover = touch * t, cover * c
+            lower, upper = lower + cover * (1.0 - lower), touch * upper
         tail = self.tail_mass
-        lower = (1.0 - tail) * jnp.clip(lower, 0.0, 1.0)
-        upper = (1.0 - tail) * jnp.clip(upper, 0.0, 1.0) + tail
+        lower = (1.0 - tail) * lower
+        upper = (1.0 - tail) * upper + tail
         ok = result == RESULTS.successful
         lower, upper = jnp.where(ok, lower, 0.0), jnp.where(ok, upper, 1.0)
         if throw:

@@ -511,6 +511,29 @@ class Expectation(eqx.Module):
         axes = len(self.series.names) if self.series is not None else len(self.groups)
         return tuple(n - 1 for n in self.tensor.shape[self.tensor.ndim - axes :])
 
+    def vectors(
+        self, shifts: Mapping[str, Array] | None = None, loadings: Mapping[str, Array] | None = None
+    ) -> list[Array]:
+        """The vectors the tensor is contracted with: the shifts' $T_j$ (`series`) or the groups' moments."""
+        shifts = {} if shifts is None else shifts
+        if self.series is not None:
+            s = self.series
+            return [
+                _chebyshev_vector((shifts[v] - c) / h, n)
+                for v, c, h, n in zip(s.names, s.centers, s.halfwidths, self.orders)
+            ]
+        return [g.moments(c, h, shifts, loadings) for g, (c, h) in zip(self.groups, self.scalings)]
+
+    def contract(self, vectors: list[Array], rows: Array | None = None) -> Array:
+        """$E[p_i(z)]$ for the series `rows` (all by default) from `vectors`."""
+        out = self.tensor if rows is None else self.tensor[rows]
+        # The first contractions are with the fixed tensor (a plain matrix product even
+        # under vmap); the last is a multiply-and-sum, as a product of two batched
+        # operands is slow on CPU.
+        for v in vectors[:0:-1]:
+            out = out @ v
+        return jnp.sum(out * vectors[0], axis=-1) if vectors else out
+
     def __call__(
         self, shifts: Mapping[str, Array] | None = None, loadings: Mapping[str, Array] | None = None
     ) -> Float[Array, " r"]:
@@ -519,22 +542,7 @@ class Expectation(eqx.Module):
         **Returns:** $E[p_i(z)]$, shape `(r,)` (a scalar for one series), within
         `truncation` (plus rounding) of the exact value.
         """
-        shifts = {} if shifts is None else shifts
-        if self.series is not None:
-            s = self.series
-            vectors = [
-                _chebyshev_vector((shifts[v] - c) / h, n)
-                for v, c, h, n in zip(s.names, s.centers, s.halfwidths, self.orders)
-            ]
-        else:
-            vectors = [g.moments(c, h, shifts, loadings) for g, (c, h) in zip(self.groups, self.scalings)]
-        out = self.tensor
-        # The first contractions are with the fixed tensor (a plain matrix product even
-        # under vmap); the last is a multiply-and-sum, as a product of two batched
-        # operands is slow on CPU.
-        for v in vectors[:0:-1]:
-            out = out @ v
-        return jnp.sum(out * vectors[0], axis=-1) if vectors else out
+        return self.contract(self.vectors(shifts, loadings))
 
 
 def rule_for(dist: Distribution, degree: int, name: str) -> tuple[np.ndarray, np.ndarray]:

@@ -36,10 +36,14 @@ def problem():
     return mr.load_problem(EX1)
 
 
-def build(problem, degree, **kwargs):
-    """The staged build: `(plan, model)`, the plan for its inspectable parts."""
+def build(problem, degree, local_support=False, **kwargs):
+    """The staged build: `(plan, model)`, the plan for its inspectable parts.
+
+    Without the local support by default: these tests check the certificate's own
+    bounds against full tensor rules (tests/test_support.py checks the support).
+    """
     scaling = mr.scale(problem, **kwargs)
-    built = mr.plan(scaling, mr.certify(scaling, degree), degree)
+    built = mr.plan(scaling, mr.certify(scaling, degree), degree, local_support=local_support)
     return built, mr.RiskModel(built)
 
 

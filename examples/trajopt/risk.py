@@ -180,7 +180,11 @@ def momrisk_models(
     models = []
     for o, loc in zip(scenario.obstacles, localisations(scenario, width)):
         problem = o.problem(noise, *loc.workspace(_noise_radius(scenario.sigmas, lmax)))
-        models.append(mr.RiskModel(problem, scenario.degree, sqrt_cov_bound=lmax, gaussian_tail=True))
+        # The example blends in its own localisation (above), the same for every method;
+        # the model's local support would be a second blend of the same kind.
+        models.append(
+            mr.RiskModel(problem, scenario.degree, sqrt_cov_bound=lmax, gaussian_tail=True, local_support=False)
+        )
     return tuple(models)
 
 
