@@ -10,6 +10,7 @@ before building a model (the library checks and says so; it never flips it).
 
 from importlib.metadata import PackageNotFoundError as _PackageNotFoundError, version as _version
 
+from ._atlas import Atlas as Atlas, default_references as default_references, get_atlas as get_atlas
 from ._cache import (
     CertificateCache as CertificateCache,
     CertificateCacheWarning as CertificateCacheWarning,
@@ -60,6 +61,7 @@ from ._model import (
     ModelPlan as ModelPlan,
     RiskModel as RiskModel,
     certify as certify,
+    model_references as model_references,
     plan as plan,
     stack_models as stack_models,
     union_bounds as union_bounds,

@@ -55,6 +55,27 @@ def check_formulation(formulation: Any) -> str:
     return formulation
 
 
+def check_reference(reference: Any, degree: int) -> np.ndarray:
+    r"""Validated Chebyshev moments $m_k = E_\mu[T_k]$, $k = 0..d$, of a measure $\mu$ on $[-1, 1]$."""
+    m = float_vector(reference, "reference")
+    if m.shape != (degree + 1,):
+        raise MomriskError(
+            f"reference must hold degree + 1 = {degree + 1} moments E[T_k], k = 0..{degree}, got shape {m.shape}"
+        )
+    # |T_k| <= 1 on [-1, 1]: anything larger is no measure there (a little slack for rounding).
+    if not m[0] > 0.0 or np.max(np.abs(m)) > m[0] * (1.0 + 1e-9):
+        raise MomriskError(
+            "reference must be the Chebyshev moments of a measure on [-1, 1]: need m_0 > 0 and |m_k| <= m_0, "
+            f"got m_0 = {m[0]!r}, max |m_k| = {float(np.max(np.abs(m)))!r}"
+        )
+    return m
+
+
+def reference_digest(reference: np.ndarray) -> str:
+    """A sha256 of the exact bits of a reference moment vector (little-endian float64)."""
+    return hashlib.sha256(np.ascontiguousarray(reference, dtype="<f8").tobytes()).hexdigest()
+
+
 def check_request(lower: Any, upper: Any, degree: Any, formulation: Any) -> tuple[float, float, int, str]:
     """Validated `(lower, upper, degree, formulation)` of a certificate request."""
     lo, hi = check_interval(lower, upper)
@@ -77,6 +98,9 @@ class Certificate:
     - `solver`: the cvxpy solver name.
     - `versions`: versions of what produced it (numpy, cvxpy, clarabel, the formulation).
     - `solve_seconds`: wall time of the solve.
+    - `reference`: `None` for the paper's certificate ($\min \int p$), or the
+      Chebyshev moments of the reference measure whose $E[p]$ the polynomials
+      minimise (an atlas member). Absent from the JSON when `None`.
 
     Arrays are read-only copies. Two certificates compare equal when all their
     fields are equal (see `to_json`).
@@ -95,6 +119,7 @@ class Certificate:
     solver: str
     versions: dict[str, str]
     solve_seconds: float
+    reference: np.ndarray | None = None
 
     def __post_init__(self):
         set_ = lambda name, value: object.__setattr__(self, name, value)
@@ -122,6 +147,10 @@ class Certificate:
         ):
             raise MomriskError(f"versions must be a dict of strings to strings, got {self.versions!r}")
         set_("versions", dict(self.versions))
+        if self.reference is not None:
+            ref = check_reference(self.reference, d).copy()
+            ref.setflags(write=False)
+            set_("reference", ref)
 
     def __eq__(self, other):
         if not isinstance(other, Certificate):
@@ -135,6 +164,8 @@ class Certificate:
         out: dict[str, Any] = {}
         for f in dataclasses.fields(self):
             value = getattr(self, f.name)
+            if f.name == "reference" and value is None:  # paper certificates keep their JSON
+                continue
             if isinstance(value, np.ndarray):
                 value = [float(x) for x in value]
             elif isinstance(value, dict):
@@ -148,12 +179,14 @@ class Certificate:
         if not isinstance(data, dict):
             raise MomriskError(f"a certificate must be a JSON object, got {type(data).__name__}")
         names = {f.name for f in dataclasses.fields(cls)}
-        missing, extra = names - set(data), set(data) - names
+        missing, extra = names - set(data) - {"reference"}, set(data) - names
         if missing:
             raise MomriskError(f"certificate is missing field(s) {', '.join(sorted(missing))}")
         if extra:
             raise MomriskError(f"certificate has unknown field(s) {', '.join(sorted(extra))}")
-        for name in ("inside", "outside"):
+        for name in ("inside", "outside", "reference"):
+            if name not in data:
+                continue
             value = data[name]
             if not isinstance(value, list) or not all(
                 isinstance(x, (int, float)) and not isinstance(x, bool) for x in value

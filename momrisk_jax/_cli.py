@@ -155,20 +155,48 @@ def _run_bounds(args) -> str:
         raise MomriskError("degree: not given; set `degree` in the problem file or pass degree=/--degree")
     degree = check_degree(problem.degree if args.degree is None else args.degree)
     scaling = scale(problem)
-    built = plan(scaling, certify(scaling, degree), degree)
+    method = "paper" if args.method == "paper" else "atlas"
+    built = plan(scaling, certify(scaling, degree, method=method), degree)
     # The state was checked above, so the bounds are for it: throw=True only guards that.
     bounds = RiskModel(built).bounds(state, throw=True)
+    lower, upper = float(bounds.lower), float(bounds.upper)
+    if args.method == "sharp":
+        lower, upper = _sharp(built, state, lower, upper)
     info = built.describe()
-    result = {"problem": args.file, **info, "lower": float(bounds.lower), "upper": float(bounds.upper)}
+    result = {"problem": args.file, **info, "method": args.method, "lower": lower, "upper": upper}
     if state is not None:
         result["state_value"] = state.tolist()
     if args.json:
         return _print_json(result)
     return _table(
-        [("problem", args.file), ("degree", str(result["degree"]))]
+        [("problem", args.file), ("degree", str(result["degree"])), ("method", args.method)]
         + _state_row(problem, state)
         + [("lower", f"{result['lower']:.6f}"), ("upper", f"{result['upper']:.6f}")]
     )
+
+
+def _sharp(built, state, lower: float, upper: float) -> tuple[float, float]:
+    """The sharp degree-d bounds for the problem's own moment vector (an LP, solved here), within the model's."""
+    import numpy as np
+
+    from ._cache import get_certificate
+    from ._model import _rounding_margin
+
+    scaling = built.scaling
+    if built.moments is None:
+        if scaling.active:
+            raise MomriskError("--method sharp: defined for a problem with one non-trivial constraint; use atlas")
+        return lower, upper  # the risk is known exactly
+    (j,) = scaling.active
+    s = scaling.scalings[j]
+    shifts = {} if state is None else dict(zip(scaling.state_variables, state))
+    m = np.asarray(built.moments.moments(s.center, s.halfwidth, shifts))
+    cert = get_certificate(*s.interval, built.degree, cache=False, reference=m / m[0])
+    margin = lambda c: _rounding_margin(float(np.abs(c).sum()), built.degree)
+    sharp_upper = float(cert.inside @ m) + margin(cert.inside)
+    sharp_lower = 1.0 - float(cert.outside @ m) - margin(cert.outside)
+    # Both are valid: the tighter of each side (the solve's tolerance can leave either ahead).
+    return max(lower, min(max(sharp_lower, 0.0), 1.0)), min(upper, min(max(sharp_upper, 0.0), 1.0))
 
 
 def _run_mc(args) -> str:
@@ -225,6 +253,12 @@ def _parser() -> argparse.ArgumentParser:
     bounds.add_argument("--degree", type=_degree, help="certificate degree (overrides the file's)")
     bounds.add_argument("--state", metavar="S1,S2,...", help="the state, one number per [state] variable")
     bounds.add_argument("--json", action="store_true", help="print one JSON object")
+    bounds.add_argument(
+        "--method",
+        choices=("atlas", "paper", "sharp"),
+        default="atlas",
+        help="certificates: atlas (default), the paper's alone, or sharp (an LP for this problem's own moments)",
+    )
     bounds.set_defaults(run=_run_bounds)
 
     mc = commands.add_parser("mc", help="Monte Carlo estimate of the risk (not certified)")

@@ -42,7 +42,8 @@ import jax.numpy as jnp
 import numpy as np
 from jaxtyping import Array, ArrayLike, Float
 
-from ._cache import CertificateCache, Solver, get_certificate
+from ._atlas import Atlas, default_references, get_atlas, moment_mean_std
+from ._cache import CertificateCache, Solver
 from ._certificate import Certificate
 from ._chebyshev import chebvander
 from ._errors import MomriskError
@@ -57,28 +58,95 @@ from ._validation import EPS, check_degree
 # --- stage 2: certificates ------------------------------------------------------------
 
 
+METHODS = ("atlas", "paper")
+
+
 def certify(
     scaling: ProblemScaling,
     degree: int,
     *,
+    method: str = "atlas",
+    references: np.ndarray | None = None,
     cache: CertificateCache | None | bool = None,
     solve: bool | Solver = True,
-) -> tuple[Certificate | None, ...]:
-    """Stage 2: a verified certificate for each constraint that needs one (`None` for the others).
+) -> tuple[Atlas | None, ...]:
+    r"""Stage 2: verified certificates for each constraint that needs them (`None` for the others).
 
     **Arguments:**
 
     - `scaling`: the result of `scale`.
     - `degree`: the certificates' degree $d$.
+    - `method`: `"atlas"` (default): the paper's certificate and one per reference
+      law of $z$, the bound the least of them (`Atlas`); `"paper"`: the paper's
+      certificate alone. Several constraints use the paper's.
+    - `references`: the atlas's reference moments, `(M, d + 1)`; by default the
+      laws that matter for this model (`model_references`).
     - `cache`, `solve`: as for `get_certificate`.
 
-    **Returns:** one entry per constraint.
+    **Returns:** one `Atlas` (of one member for `"paper"`) per constraint.
     """
     d = check_degree(degree)
+    if method not in METHODS:
+        raise MomriskError(f"method must be one of {', '.join(map(repr, METHODS))}, got {method!r}")
+    if method == "paper" or len(scaling.active) != 1:
+        references = np.zeros((0, d + 1))
+    elif references is None:
+        references = model_references(scaling, d)
     return tuple(
-        None if s.trivial is not None else get_certificate(*s.interval, d, cache=cache, solve=solve)
+        None if s.trivial is not None else get_atlas(*s.interval, d, references, cache=cache, solve=solve)
         for s in scaling.scalings
     )
+
+
+# Representative states per state dimension (a grid over the workspace), and the
+# fractions of sqrt_cov_bound tried for a belief, when choosing an atlas's references.
+_GRID = {1: 9, 2: 5, 3: 3}
+_BELIEF_FRACTIONS = (0.25, 0.5, 1.0)
+
+
+def model_references(scaling: ProblemScaling, degree: int) -> np.ndarray:
+    r"""The reference laws of an atlas for the one active constraint of this model.
+
+    - No state: $z$ has one law, and its own Chebyshev moments are the reference: the
+      atlas's member is then the sharp certificate for this problem.
+    - A state: the default family (`default_references`) of laws near the ends of
+      $K$, kept where its spread is that of $z$ somewhere in the workspace (within
+      a factor 2 of the least and greatest standard deviation of $z$ over a grid of
+      states, and of $L$'s for a belief), so no member is fitted that no state
+      would select.
+
+    **Returns:** `(M, d + 1)` moment vectors.
+    """
+    (j,) = scaling.active
+    problem, s = scaling.problem, scaling.scalings[j]
+    poly = problem.constraints[j].polynomial
+    if not scaling.state_variables:
+        m = np.asarray(plan_moments(poly, problem.variables, degree, scaling.box).moments(s.center, s.halfwidth))
+        return m[None, :]
+    names = scaling.state_variables
+    lo, hi = scaling.workspace
+    moving = {v: (lo[i], hi[i]) for i, v in enumerate(names)}
+    # Mean and spread need T_1 and T_2 only: a plan of degree 2.
+    spread = plan_moments(poly, problem.variables, 2, scaling.box, scaling.mixing, moving)
+    axes = [np.linspace(a, b, _GRID.get(len(names), 2)) for a, b in zip(lo, hi)]
+    states = np.stack(np.meshgrid(*axes, indexing="ij"), axis=-1).reshape(-1, len(names))
+    loadings = [{}]
+    if scaling.sqrt_cov_bound is not None:
+        index = {v: i for i, v in enumerate(names)}
+        loadings = [
+            {v: f * scaling.sqrt_cov_bound[i, [index[b] for b in scaling.mixing[v]]] for i, v in enumerate(names)}
+            for f in _BELIEF_FRACTIONS
+        ]
+    f = jax.jit(lambda st, ld: spread.moments(s.center, s.halfwidth, dict(zip(names, st)), ld))
+    moments = np.array([np.asarray(f(jnp.asarray(st), ld)) for st in states for ld in loadings])
+    _, stds = moment_mean_std(moments)
+    stds = stds[stds > 0]
+    refs = default_references(*s.interval, degree)
+    if not stds.size or not refs.size:
+        return refs
+    _, ref_stds = moment_mean_std(refs)
+    keep = (ref_stds >= 0.5 * stds.min()) & (ref_stds <= 2.0 * stds.max())
+    return refs[keep]
 
 
 # --- stage 3: the plan ----------------------------------------------------------------
@@ -103,7 +171,7 @@ class ModelPlan:
     **Fields:**
 
     - `scaling`: the `ProblemScaling` (stage 1).
-    - `certificates`: one per constraint (stage 2).
+    - `atlases`: one `Atlas` per constraint (stage 2); `certificates` their first (paper's) members.
     - `degree`: $d$.
     - `moments`: for exactly one active constraint, the `MomentPlan` of its full
       moment vector (`moments.moments(center, halfwidth, shifts, loadings)`), else `None`.
@@ -116,7 +184,7 @@ class ModelPlan:
     """
 
     scaling: ProblemScaling
-    certificates: tuple[Certificate | None, ...]
+    atlases: tuple[Atlas | None, ...]
     degree: int
     moments: MomentPlan | None
     expectation: Expectation | None
@@ -124,6 +192,11 @@ class ModelPlan:
     margin_lower: float
     margin_upper: float
     supports: tuple[LocalSupport, ...] | None = None
+
+    @property
+    def certificates(self) -> tuple[Certificate | None, ...]:
+        """The paper's certificate of each constraint."""
+        return tuple(None if a is None else a.paper for a in self.atlases)
 
     def describe(self) -> dict:
         """A JSON-serialisable summary: degree, scalings, certificate lifts."""
@@ -142,6 +215,7 @@ class ModelPlan:
                     "trivial_risk": s.trivial,
                     "lift_inside": None if cert is None else cert.lift_inside,
                     "lift_outside": None if cert is None else cert.lift_outside,
+                    "atlas_size": None if cert is None else len(self.atlases[j]),
                 }
             )
         out["truncated_mass"] = self.scaling.tail_mass
@@ -159,7 +233,7 @@ class ModelPlan:
 
 def plan(
     scaling: ProblemScaling,
-    certificates: Sequence[Certificate | None],
+    atlases: Sequence[Atlas | None],
     degree: int,
     *,
     orders: Sequence[int] | None = None,
@@ -169,7 +243,7 @@ def plan(
 
     **Arguments:**
 
-    - `scaling`, `certificates`: stages 1 and 2.
+    - `scaling`, `atlases`: stages 1 and 2.
     - `degree`: $d$, the certificates' degree.
     - `orders`: the orders of the online expansion (one active constraint); `None`
       for the lowest whose dropped tail is below $10^{-13}$. Pass another model's
@@ -185,18 +259,20 @@ def plan(
     d = check_degree(degree)
     problem = scaling.problem
     active = scaling.active
-    certs = [certificates[j] for j in active]
-    for j, c in zip(active, certs):
-        if not isinstance(c, Certificate) or c.degree != d:
-            raise MomriskError(f"certificates[{j}]: need a degree-{d} Certificate for constraint {j}")
+    for j in active:
+        a = atlases[j]
+        if not isinstance(a, Atlas) or a.paper.degree != d:
+            raise MomriskError(f"atlases[{j}]: need a degree-{d} Atlas for constraint {j}; use certify(scaling, degree)")
         s = scaling.scalings[j]
-        if (c.lower, c.upper) != s.interval:
+        if (a.paper.lower, a.paper.upper) != s.interval:
             raise MomriskError(
-                f"certificates[{j}] is for K = [{c.lower}, {c.upper}], but constraint {j} scales to "
+                f"atlases[{j}] is for K = [{a.paper.lower}, {a.paper.upper}], but constraint {j} scales to "
                 f"[{s.interval[0]}, {s.interval[1]}]; use certify(scaling, degree)"
             )
+    atlases = tuple(atlases)
     if scaling.zero or not active:
-        return ModelPlan(scaling, tuple(certificates), d, None, None, None, 0.0, 0.0)
+        return ModelPlan(scaling, atlases, d, None, None, None, 0.0, 0.0)
+    certs = [atlases[j].paper for j in active]
     size = lambda c: float(np.abs(c).sum())
     margin_upper = len(certs) * _rounding_margin(math.prod(size(c.inside) for c in certs), d)
     margin_lower = sum(_rounding_margin(size(c.outside), d) for c in certs)
@@ -209,20 +285,21 @@ def plan(
         )
     if len(active) == 1:
         (j,) = active
-        c, s, cert = problem.constraints[j], scaling.scalings[j], certs[0]
+        c, s, atlas = problem.constraints[j], scaling.scalings[j], atlases[j]
         # The state moves its variables over the workspace; everything else is fixed.
         moving = {v: (scaling.workspace[0][i], scaling.workspace[1][i]) for i, v in enumerate(scaling.state_variables)}
         moments = plan_moments(c.polynomial, problem.variables, d, scaling.box, scaling.mixing, moving)
-        # The bounds need E[p(z)] for the two certificates only: far cheaper than the moments.
-        coeffs = np.stack([cert.outside, cert.inside])
-        expectation = moments.expectation(coeffs, s.center, s.halfwidth, orders=orders)
-        return ModelPlan(
-            scaling, tuple(certificates), d, moments, expectation, None, margin_lower, margin_upper, supports
-        )
+        # The bounds need E[p(z)] for the certificates only: far cheaper than the moments.
+        # With an atlas, T_1 and T_2 first: the mean and spread of z pick the members.
+        rows = [atlas.outside, atlas.inside]
+        if len(atlas) > 1:
+            rows.insert(0, np.eye(d + 1)[1:3])
+        expectation = moments.expectation(np.concatenate(rows), s.center, s.halfwidth, orders=orders)
+        return ModelPlan(scaling, atlases, d, moments, expectation, None, margin_lower, margin_upper, supports)
     if orders is not None:
         raise MomriskError("orders: only a model with one non-trivial constraint has an expansion to order")
     joint = _joint_rule(scaling, d)
-    return ModelPlan(scaling, tuple(certificates), d, None, None, joint, margin_lower, margin_upper, supports)
+    return ModelPlan(scaling, atlases, d, None, None, joint, margin_lower, margin_upper, supports)
 
 
 def _joint_rule(scaling: ProblemScaling, degree: int) -> tuple[Part, ...]:
@@ -316,6 +393,12 @@ class RiskModel(eqx.Module):
     margin_lower: Float[Array, ""]
     margin_upper: Float[Array, ""]
     expectation: Expectation | None
+    # An atlas (one active constraint): its members' rows in `expectation` follow T_1, T_2.
+    members: int = eqx.field(static=True)
+    selection: int = eqx.field(static=True)
+    reference_means: Float[Array, " M"] | None
+    reference_stds: Float[Array, " M"] | None
+    row_margins: Float[Array, "2 M+1"] | None
     joint: _Joint | None
     # The local support of each active constraint and its interval [l_j, u_j] (state models).
     supports: tuple[LocalSupport, ...] | None
@@ -332,6 +415,8 @@ class RiskModel(eqx.Module):
         gaussian_tail: bool = False,
         orders: Sequence[int] | None = None,
         local_support: bool = True,
+        method: str = "atlas",
+        selection: int = 4,
     ):
         r"""**Arguments:**
 
@@ -346,12 +431,19 @@ class RiskModel(eqx.Module):
         - `orders`: the online expansion's orders (see `plan`); `like.orders` of
           another model gives this one the same structure.
         - `local_support`: see `plan` (default on).
+        - `method`: `"atlas"` (default) or `"paper"`, see `certify`.
+        - `selection`: with an atlas, how many members (besides the paper's) are
+          evaluated at each state: those whose reference laws are nearest the law of
+          $z$ there (mean and spread, from $E[T_1(z)]$ and $E[T_2(z)]$). Every member
+          is valid, so any choice is; nearer ones are tighter.
         """
         check_x64()
         if isinstance(problem, ModelPlan):
-            if degree is not None or sqrt_cov_bound is not None or gaussian_tail or orders is not None or not local_support:
+            if (degree is not None or sqrt_cov_bound is not None or gaussian_tail or orders is not None
+                    or not local_support or method != "atlas"):
                 raise MomriskError(
-                    "RiskModel(plan): the plan fixes degree, sqrt_cov_bound, gaussian_tail, orders and local_support"
+                    "RiskModel(plan): the plan fixes degree, sqrt_cov_bound, gaussian_tail, orders, local_support "
+                    "and method"
                 )
             p = problem
         else:
@@ -363,7 +455,8 @@ class RiskModel(eqx.Module):
             # Checked here too: a problem whose constraints are all trivial asks for no certificate.
             degree = check_degree(degree)
             s = scale(problem, sqrt_cov_bound=sqrt_cov_bound, gaussian_tail=gaussian_tail)
-            p = plan(s, certify(s, degree, cache=cache, solve=solve), degree, orders=orders, local_support=local_support)
+            atlases = certify(s, degree, method=method, cache=cache, solve=solve)
+            p = plan(s, atlases, degree, orders=orders, local_support=local_support)
         sc = p.scaling
         f64 = lambda x: jnp.asarray(x, dtype=jnp.float64)
         self.degree = p.degree
@@ -378,6 +471,16 @@ class RiskModel(eqx.Module):
         self.margin_lower = f64(p.margin_lower)
         self.margin_upper = f64(p.margin_upper)
         self.expectation = p.expectation
+        atlas = p.atlases[sc.active[0]] if p.expectation is not None else None
+        self.members = 1 if atlas is None else len(atlas)
+        self.selection = max(0, min(int(selection), self.members - 1))
+        self.reference_means = self.reference_stds = self.row_margins = None
+        if self.members > 1:
+            means, stds = moment_mean_std(atlas.references)
+            self.reference_means, self.reference_stds = f64(means), f64(np.maximum(stds, 1e-300))
+            self.row_margins = f64(
+                [[_rounding_margin(float(np.abs(c).sum()), p.degree) for c in rows] for rows in (atlas.outside, atlas.inside)]
+            )
         self.supports = p.supports
         self.intervals = None
         if p.supports is not None:
@@ -463,9 +566,17 @@ class RiskModel(eqx.Module):
             v = jnp.asarray(self.constant, dtype=jnp.float64)
             return v, v
         if self.expectation is not None:
+            e = self.expectation
             # Adding the bound on the expansion's dropped tail keeps both bounds certified.
-            outside, inside = self.expectation(shifts, loadings) + self.expectation.truncation
-            return 1.0 - outside - self.margin_lower, inside + self.margin_upper
+            if self.members == 1:
+                outside, inside = e(shifts, loadings) + e.truncation
+                return 1.0 - outside - self.margin_lower, inside + self.margin_upper
+            vectors = e.vectors(shifts, loadings)
+            members = self._select(e.contract(vectors, jnp.arange(2)))
+            outside = e.contract(vectors, 2 + members) + e.truncation + self.row_margins[0, members]
+            inside = e.contract(vectors, 2 + self.members + members) + e.truncation + self.row_margins[1, members]
+            # Every member is a valid certificate: the least of their bounds is one.
+            return 1.0 - jnp.min(outside), jnp.min(inside)
         j = self.joint
         vanders, w = [], None
         for i, part in enumerate(j.parts):
@@ -477,6 +588,18 @@ class RiskModel(eqx.Module):
         outside = sum(w @ (v @ j.outside[i]) for i, v in enumerate(vanders))
         upper = jnp.minimum(w @ jnp.prod(inside, axis=0), jnp.min(inside @ w))
         return 1.0 - outside - self.margin_lower, upper + self.margin_upper
+
+    def _select(self, t12: Array) -> Array:
+        # The members whose reference laws are nearest the law of z at this state, by
+        # mean (in the reference's standard deviations) and by spread (in octaves),
+        # and always the paper's (member 0). A choice, not a bound: no gradient.
+        t12 = jax.lax.stop_gradient(t12)
+        mean = t12[0]
+        std = jnp.sqrt(jnp.maximum(0.5 * (1.0 + t12[1]) - mean**2, 1e-300))
+        score = ((mean - self.reference_means) / self.reference_stds) ** 2
+        score = score + (jnp.log(std / self.reference_stds) / math.log(2.0)) ** 2
+        _, nearest = jax.lax.top_k(-score, self.selection)
+        return jnp.concatenate([jnp.zeros(1, dtype=nearest.dtype), nearest + 1])
 
     def bounds(self, state: ArrayLike | None = None, sqrt_cov: ArrayLike | None = None, *, throw: bool = False) -> Bounds:
         r"""Certified bounds at a state: `Bounds(lower, upper, result)`.

@@ -1,6 +1,7 @@
 r"""Offline solves of eq. (Ind2): a semi-infinite LP (default) and the paper's SOS program.
 
-Both formulations minimise $\int_{-1}^{1} p$ over Chebyshev coefficients
+Both formulations minimise $\int_{-1}^{1} p$ (or, given a reference measure $\mu$
+by its Chebyshev moments, $E_\mu[p]$: see `_solve_lp`) over Chebyshev coefficients
 $c_0..c_d$ subject to $p \ge 1$ on the $\ge 1$ intervals and $p \ge 0$ on
 $[-1, 1]$, and both hand their answer to `verify_and_lift`, which makes it
 feasible exactly; the solvers only need to be accurate, never trusted.
@@ -48,8 +49,9 @@ import cvxpy as cp
 import numpy as np
 from numpy.polynomial import chebyshev as C
 
-from .._certificate import FORMULATION_VERSION, Certificate, check_request
+from .._certificate import FORMULATION_VERSION, Certificate, check_reference, check_request
 from .._errors import MomriskError, SolverError
+from .._validation import EPS
 from .._verification import critical_points, deficit, evaluation_margin, ge1_pieces, integral, integral_weights, lift
 
 
@@ -66,6 +68,23 @@ _CLARABEL = {"tol_gap_abs": 1e-9, "tol_gap_rel": 1e-9, "tol_feas": 1e-9, "max_it
 _TRIES = 12
 # Pieces no longer than this count as points for Newton's method.
 _SHORT = 1e-9
+# Weighted certificates (a reference measure instead of Lebesgue): the exchange alone
+# converges, in a few more rounds, to a relative gap of _REL_GAP.
+_MORE_ROUNDS = 4
+_REL_GAP = 1e-2
+# Grid points per coefficient of a weighted LP (the paper's takes 2): a concentrated mu needs them.
+_WEIGHTED_GRID = 8
+# Caps on p tried in turn when a weighted LP fails (see `_solve_lp`).
+_CAPS = (None, 1e5, 1e3)
+
+
+def _penalty(degree: int) -> float:
+    r"""$\kappa$ in the weighted objective $m \cdot c + \kappa \sum_k |c_k|$: what a bound is charged per $\sum_k |c_k|$.
+
+    The rounding margin of $c \cdot m$ ($64 (d+1) \epsilon$, `momrisk_jax._model._rounding_margin`)
+    plus that of the exact check, which the lift adds ($4 (d+1)^2 \epsilon$, `_evaluation_margin`).
+    """
+    return EPS * (64.0 * (degree + 1) + 4.0 * (degree + 1) ** 2)
 
 _Interval = tuple[float, float]
 # (a, b, bound): p >= bound on [a, b]. The pieces of one problem tile [-1, 1].
@@ -79,6 +98,7 @@ def fit_certificate(
     *,
     formulation: str = "lp",
     solver: str = "CLARABEL",
+    reference=None,
 ) -> Certificate:
     r"""Solve eq. (Ind2) for $K = [l, u]$ and $\bar K$, verify and lift, and record how.
 
@@ -92,6 +112,11 @@ def fit_certificate(
     - `formulation`: `"lp"` (semi-infinite LP, any degree) or `"sos"` (the paper's
       SOS program; an SDP, practical to $d \approx 60$).
     - `solver`: a cvxpy solver name (the SOS form needs one for SDPs).
+    - `reference`: `None` for the paper's objective $\int_{-1}^{1} p$, or the
+      Chebyshev moments $m_k = E_\mu[T_k]$, $k = 0..d$, of a measure $\mu$ on
+      $[-1, 1]$: then both polynomials minimise $E_\mu[p]$ (plus the rounding
+      margins of the bound, see `_solve_lp`), the sharpest certificate for $\mu$
+      and those near it. Recorded in the certificate (`Certificate.reference`).
 
     **Returns:** a verified `Certificate`. Raises `MomriskError` for bad input and
     `SolverError` when the solver fails.
@@ -100,6 +125,9 @@ def fit_certificate(
     if not isinstance(solver, str) or solver.upper() not in cp.installed_solvers():
         raise MomriskError(f"solver must be one of the installed cvxpy solvers {cp.installed_solvers()}, got {solver!r}")
     solver = solver.upper()
+    ref = None if reference is None else check_reference(reference, d)
+    # The solves see a probability measure: the argmin is the same, the tolerances fit.
+    weights = None if ref is None else ref / ref[0]
     solve = _solve_lp if form == "lp" else _solve_sos
     start = time.perf_counter()
     polys = {}
@@ -107,7 +135,7 @@ def fit_certificate(
         ge1 = ge1_pieces(lo, hi, side)
         raw, critical = _closed_form(ge1, d), None
         if raw is None:
-            raw, critical = solve(ge1, d, solver)
+            raw, critical = solve(ge1, d, solver, weights)
         polys[side] = lift(raw, ge1, critical=critical)
     seconds = time.perf_counter() - start
     (inside, lift_in), (outside, lift_out) = polys["inside"], polys["outside"]
@@ -125,6 +153,7 @@ def fit_certificate(
         solver=solver,
         versions=_versions(),
         solve_seconds=seconds,
+        reference=ref,
     )
 
 
@@ -211,11 +240,28 @@ def _vander(t: np.ndarray, degree: int, order: int = 0) -> np.ndarray:
     return C.chebvander(t, degree - order) @ _derivative_map(degree, order)
 
 
-def _solve_lp(ge1: tuple[_Interval, ...], degree: int, solver: str) -> tuple[np.ndarray, np.ndarray]:
-    """The "lp" solve; returns the coefficients and their critical points."""
+def _solve_lp(
+    ge1: tuple[_Interval, ...], degree: int, solver: str, reference: np.ndarray | None = None
+) -> tuple[np.ndarray, np.ndarray]:
+    r"""The "lp" solve; returns the coefficients and their critical points.
+
+    With a `reference` (Chebyshev moments of a probability measure $\mu$) the
+    objective is $E_\mu[p] = m \cdot c$ plus $\kappa \sum_k |c_k|$, the rounding
+    margins a bound $c \cdot m$ is charged (`_penalty`): a concentrated $\mu$ leaves
+    $p$ almost free where $\mu$ has no mass, and the penalty both picks the
+    cheapest of those near-optimal $p$ and minimises the bound as it is reported.
+    The LP is then degenerate (the KKT system has no isolated solution), so
+    Newton's method is not tried; a finer grid, seeded with the nodes of a Gauss
+    rule of $\mu$ (`_support_points`), and the exchange do the work, to a relative
+    gap of `_REL_GAP`. Should an LP still fail, $p$ is capped on the grid
+    (`_CAPS`), and if that fails too the best polynomial so far (at worst
+    $p = 1$) is returned: it is lifted and valid, only not sharp.
+    """
     pieces = _tile(ge1)
-    weights = integral_weights(degree)
-    n = max(2 * (degree + 1), 64)
+    weighted = reference is not None
+    weights = integral_weights(degree) if not weighted else reference
+    penalty = _penalty(degree) if weighted else 0.0
+    n = max((_WEIGHTED_GRID if weighted else 2) * (degree + 1), 64)
     # Chebyshev points, the ends of the pieces, and a few points inside each >= 1
     # interval, which a narrow K would otherwise fall between.
     lobatto = np.cos(np.pi * np.arange(17) / 16)
@@ -223,42 +269,112 @@ def _solve_lp(ge1: tuple[_Interval, ...], degree: int, solver: str) -> tuple[np.
         [np.cos(np.pi * np.arange(n + 1) / n), [x for a, b, _ in pieces for x in (a, b)]]
         + [0.5 * (a + b) + 0.5 * (b - a) * lobatto for a, b in ge1]
     )
+    if weighted:
+        grid = np.concatenate([grid, _support_points(reference)])
     # p = 1 is always feasible (cost 2); for a narrow gap between the pieces of a
     # complement and a low degree it is the optimum, which has no isolated contact
     # points for Newton's method to find.
     one = np.zeros(degree + 1)
     one[0] = 1.0
-    best, best_cost = (one, np.empty(0)), 2.0
-    for _ in range(_MAX_ROUNDS):
+    objective = lambda c: weights @ c + penalty * float(np.sum(np.abs(c)))
+    best, best_cost = (one, np.empty(0)), objective(one)
+    caps = list(_CAPS)
+    for _ in range(_MAX_ROUNDS + (_MORE_ROUNDS if weighted else 0)):
         grid = np.unique(grid)
         owner = _pieces_of(grid, pieces)
         bounds = np.array([pieces[i][2] for i in owner])
-        c_lp, dual = _lp(grid, bounds, weights, solver)
-        polished = _newton_polish(c_lp, dual, grid, owner, pieces, weights)
+        if not weighted:
+            c_lp, dual = _lp(grid, bounds, weights, solver)
+        else:
+            # A grid that misses where mu has its mass lets p dip below 0 there between
+            # grid points almost for free: the LP can come out (numerically) unbounded.
+            # Then p is capped on the grid, ever lower; failing that, the best so far stays.
+            while True:
+                try:
+                    c_lp, dual = _lp(grid, bounds, weights, solver, penalty, caps[0])
+                    break
+                except SolverError:
+                    caps.pop(0)
+                    if not caps:
+                        return best
+        polished = None if weighted else _newton_polish(c_lp, dual, grid, owner, pieces, weights)
         tried = [] if polished is None else [(polished, *_shortfall(polished, ge1))]
         # The LP's own solution (whose exact check costs another root finding) only
         # matters when Newton's method did not finish the job.
         if not tried or tried[0][1] > _TARGET:
             tried.append((c_lp, *_shortfall(c_lp, ge1)))
         done = False
+        # The lift adds a constant: it costs w_0 (int 1 = 2, or the mass of mu) per unit.
         for c, short, critical in tried:
-            # What the certificate will cost once lifted: int p + 2 * lift.
-            cost = weights @ c + 2.0 * max(short, 0.0)
+            cost = objective(c) + weights[0] * max(short, 0.0)
             if cost < best_cost:
                 best, best_cost = (c, critical), cost
             done = done or short <= _TARGET
             grid = np.concatenate([grid, _violations(c, critical, pieces)])
-        # The discretised LP is a relaxation: its optimum bounds the cost from below.
-        if done or best_cost <= weights @ c_lp + _GAP:
+        # The discretised LP is a relaxation: its optimum bounds the cost from below
+        # (of the capped problem, once a cap is on). A weighted objective can be tiny (a risk of 1e-9), so its gap is relative.
+        lp_cost = objective(c_lp)
+        gap = _REL_GAP * max(lp_cost, 0.0) + _TARGET if weighted else _GAP
+        if done or best_cost <= lp_cost + gap:
             break
     return best
 
 
-def _lp(grid: np.ndarray, bounds: np.ndarray, weights: np.ndarray, solver: str) -> tuple[np.ndarray, np.ndarray]:
-    """The discretised LP: its solution and the multipliers of its constraints."""
+def _support_points(moments: np.ndarray) -> np.ndarray:
+    r"""The nodes of a Gauss rule of the measure with these Chebyshev moments (mass 1): where it lives.
+
+    A grid that holds them holds a measure with (up to rounding) the moments $m$:
+    the dual of the discretised LP is then feasible and the LP bounded, where a grid
+    that misses a concentrated $\mu$ lets $p$ dip below 0 under it for free.
+    The recurrence coefficients come from Gautschi's modified Chebyshev algorithm
+    (modified moments of the monic $T_k / 2^{k-1}$, well conditioned on $[-1, 1]$);
+    a measure near the boundary of the moment cone (concentrated: numerically a few
+    atoms) breaks it off early, so the largest rule that checks out is kept: nodes
+    in $[-1, 1]$, weights $> 0$, its moments those of $\mu$ to $10^{-10}$.
+    """
+    d = moments.size - 1
+    nu = moments.copy()
+    nu[1:] = moments[1:] / 2.0 ** np.arange(d)
+    half = (d + 1) // 2
+    b = np.full(d + 2, 0.25)
+    b[:2] = 0.0, 0.5
+    alpha, beta = [nu[1] / nu[0]], [nu[0]]
+    sigma_prev, sigma = np.zeros(d + 2), np.concatenate([nu, [0.0]])
+    for k in range(1, half):
+        l = np.arange(k, 2 * half - k)
+        new = np.zeros(d + 2)
+        new[l] = sigma[l + 1] - alpha[-1] * sigma[l] - beta[-1] * sigma_prev[l] + b[l] * sigma[l - 1]
+        if not (np.isfinite(new[k]) and new[k] > 0.0):
+            break
+        alpha.append(new[k + 1] / new[k] - sigma[k] / sigma[k - 1])
+        beta.append(new[k] / sigma[k - 1])
+        sigma_prev, sigma = sigma, new
+    for n in range(len(alpha), 0, -1):
+        off = np.sqrt(np.array(beta[1:n]))
+        x, v = np.linalg.eigh(np.diag(alpha[:n]) + np.diag(off, 1) + np.diag(off, -1))
+        w = beta[0] * v[0] ** 2
+        if np.all(np.abs(x) <= 1.0) and np.all(w > 0.0):
+            if np.max(np.abs(C.chebvander(x, 2 * n - 1).T @ w - moments[: 2 * n])) <= 1e-10:
+                return x
+    return np.empty(0)
+
+
+def _lp(
+    grid: np.ndarray,
+    bounds: np.ndarray,
+    weights: np.ndarray,
+    solver: str,
+    penalty: float = 0.0,
+    cap: float | None = None,
+) -> tuple[np.ndarray, np.ndarray]:
+    """The discretised LP (plus `penalty` times sum |c_k|; p <= `cap` on the grid): its solution and multipliers."""
     c = cp.Variable(weights.size)
-    constraint = _vander(grid, weights.size - 1) @ c >= bounds
-    _run(cp.Problem(cp.Minimize(weights @ c), [constraint]), solver)
+    values = _vander(grid, weights.size - 1) @ c
+    constraint = values >= bounds
+    cost = weights @ c
+    if penalty > 0.0:
+        cost = cost + penalty * cp.norm1(c)
+    _run(cp.Problem(cp.Minimize(cost), [constraint] + ([] if cap is None else [values <= cap])), solver)
     return np.asarray(c.value, dtype=float), np.maximum(np.asarray(constraint.dual_value, dtype=float), 0.0)
 
 
@@ -498,14 +614,17 @@ def _newton(c, t, bound, piece, lam, pieces, weights, iterations=30):
 # --- "sos": the paper's SDP -------------------------------------------------------------
 
 
-def _solve_sos(ge1: tuple[_Interval, ...], degree: int, solver: str) -> tuple[np.ndarray, None]:
+def _solve_sos(
+    ge1: tuple[_Interval, ...], degree: int, solver: str, reference: np.ndarray | None = None
+) -> tuple[np.ndarray, None]:
     c = cp.Variable(degree + 1)
     one = np.zeros(degree + 1)
     one[0] = 1.0
     constraints = _nonnegative(c, -1.0, 1.0, degree)
     for a, b in ge1:
         constraints += _nonnegative(c - one, a, b, degree)
-    _run(cp.Problem(cp.Minimize(integral_weights(degree) @ c), constraints), solver)
+    weights = integral_weights(degree) if reference is None else reference
+    _run(cp.Problem(cp.Minimize(weights @ c), constraints), solver)
     return np.asarray(c.value, dtype=float), None
 
 

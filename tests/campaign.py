@@ -51,6 +51,7 @@ import dataclasses
 import itertools
 import json
 import math
+import os
 import sys
 import time
 import warnings
@@ -738,8 +739,10 @@ def build_model(case: Case, cache=None):
     if case.state_vars:
         state = StateSpec(tuple(case.state_vars), case.workspace[0], case.workspace[1])
     problem = Problem(variables=variables, constraints=constraints, scaling="auto", state=state)
+    # The certificate method (`--method`): the spawned workers read it from the environment.
+    method = os.environ.get("MOMRISK_CAMPAIGN_METHOD", "paper")
     return RiskModel(problem, case.degree, cache=cache, sqrt_cov_bound=case.sqrt_cov_bound,
-                     gaussian_tail=case.gaussian_tail)
+                     gaussian_tail=case.gaussian_tail, method=method)
 
 
 def case_truths(case: Case, evaluation: int) -> tuple[dict, dict | None]:
@@ -876,9 +879,10 @@ def main(argv=None) -> int:
     parser.add_argument("--cache-dir", help="certificate cache to use (default: a fresh temporary one)")
     parser.add_argument("--jobs", type=int, default=2, help="worker processes (default 2)")
     parser.add_argument("-v", "--verbose", action="store_true", help="print every case")
+    parser.add_argument("--method", choices=("paper", "atlas"), default="paper", help="certificates (default paper)")
     args = parser.parse_args(argv)
+    os.environ["MOMRISK_CAMPAIGN_METHOD"] = args.method
 
-    import os
     import tempfile
 
     import jax

@@ -62,16 +62,16 @@ def test_interval_covering_or_missing_the_enclosure_gives_exact_bounds(lower, up
     # x^2 for x ~ U(-1, 1) ranges over [0, 1].
     p = problem({"x": D.uniform(-1, 1)}, [(x**2, lower, upper)])
     scaling = mr.scale(p)
-    lo, hi = values(RiskModel(mr.plan(scaling, mr.certify(scaling, 10), 10)).bounds())
+    lo, hi = values(RiskModel(mr.plan(scaling, mr.certify(scaling, 10, method="paper"), 10)).bounds())
     assert lo == hi == expected
-    assert mr.plan(scaling, mr.certify(scaling, 10), 10).describe()["constraints"][0]["trivial_risk"] == expected
+    assert mr.plan(scaling, mr.certify(scaling, 10, method="paper"), 10).describe()["constraints"][0]["trivial_risk"] == expected
 
 
 def test_a_missed_constraint_makes_the_intersection_zero_and_a_covering_one_drops_out():
     U = D.uniform(-1, 1)
-    single = RiskModel(problem({"x": U}, [(x**2, 0.1, 0.5)]), 10).bounds()
-    missed = RiskModel(problem({"x": U, "y": U}, [(x**2, 0.1, 0.5), (y, 2.0, 3.0)]), 10).bounds()
-    covered = RiskModel(problem({"x": U, "y": U}, [(x**2, 0.1, 0.5), (y, -2.0, 3.0)]), 10).bounds()
+    single = RiskModel(problem({"x": U}, [(x**2, 0.1, 0.5)]), 10, method="paper").bounds()
+    missed = RiskModel(problem({"x": U, "y": U}, [(x**2, 0.1, 0.5), (y, 2.0, 3.0)]), 10, method="paper").bounds()
+    covered = RiskModel(problem({"x": U, "y": U}, [(x**2, 0.1, 0.5), (y, -2.0, 3.0)]), 10, method="paper").bounds()
     assert values(missed) == [0.0, 0.0]
     assert values(covered) == values(single)
     brackets(single, math.sqrt(0.5) - math.sqrt(0.1))
@@ -79,7 +79,7 @@ def test_a_missed_constraint_makes_the_intersection_zero_and_a_covering_one_drop
 
 def test_covering_interval_at_every_state():
     state = StateSpec(("x",), np.array([-1.0]), np.array([1.0]))
-    model = RiskModel(problem({"x": D.uniform(-0.1, 0.1)}, [(x, -1.2, 1.2)], state), 10)
+    model = RiskModel(problem({"x": D.uniform(-0.1, 0.1)}, [(x, -1.2, 1.2)], state), 10, method="paper")
     for s in (-1.0, 0.0, 1.0):
         assert values(model.bounds(np.array([s]))) == [1.0, 1.0]
 
@@ -91,18 +91,18 @@ def test_covering_interval_at_every_state():
 def test_narrow_interval_around_a_discrete_atom_brackets_its_mass(half_width):
     # The atom 0.3 carries 0.4; K = [0.3 - w, 0.3 + w] (w = 0: the single point 0.3).
     dist = D.discrete([0.3, 0.7], [0.4, 0.6])
-    model = RiskModel(problem({"x": dist}, [(x, 0.3 - half_width, 0.3 + half_width)]), 20)
+    model = RiskModel(problem({"x": dist}, [(x, 0.3 - half_width, 0.3 + half_width)]), 20, method="paper")
     brackets(model.bounds(), 0.4)
 
 
 def test_narrow_interval_with_a_continuous_distribution_brackets_its_tiny_mass():
-    model = RiskModel(problem({"x": D.uniform(-1, 1)}, [(x, 0.1, 0.1 + 1e-7)]), 20)
+    model = RiskModel(problem({"x": D.uniform(-1, 1)}, [(x, 0.1, 0.1 + 1e-7)]), 20, method="paper")
     brackets(model.bounds(), 0.5e-7, tol=1e-15)
 
 
 def test_narrow_interval_missing_every_atom_brackets_zero():
     dist = D.discrete([0.3, 0.7], [0.4, 0.6])
-    model_bounds = RiskModel(problem({"x": dist}, [(x, 0.5, 0.5 + 1e-7)]), 20).bounds()
+    model_bounds = RiskModel(problem({"x": dist}, [(x, 0.5, 0.5 + 1e-7)]), 20, method="paper").bounds()
     brackets(model_bounds, 0.0)
     assert float(model_bounds.lower) == 0.0
 
@@ -111,15 +111,15 @@ def test_narrow_interval_missing_every_atom_brackets_zero():
 
 
 def test_one_point_discrete_distribution_alone_is_an_exact_risk():
-    model = RiskModel(problem({"x": D.discrete([0.5])}, [(x**2, 0.0, 0.3)]), 10)
+    model = RiskModel(problem({"x": D.discrete([0.5])}, [(x**2, 0.0, 0.3)]), 10, method="paper")
     assert values(model.bounds()) == [1.0, 1.0]
-    model = RiskModel(problem({"x": D.discrete([0.5])}, [(x**2, 0.3, 1.0)]), 10)
+    model = RiskModel(problem({"x": D.discrete([0.5])}, [(x**2, 0.3, 1.0)]), 10, method="paper")
     assert values(model.bounds()) == [0.0, 0.0]
 
 
 def test_one_point_discrete_distribution_next_to_a_continuous_one():
     # x = 0.5 always: 0.5 y + 0.5 in [0, 0.5] iff y in [-1, 0]: probability 1/2.
-    model = RiskModel(problem({"x": D.discrete([0.5]), "y": D.uniform(-1, 1)}, [(x * y + x, 0.0, 0.5)]), 10)
+    model = RiskModel(problem({"x": D.discrete([0.5]), "y": D.uniform(-1, 1)}, [(x * y + x, 0.0, 0.5)]), 10, method="paper")
     brackets(model.bounds(), 0.5)
 
 
@@ -160,25 +160,25 @@ def test_single_point_support_in_a_problem_file_names_the_field():
 
 @pytest.mark.parametrize("degree", [1, 2, 3])
 def test_lowest_degrees_give_valid_bounds(degree):
-    model = RiskModel(problem({"x": D.uniform(-1, 1)}, [(x**2, 0.1, 0.5)]), degree)
+    model = RiskModel(problem({"x": D.uniform(-1, 1)}, [(x**2, 0.1, 0.5)]), degree, method="paper")
     brackets(model.bounds(), math.sqrt(0.5) - math.sqrt(0.1))
 
 
 @pytest.mark.parametrize("degree", [0, -1, 2.5, True])
 def test_degree_below_one_or_not_an_integer_is_an_error(degree):
     with pytest.raises(MomriskError, match="degree"):
-        RiskModel(problem({"x": D.uniform(-1, 1)}, [(x**2, 0.1, 0.5)]), degree)
+        RiskModel(problem({"x": D.uniform(-1, 1)}, [(x**2, 0.1, 0.5)]), degree, method="paper")
 
 
 @pytest.mark.parametrize("degree", [MAX_DEGREE + 1, 10**9])
 def test_degree_beyond_max_degree_names_the_limit(degree):
     with pytest.raises(MomriskError, match=rf"\b{MAX_DEGREE}\b.*MAX_DEGREE"):
-        RiskModel(problem({"x": D.uniform(-1, 1)}, [(x**2, 0.1, 0.5)]), degree)
+        RiskModel(problem({"x": D.uniform(-1, 1)}, [(x**2, 0.1, 0.5)]), degree, method="paper")
 
 
 def test_degree_beyond_max_degree_is_an_error_even_when_no_certificate_is_needed():
     with pytest.raises(MomriskError, match="MAX_DEGREE"):
-        RiskModel(problem({"x": D.uniform(-1, 1)}, [(x**2, -1.0, 5.0)]), MAX_DEGREE + 1)
+        RiskModel(problem({"x": D.uniform(-1, 1)}, [(x**2, -1.0, 5.0)]), MAX_DEGREE + 1, method="paper")
 
 
 # --- states at the workspace corners ---------------------------------------------------
@@ -187,7 +187,7 @@ def test_degree_beyond_max_degree_is_an_error_even_when_no_certificate_is_needed
 def _corner_model():
     # x = s + w, w ~ U(-0.1, 0.1), s in [-1, 1]; unsafe: x^2 in [0.8, 1].
     state = StateSpec(("x",), np.array([-1.0]), np.array([1.0]))
-    return RiskModel(problem({"x": D.uniform(-0.1, 0.1)}, [(x**2, 0.8, 1.0)], state), 20)
+    return RiskModel(problem({"x": D.uniform(-0.1, 0.1)}, [(x**2, 0.8, 1.0)], state), 20, method="paper")
 
 
 def test_states_at_the_workspace_corners_give_valid_bounds_and_finite_gradients():
@@ -207,7 +207,7 @@ def test_two_dimensional_workspace_corners_against_quadrature():
 
     state = StateSpec(("x", "y"), np.array([-0.5, 0.0]), np.array([0.5, 0.4]))
     p = x * x + x * y + y
-    model = RiskModel(problem({"x": D.uniform(-0.1, 0.1), "y": D.beta(2.0, 3.0, -0.2, 0.2)}, [(p, 0.1, 0.3)], state), 20)
+    model = RiskModel(problem({"x": D.uniform(-0.1, 0.1), "y": D.beta(2.0, 3.0, -0.2, 0.2)}, [(p, 0.1, 0.3)], state), 20, method="paper")
     for s in [(-0.5, 0.0), (-0.5, 0.4), (0.5, 0.0), (0.5, 0.4)]:
         # q(w) = p(s + w) as a polynomial in the noise w, by hand.
         a, b = s
@@ -274,9 +274,9 @@ def report(name, f):
     else:
         print(name, "NOERROR", out)
 s32 = np.array([0.2], dtype=np.float32)
-report("build", lambda: mr.RiskModel(problem, 10))
+report("build", lambda: mr.RiskModel(problem, 10, method="paper"))
 jax.config.update("jax_enable_x64", True)
-model = mr.RiskModel(problem, 10)
+model = mr.RiskModel(problem, 10, method="paper")
 jax.config.update("jax_enable_x64", False)
 report("bounds", lambda: model.bounds(s32))
 report("upper", lambda: model.upper(s32))
@@ -305,7 +305,7 @@ def test_float32_input_with_x64_off_is_a_clear_error_never_a_float32_bound():
 @pytest.mark.parametrize("degree", [10, 40])
 def test_zero_width_interval_of_a_continuous_variable_has_lower_bound_zero(degree):
     # P(x = 0.3) = 0 exactly for x ~ U(0, 1).
-    lower = RiskModel(problem({"x": D.uniform(0, 1)}, [(x, 0.3, 0.3)]), degree).lower()
+    lower = RiskModel(problem({"x": D.uniform(0, 1)}, [(x, 0.3, 0.3)]), degree, method="paper").lower()
     assert float(lower) <= 0.0
 
 
@@ -316,7 +316,7 @@ def test_interval_holding_every_atom_has_upper_bound_one():
     weights = [0.1294957593808738, 0.31539265297457925, 0.09469582551078502, 0.40490675593208997, 0.05550900620167199]
     p = problem({"x": D.discrete(values, weights)}, [(x, values[0], values[-1])])
     assert mr.scale(p).scalings[0].trivial is None
-    assert float(RiskModel(p, 20).upper()) >= 1.0
+    assert float(RiskModel(p, 20, method="paper").upper()) >= 1.0
 
 
 # --- memory ---------------------------------------------------------------------------------
@@ -329,7 +329,7 @@ def test_state_dependent_model_of_degree_100_builds_in_bounded_memory():
     p1, p2 = Polynomial.variable("x1"), Polynomial.variable("x2")
     model = RiskModel(
         problem({"x1": D.uniform(-0.1, 0.1), "x2": D.uniform(0.0, 1.0)}, [(p1**4 + p1 * p2**4, 0.1, 0.5)], state), 100
-    )
+    , method="paper")
     # The truth at s = 0.5: q(w, x2) = (0.5 + w)^4 + (0.5 + w) x2^4.
     terms = [(1.0, {"x1": 4}), (1.0, {"x1": 1, "x2": 4})]
     q = substitute(terms, ["x1", "x2"], {"x1": (0.5, {"x1": 1.0}), "x2": (0.0, {"x2": 1.0})}, ["x1", "x2"])

@@ -43,7 +43,7 @@ def build(problem, degree, local_support=False, **kwargs):
     bounds against full tensor rules (tests/test_support.py checks the support).
     """
     scaling = mr.scale(problem, **kwargs)
-    built = mr.plan(scaling, mr.certify(scaling, degree), degree, local_support=local_support)
+    built = mr.plan(scaling, mr.certify(scaling, degree, method="paper"), degree, local_support=local_support)
     return built, mr.RiskModel(built)
 
 
@@ -221,7 +221,7 @@ def _check_derivatives(f, x, scale):
 
 
 def test_derivatives_in_the_state(model, gaussian_problem):
-    gaussian = mr.RiskModel(gaussian_problem, D)
+    gaussian = mr.RiskModel(gaussian_problem, D, method="paper")
     for m in (model, gaussian):
         for state in (np.array([-0.15, -0.58]), np.array([-0.08, -0.55])):
             f = jax.jit(lambda s, m=m: pair(m.bounds(s)))
@@ -291,7 +291,7 @@ def _bracket(bounds, estimate, se):
 
 @pytest.mark.parametrize("noise", ["uniform", "gaussian"])
 def test_bounds_bracket_monte_carlo_along_path(noise, problem, model, gaussian_problem):
-    p, m = (problem, model) if noise == "uniform" else (gaussian_problem, mr.RiskModel(gaussian_problem, D))
+    p, m = (problem, model) if noise == "uniform" else (gaussian_problem, mr.RiskModel(gaussian_problem, D, method="paper"))
     f = jax.jit(m.bounds)
     for i, state in enumerate(PATH):
         _bracket(f(state), *mr.monte_carlo(p, MC_SAMPLES, seed=i, state=state))
@@ -302,7 +302,7 @@ def test_moving_obstacle_brackets_monte_carlo(problem):
     # q = s_q + w_q, w_q ~ Beta(4, 4).
     spec = mr.StateSpec(("x1", "x2", "q"), np.array([-0.5, -0.8, 0.0]), np.array([0.5, -0.2, 1.0]))
     moving = dataclasses.replace(problem, state=spec)
-    m = mr.RiskModel(moving, 12)
+    m = mr.RiskModel(moving, 12, method="paper")
     f = jax.jit(m.bounds)
     for i, (state, sq) in enumerate(zip(PATH, np.linspace(0.0, 1.0, 10))):
         s = np.append(state, sq)
@@ -328,7 +328,7 @@ def test_union_of_two_obstacles_brackets_monte_carlo(problem, model):
     # is shared, so the union's Monte Carlo samples both obstacles at the same x.
     disc = mr.Constraint(mr.parse_polynomial("(x1 - 0.2)^2 + (x2 + 0.55)^2 - 0.01*r"), -0.01, 0.0)
     variables = {"x1": problem.variables["x1"], "x2": problem.variables["x2"], "r": mr.beta(2, 2)}
-    other = mr.RiskModel(dataclasses.replace(problem, variables=variables, constraints=(disc,)), D)
+    other = mr.RiskModel(dataclasses.replace(problem, variables=variables, constraints=(disc,)), D, method="paper")
     both = jax.jit(lambda s: mr.union_bounds(*zip(pair(model.bounds(s)), pair(other.bounds(s)))))
     key = jax.random.key(3)
     w = jax.random.uniform(jax.random.fold_in(key, 0), (MC_SAMPLES, 2), minval=-0.05, maxval=0.05)

@@ -32,14 +32,14 @@ def problem():
 
 @pytest.fixture(scope="module")
 def model(problem):
-    return mr.RiskModel(problem, D)
+    return mr.RiskModel(problem, D, method="paper")
 
 
 @pytest.fixture(scope="module")
 def belief(problem):
     xi = mr.truncated_normal(0.0, 1.0, -3.0, 3.0)
     p = dataclasses.replace(problem, variables={**problem.variables, "x1": xi, "x2": xi})
-    return mr.RiskModel(p, D, sqrt_cov_bound=np.array([[0.04, 0.0], [0.02, 0.04]]), gaussian_tail=True)
+    return mr.RiskModel(p, D, sqrt_cov_bound=np.array([[0.04, 0.0], [0.02, 0.04]]), gaussian_tail=True, method="paper")
 
 
 def _grid(n=41):
@@ -124,6 +124,6 @@ def test_gradient_in_the_blend_matches_central_differences(model):
 
 
 def test_without_local_support_the_certificate_floor_remains(problem):
-    plain = mr.RiskModel(problem, D, local_support=False)
+    plain = mr.RiskModel(problem, D, local_support=False, method="paper")
     assert plain.supports is None
     assert float(plain.upper(np.array([0.0, -0.8]))) > 0.0
