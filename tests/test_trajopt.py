@@ -148,3 +148,23 @@ def test_substitute_composes_exactly():
     assert float(moved.evaluate({"x1": a, "x2": b, "q": q})) == pytest.approx(expected, rel=1e-14)
     assert p.substitute({"x1": 2.0}).variables == ("q", "x2")
     assert p.substitute({}) == p
+
+
+def test_with_budget_shares_compilation_and_matches_a_fresh_planner():
+    # A budget sweep reuses one compiled planner; its plans must be those of a planner
+    # built for that budget from scratch, and respect the new budget.
+    from examples.trajopt.planner import Planner, warm_start
+    from examples.trajopt.risk import cantelli_method
+
+    base = make_scenario(steps=8)
+    planner = Planner(base, cantelli_method(base))
+    tight = make_scenario(steps=8, delta=0.01)
+    swept = planner.with_budget(tight.delta, tight.step_delta)
+    assert swept._risk is planner._risk and planner.scenario.delta == base.delta
+    initial = warm_start(base)
+    plan = swept.optimise(initial)
+    fresh = Planner(tight, cantelli_method(tight)).optimise(initial)
+    assert plan.success and fresh.success
+    np.testing.assert_allclose(plan.controls, fresh.controls, atol=1e-9)
+    assert plan.risk.sum() <= tight.delta * (1 + 1e-6)
+    assert np.all(plan.risk.sum(axis=1) <= tight.step_delta * (1 + 1e-6))

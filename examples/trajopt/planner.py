@@ -14,6 +14,7 @@ over obstacles within a step, and over steps and obstacles in total).
 
 from __future__ import annotations
 
+import copy
 import dataclasses
 import time
 
@@ -148,6 +149,23 @@ class Planner:
             iterations,
             wall,
         )
+
+    def with_budget(self, delta: float, step_delta: float) -> "Planner":
+        """This planner for other risk budgets, sharing its compiled functions.
+
+        The budgets are only the chance constraints' right-hand sides (numpy, outside
+        the jitted functions), so a sweep over them compiles once.
+
+        **Arguments:**
+
+        - `delta`, `step_delta`: the new `Scenario.delta` and `Scenario.step_delta`.
+
+        **Returns:** a `Planner`.
+        """
+        other = copy.copy(self)
+        other.scenario = dataclasses.replace(self.scenario, delta=delta, step_delta=step_delta)
+        other._last = (None, None)
+        return other
 
     def evaluate(self, controls: np.ndarray, name: str | None = None) -> Plan:
         """A `Plan` for given controls, without optimising: cost, risk values, active constraints."""
