@@ -100,12 +100,13 @@ def main(argv=None) -> None:
     parser.add_argument("--degrees", default="20,40,88")
     parser.add_argument("--batches", default="1,100,10000")
     parser.add_argument("--noise", default="uniform,gaussian")
+    parser.add_argument("--method", default="atlas", choices=("atlas", "paper"), help="certificates (default atlas)")
     args = parser.parse_args(argv)
     degrees = [int(d) for d in args.degrees.split(",")]
     batches = [int(b) for b in args.batches.split(",")]
     print(f"machine: {machine()}")
     print(f"load average at start: {', '.join(f'{x:.2f}' for x in os.getloadavg())}")
-    print(f"devices: {jax.devices()}\n")
+    print(f"devices: {jax.devices()}; method: {args.method}\n")
     cache = mr.CertificateCache(tempfile.mkdtemp(prefix="momrisk-bench-"))
     rng = np.random.default_rng(0)
     rows = []
@@ -114,7 +115,7 @@ def main(argv=None) -> None:
         lo, hi = problem.state.low, problem.state.high
         mc = jax.jit(monte_carlo_fn(problem))
         for d in degrees:
-            model = mr.RiskModel(problem, d, cache=cache)
+            model = mr.RiskModel(problem, d, cache=cache, method=args.method)
             # The model is an argument (a pytree), as a planner passes it: its arrays
             # are inputs of the compiled program, not constants folded into it.
             bounds = lambda m, s: m.bounds(s)

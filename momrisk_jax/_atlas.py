@@ -126,8 +126,8 @@ def beta_moments(a: float, b: float, low: float, high: float, degree: int) -> np
 # laws of these standard deviations, centred at these multiples of their standard
 # deviation beyond the end (away from K; 1.28 ... 5.6 put a normal's risk at 1e-1
 # ... 1e-8, -1 and 0 serve the lower bound).
-WIDTHS = (0.005, 0.02, 0.08, 0.3)
-BETA_WIDTHS = (0.01, 0.04, 0.16)
+WIDTHS = (0.005, 0.01, 0.02, 0.04, 0.08, 0.16, 0.3)
+BETA_WIDTHS = (0.01, 0.02, 0.04, 0.08, 0.16)
 OFFSETS = (-1.0, 0.0, 1.28, 2.33, 3.09, 3.72, 4.26, 4.75, 5.6)
 _BETA_SHAPE = 2.0
 

@@ -179,8 +179,7 @@ def _sharp(built, state, lower: float, upper: float) -> tuple[float, float]:
     """The sharp degree-d bounds for the problem's own moment vector (an LP, solved here), within the model's."""
     import numpy as np
 
-    from ._cache import get_certificate
-    from ._model import _rounding_margin
+    from .offline import sharp_bounds
 
     scaling = built.scaling
     if built.moments is None:
@@ -191,12 +190,9 @@ def _sharp(built, state, lower: float, upper: float) -> tuple[float, float]:
     s = scaling.scalings[j]
     shifts = {} if state is None else dict(zip(scaling.state_variables, state))
     m = np.asarray(built.moments.moments(s.center, s.halfwidth, shifts))
-    cert = get_certificate(*s.interval, built.degree, cache=False, reference=m / m[0])
-    margin = lambda c: _rounding_margin(float(np.abs(c).sum()), built.degree)
-    sharp_upper = float(cert.inside @ m) + margin(cert.inside)
-    sharp_lower = 1.0 - float(cert.outside @ m) - margin(cert.outside)
+    sharp_lower, sharp_upper = sharp_bounds(m / m[0], *s.interval)
     # Both are valid: the tighter of each side (the solve's tolerance can leave either ahead).
-    return max(lower, min(max(sharp_lower, 0.0), 1.0)), min(upper, min(max(sharp_upper, 0.0), 1.0))
+    return max(lower, sharp_lower), min(upper, sharp_upper)
 
 
 def _run_mc(args) -> str:

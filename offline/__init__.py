@@ -4,4 +4,5 @@ Installed as `momrisk_jax.offline` (the source lives in the repository's `offlin
 The runtime imports it only on a certificate-cache miss.
 """
 
+from ._atlas import atlas_bounds as atlas_bounds, sharp_bounds as sharp_bounds
 from ._fit import fit_certificate as fit_certificate

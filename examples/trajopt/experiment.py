@@ -33,6 +33,7 @@ class Config:
     - `sampled_draws`: draws of the sampled baseline.
     - `maxiter`: SLSQP's iteration limit.
     - `seed`: the Monte Carlo seed.
+    - `method`: the momrisk models' certificates, `"atlas"` or `"paper"`.
     """
 
     steps: int = 40
@@ -42,6 +43,7 @@ class Config:
     sampled_draws: int = 1000
     maxiter: int = 200
     seed: int = 0
+    method: str = "atlas"
 
     @classmethod
     def full(cls) -> "Config":
@@ -49,12 +51,13 @@ class Config:
 
     @classmethod
     def quick(cls) -> "Config":
-        return cls(steps=20, degree=20, windows=1)
+        # The paper's certificates: an atlas takes a minute or two to fit per obstacle.
+        return cls(steps=20, degree=20, windows=1, method="paper")
 
 
 def _method(name: str, scenario: Scenario, config: Config) -> RiskMethod:
     if name == "momrisk":
-        return momrisk_method(scenario, n_windows=config.windows)
+        return momrisk_method(scenario, n_windows=config.windows, method=config.method)
     if name == "cantelli":
         return cantelli_method(scenario)
     return sampled_method(scenario, n=config.sampled_draws)

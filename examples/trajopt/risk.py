@@ -166,7 +166,7 @@ def _noise_radius(sigmas: float, lmax: np.ndarray) -> np.ndarray:
 
 
 def momrisk_models(
-    scenario: Scenario, window: tuple[int, int], width: float = 0.3
+    scenario: Scenario, window: tuple[int, int], width: float = 0.3, method: str = "atlas"
 ) -> tuple[mr.RiskModel, ...]:
     """One `RiskModel` per obstacle for the steps of `window`.
 
@@ -183,15 +183,20 @@ def momrisk_models(
         # The example blends in its own localisation (above), the same for every method;
         # the model's local support would be a second blend of the same kind.
         models.append(
-            mr.RiskModel(problem, scenario.degree, sqrt_cov_bound=lmax, gaussian_tail=True, local_support=False)
+            mr.RiskModel(
+                problem, scenario.degree, sqrt_cov_bound=lmax, gaussian_tail=True, local_support=False, method=method
+            )
         )
     return tuple(models)
 
 
-def momrisk_method(scenario: Scenario, n_windows: int = 3, width: float = 0.3) -> RiskMethod:
-    """The certified chance constraint: `RiskModel.bounds(s, sqrt_cov=L)` per obstacle and window."""
+def momrisk_method(scenario: Scenario, n_windows: int = 3, width: float = 0.3, method: str = "atlas") -> RiskMethod:
+    """The certified chance constraint: `RiskModel.bounds(s, sqrt_cov=L)` per obstacle and window.
+
+    `method`: the models' certificates, `"atlas"` (the library's default) or `"paper"`.
+    """
     spans = windows(scenario.steps, n_windows)
-    models = [momrisk_models(scenario, span, width) for span in spans]
+    models = [momrisk_models(scenario, span, width, method) for span in spans]
     pair = lambda m: lambda p, L: (lambda b: (b.lower, b.upper))(m.bounds(p, L))
     return RiskMethod(
         "momrisk", spans, tuple(tuple(pair(m) for m in ms) for ms in models), localisations(scenario, width), True

@@ -1,0 +1,175 @@
+"""Tightness where planners live: upper bound / truth in risk bands, paper vs atlas vs sharp.
+
+Run: python benchmarks/bench_tightness.py [--degree 40] [--quick]
+
+A disk obstacle of uncertain radius, ``x1^2 + x2^2 - r^2 <= 0`` with r ~ U(0.25, 0.35),
+and the robot at ``x = s + w`` for states s moving away from it, in a 2 m x 2 m
+workspace, for three kinds of position noise:
+
+- ``uniform``: w_i ~ U(-0.1, 0.1);
+- ``truncnorm``: w_i ~ N(0, 0.04^2) truncated to +-0.12;
+- ``belief``: a Gaussian belief x = s + L xi, L = 0.04 I, xi_i ~ N(0, 1), the model
+  built for xi truncated to +-5 (gaussian_tail=True adds the mass beyond).
+
+Truths are independent of the library: given r and w1, the hit set in w2 is an
+interval, so the risk is a 1-D scipy quadrature of CDF differences over w1 and then
+over r (uniform and truncated normal); for the untruncated Gaussian belief it is
+the noncentral chi-square CDF averaged over r. For each state: the truth, the upper
+bound of the paper's certificate (method="paper"), of the atlas (the default), and
+the sharp degree-d bound for that state's own moment vector (an LP solved here,
+verified; the best any degree-d certificate can do, before the local support).
+Ratios upper / truth are summarised per risk band; below 1e-6 the bounds themselves
+are shown. Also: the atlas's build time and size.
+"""
+
+from __future__ import annotations
+
+import argparse
+import dataclasses
+import sys
+import tempfile
+import time
+from pathlib import Path
+
+import jax
+
+jax.config.update("jax_enable_x64", True)
+
+import numpy as np  # noqa: E402
+import scipy.integrate  # noqa: E402
+import scipy.special  # noqa: E402
+import scipy.stats  # noqa: E402
+
+import momrisk_jax as mr  # noqa: E402
+
+sys.path.insert(0, str(Path(__file__).parent))
+from _common import machine  # noqa: E402
+
+R = (0.25, 0.35)
+BANDS = [(1e-2, 1e-1), (1e-3, 1e-2), (1e-4, 1e-3), (1e-5, 1e-4), (1e-6, 1e-5), (0.0, 1e-6)]
+SIGMA, K_TAIL = 0.04, 5.0
+
+
+def disk_problem(noise: str) -> tuple[mr.Problem, dict]:
+    poly = mr.parse_polynomial("x1^2 + x2^2 - r^2")
+    if noise == "uniform":
+        w = mr.uniform(-0.1, 0.1)
+    elif noise == "truncnorm":
+        w = mr.truncated_normal(0.0, SIGMA, -3 * SIGMA, 3 * SIGMA)
+    else:
+        w = mr.truncated_normal(0.0, 1.0, -K_TAIL, K_TAIL)
+    state = mr.StateSpec(("x1", "x2"), np.array([-1.0, -1.0]), np.array([1.0, 1.0]))
+    problem = mr.Problem(
+        variables={"x1": w, "x2": w, "r": mr.uniform(*R)},
+        constraints=(mr.Constraint(poly, -1.0, 0.0),),
+        state=state,
+    )
+    kwargs = {"sqrt_cov_bound": np.diag([SIGMA, SIGMA]), "gaussian_tail": True} if noise == "belief" else {}
+    return problem, kwargs
+
+
+def truth(noise: str, s: np.ndarray) -> float:
+    """P(|s + w| <= r), by quadrature (bounded noise) or the noncentral chi-square CDF (belief)."""
+    d2 = float(s @ s)
+    if noise == "belief":
+        f = lambda r: scipy.stats.ncx2.cdf(r * r / SIGMA**2, 2, d2 / SIGMA**2)
+        return scipy.integrate.quad(f, *R, epsabs=0, epsrel=1e-10, limit=200)[0] / (R[1] - R[0])
+    if noise == "uniform":
+        law = scipy.stats.uniform(-0.1, 0.2)
+    else:
+        law = scipy.stats.truncnorm(-3.0, 3.0, scale=SIGMA)
+    lo, hi = law.support()
+
+    def given_r(r):
+        def inner(w1):
+            x1 = s[0] + w1
+            if abs(x1) >= r:
+                return 0.0
+            h = np.sqrt(r * r - x1 * x1)
+            a, b = -h - s[1], h - s[1]
+            return law.pdf(w1) * max(law.cdf(b) - law.cdf(a), 0.0)
+
+        # The hit interval in w1 is where |s1 + w1| < r.
+        a, b = max(lo, -r - s[0]), min(hi, r - s[0])
+        if a >= b:
+            return 0.0
+        return scipy.integrate.quad(inner, a, b, epsabs=0, epsrel=1e-10, limit=200)[0]
+
+    return scipy.integrate.quad(given_r, *R, epsabs=0, epsrel=1e-9, limit=100)[0] / (R[1] - R[0])
+
+
+def sharp_upper(built: mr.ModelPlan, s: np.ndarray, sqrt_cov) -> float:
+    """min E[p(z)] over all degree-d certificates for this state's moments (an LP), with the tail mass."""
+    from momrisk_jax.offline import sharp_bounds
+
+    sc = built.scaling
+    (j,) = sc.active
+    scal = sc.scalings[j]
+    shifts = dict(zip(sc.state_variables, s))
+    loadings = {} if sqrt_cov is None else {v: sqrt_cov[i, [i]] for i, v in enumerate(sc.state_variables)}
+    m = np.asarray(built.moments.moments(scal.center, scal.halfwidth, shifts, loadings))
+    _, up = sharp_bounds(m / m[0], *scal.interval)
+    return (1 - sc.tail_mass) * up + sc.tail_mass
+
+
+def main(argv=None) -> None:
+    parser = argparse.ArgumentParser(description=__doc__.splitlines()[0])
+    parser.add_argument("--degree", type=int, default=40)
+    parser.add_argument("--noise", default="uniform,truncnorm,belief")
+    parser.add_argument("--quick", action="store_true", help="fewer states, no sharp LPs")
+    args = parser.parse_args(argv)
+    d = args.degree
+    print(f"machine: {machine()}\n")
+    cache = mr.CertificateCache(tempfile.mkdtemp(prefix="momrisk-bench-"))
+    summary = []
+    for noise in args.noise.split(","):
+        problem, kwargs = disk_problem(noise)
+        t = time.perf_counter()
+        paper = mr.RiskModel(problem, d, cache=cache, method="paper", **kwargs)
+        t_paper = time.perf_counter() - t
+        t = time.perf_counter()
+        scaling = mr.scale(problem, **kwargs)
+        built = mr.plan(scaling, mr.certify(scaling, d, cache=cache), d)
+        atlas = mr.RiskModel(built)
+        t_atlas = time.perf_counter() - t
+        L = np.diag([SIGMA, SIGMA]) if noise == "belief" else None
+        f = jax.jit(lambda m, s: m.bounds(s, L))
+        reach = 0.35 + (0.1 if noise == "uniform" else (3 * SIGMA if noise == "truncnorm" else 6 * SIGMA))
+        xs = np.linspace(0.2, reach + 0.05, 12 if args.quick else 36)
+        rows = []
+        for x in xs:
+            s = np.array([x, 0.0])
+            true = truth(noise, s)
+            up_p, up_a = float(f(paper, s).upper), float(f(atlas, s).upper)
+            up_s = np.nan if args.quick else sharp_upper(built, s, L)
+            assert up_p >= true - 1e-12 and up_a >= true - 1e-12, (noise, x, true, up_p, up_a)
+            rows.append((x, true, up_p, up_a, up_s))
+        print(f"## {noise} noise, d = {d}: atlas of {atlas.members} members "
+              f"(build {t_atlas:.1f} s; paper model {t_paper:.1f} s)\n")
+        print("| s1 (m) | truth | paper | atlas | sharp | atlas/truth | atlas/sharp |")
+        print("|---|---|---|---|---|---|---|")
+        for x, true, up_p, up_a, up_s in rows:
+            ratio = up_a / true if true > 0 else np.inf
+            print(f"| {x:.3f} | {true:.2e} | {up_p:.2e} | {up_a:.2e} | {up_s:.2e} | {ratio:.3g} | {up_a / up_s:.3g} |")
+        print()
+        for lo, hi in BANDS:
+            band = [r for r in rows if lo <= r[1] < hi]
+            if not band:
+                continue
+            if lo > 0:
+                ratio = lambda k: max(r[k] / r[1] for r in band)
+                summary.append((noise, f"[{lo:.0e}, {hi:.0e})", len(band), f"{ratio(2):.3g}", f"{ratio(3):.3g}",
+                                f"{ratio(4):.3g}" if not args.quick else "—"))
+            else:
+                worst = lambda k: max(r[k] for r in band)
+                summary.append((noise, f"< {hi:.0e}", len(band), f"max {worst(2):.2e}", f"max {worst(3):.2e}",
+                                f"max {worst(4):.2e}" if not args.quick else "—"))
+    print(f"## Worst upper / truth per risk band (d = {d})\n")
+    print("| noise | true risk | states | paper | atlas | sharp |")
+    print("|---|---|---|---|---|---|")
+    for row in summary:
+        print("| " + " | ".join(map(str, row)) + " |")
+
+
+if __name__ == "__main__":
+    main()
