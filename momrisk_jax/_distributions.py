@@ -5,7 +5,8 @@ $n$-point rule $\sum_i w_i g(x_i) = E[g(x)]$ that is exact for every polynomial 
 of degree $\le 2n - 1$ (`exact_degree(n)` says how far a rule of that size goes),
 with positive weights summing to one and nodes inside the support. Rules come from
 `scipy.special` where scipy has them (Legendre, Jacobi); the truncated normal is
-discretised on a high-order Legendre rule and reduced to Gauss form by the Lanczos
+discretised on a high-order Legendre rule over the part of [low, high] that holds
+its mass, wherever that lies, and reduced to Gauss form by the Lanczos
 (discretised Stieltjes) procedure; `moments` goes through the Hankel matrix of the
 given moments (Golub–Welsch).
 """
@@ -14,6 +15,7 @@ from __future__ import annotations
 
 import abc
 import dataclasses
+import math
 
 import jax
 import jax.numpy as jnp
@@ -158,23 +160,73 @@ class TruncatedNormal(Distribution):
     low: float
     high: float
 
+    def _standard_ends(self) -> tuple[float, float]:
+        return (self.low - self.mean) / self.std, (self.high - self.mean) / self.std
+
     def gauss_rule(self, n):
-        # Beyond 9 std the density is below 3e-18 of its peak: cut there, then
-        # discretise with a Legendre rule fine enough that the Gaussian factor is
-        # integrated to rounding error, and reduce to Gauss form.
-        a = max(self.low, self.mean - 9.0 * self.std)
-        b = min(self.high, self.mean + 9.0 * self.std)
+        # The conditional density on [a, b] (standardised) relative to its largest value,
+        # at the point m0 of [a, b] nearest the mean, is exp(-(t^2 - m0^2) / 2): below
+        # e^-45 (3e-20) beyond |t| = sqrt(m0^2 + 90), so cut there, wherever [a, b]
+        # lies (a cut at mean +- 9 std would drop all of a far-tail support). The factor
+        # is formed relative to the peak, so it never underflows, and is integrated to
+        # rounding error by a Legendre rule of 2n + 64 points (it changes by at most
+        # e^-45 across the cut interval); then reduce to Gauss form.
+        a, b = self._standard_ends()
+        m0 = min(max(0.0, a), b)
+        reach = 90.0 / (abs(m0) + math.sqrt(m0 * m0 + 90.0))  # sqrt(m0^2 + 90) - |m0|, no cancellation
+        if m0 >= 0.0:
+            lo, hi = max(a, -(m0 + reach)), min(b, m0 + reach)
+        else:
+            lo, hi = max(a, m0 - reach), min(b, -(m0 - reach))
         m = 2 * n + 64
-        x, w = scipy.special.roots_legendre(m)
-        x = 0.5 * (a + b) + 0.5 * (b - a) * x
-        w = w * np.exp(-0.5 * ((x - self.mean) / self.std) ** 2)
+        t, w = scipy.special.roots_legendre(m)
+        t = 0.5 * (lo + hi) + 0.5 * (hi - lo) * t
+        w = w * np.exp(-0.5 * (t - m0) * (t + m0))
+        x = self.mean + self.std * t
         if n >= m:
             return x, w / w.sum()
-        return lanczos_rule(x, w / w.sum(), n)
+        x, w = lanczos_rule(x, w / w.sum(), n)
+        # Rounding in the reduction must not put a node outside the support.
+        return np.clip(x, self.low, self.high), w
 
     def sample(self, key, shape):
-        lo, hi = (self.low - self.mean) / self.std, (self.high - self.mean) / self.std
-        return self.mean + self.std * jax.random.truncated_normal(key, lo, hi, shape, jnp.float64)
+        a, b = self._standard_ends()
+        if a < 0.0 < b:
+            # The mean inside: neither CDF difference cancels.
+            t = jax.random.truncated_normal(key, a, b, shape, jnp.float64)
+        else:
+            t = _tail_normal(key, a, b, shape) if a >= 0.0 else -_tail_normal(key, -b, -a, shape)
+        return jnp.clip(self.mean + self.std * t, self.low, self.high)
+
+
+def _log_survival_difference(a: float, b: float) -> float:
+    """log(Phi(-a) - Phi(-b)) for 0 <= a < b, in log space: finite however far out."""
+    la, lb = scipy.special.log_ndtr(-a), scipy.special.log_ndtr(-b)
+    return float(la + np.log1p(-np.exp(lb - la)))
+
+
+def _tail_normal(key, a: float, b: float, shape) -> jax.Array:
+    r"""Standard normal samples conditioned on $[a, b]$, $0 \le a < b \le \infty$.
+
+    Inverse-CDF in log space: the target $\log \Phi(-x) = \log(\Phi(-a) - u(\Phi(-a) - \Phi(-b)))$
+    is formed with `log_ndtr` and `log1p`, and solved by Newton's method on the concave,
+    decreasing $\log \Phi(-x)$ (from the right of the root it converges monotonically).
+    `1 - Phi(x)` never appears, so nothing underflows or collapses onto an end.
+    """
+    la = float(scipy.special.log_ndtr(-a))
+    frac = -math.expm1(float(scipy.special.log_ndtr(-b)) - la)  # (Phi(-a) - Phi(-b)) / Phi(-a)
+    u = jax.random.uniform(key, shape, jnp.float64, minval=0.0, maxval=1.0)
+    target = la + jnp.log1p(-u * frac)
+    # Start right of the root: log Phi(-x) <= -x^2/2 for x >= 0, so sqrt(-2 target) is.
+    x = jnp.clip(jnp.sqrt(-2.0 * target), a, b)
+
+    def newton(_, x):
+        f = jax.scipy.special.log_ndtr(-x) - target
+        # d/dx log Phi(-x) = -phi(x) / Phi(-x), formed in log space.
+        slope = -jnp.exp(-0.5 * x * x - 0.5 * math.log(2.0 * math.pi) - jax.scipy.special.log_ndtr(-x))
+        return jnp.clip(x - f / slope, a, b)
+
+    return jax.lax.fori_loop(0, 30, newton, x)
 
 
 @dataclasses.dataclass(frozen=True, eq=False)
@@ -212,12 +264,17 @@ class Moments(Distribution):
 
     @property
     def max_nodes(self) -> int:
-        return (self.moments.size - 1) // 2
+        # A k-node Gauss rule needs m_0 .. m_{2k-1} only (it is exact to degree 2k - 1).
+        return self.moments.size // 2
 
     def _jacobi(self, n):
-        # Golub–Welsch: the Jacobi matrix from the Cholesky factor of the Hankel matrix.
+        # Golub–Welsch: the Jacobi matrix from the Cholesky factor R of the Hankel
+        # matrix. Only R's first n rows are needed, which use m_0 .. m_{2n-1}: factor
+        # the n x n Hankel matrix and solve for the last column, never touching m_{2n}.
         r, mt = _scaled_moments(self.moments, self.low, self.high)
-        chol = np.linalg.cholesky(_hankel(mt, n)).T
+        h = mt[np.add.outer(np.arange(n), np.arange(n + 1))]
+        top = np.linalg.cholesky(h[:, :n]).T
+        chol = np.column_stack([top, scipy.linalg.solve_triangular(top, h[:, n], trans="T")])
         d = np.diag(chol)
         alpha = np.empty(n)
         alpha[0] = chol[0, 1] / d[0]
@@ -260,11 +317,15 @@ def truncated_normal(mean, std, low, high) -> TruncatedNormal:
     if std <= 0:
         raise MomriskError(f"std must be > 0, got {std!r}")
     low, high = _interval(low, high)
-    mass = scipy.stats.norm.cdf((high - mean) / std) - scipy.stats.norm.cdf((low - mean) / std)
-    if not mass > 1e-300:
+    a, b = (low - mean) / std, (high - mean) / std
+    # The mass in log space, on the side of the mean where it does not cancel: a support
+    # 40 std out holds e^-800 of the mass, which is still a well-posed conditional law.
+    log_mass = _log_survival_difference(a, b) if a >= 0 else (
+        _log_survival_difference(-b, -a) if b <= 0 else 0.0)
+    if not (math.isfinite(a) and math.isfinite(b) and math.isfinite(log_mass)):
         raise MomriskError(
-            f"[low, high] = [{low}, {high}] holds no probability mass of N({mean}, {std}^2); "
-            "move mean inside the interval or widen it"
+            f"[low, high] = [{low}, {high}] is {max(abs(a), abs(b)):.3g} std from the mean of N({mean}, {std}^2), "
+            "too far for float64; move mean closer or widen std"
         )
     return TruncatedNormal(mean, std, low, high)
 

@@ -491,7 +491,7 @@ def rule_for(dist: Distribution, degree: int, name: str) -> tuple[np.ndarray, np
     if dist.exact_degree(n) < degree:
         raise MomriskError(
             f"variables.{name}: its rule is exact only up to degree {dist.exact_degree(n)}, but the "
-            f"moments need degree {degree} in {name}; give more moments (at least {degree + 2}) "
+            f"moments need degree {degree} in {name}; give more moments (at least {2 * n}: m_0 .. m_{2 * n - 1}) "
             "or lower the degree"
         )
     return dist.gauss_rule(n)

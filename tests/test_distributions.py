@@ -76,7 +76,7 @@ def test_moments_distribution_reproduces_the_measure():
         (lambda: D.beta(0.0, 1.0), "a must be > 0"),
         (lambda: D.beta(1.0, -2.0), "b must be > 0"),
         (lambda: D.truncated_normal(0.0, 0.0, -1.0, 1.0), "std must be > 0"),
-        (lambda: D.truncated_normal(100.0, 0.1, -1.0, 1.0), "no probability mass"),
+        (lambda: D.truncated_normal(0.0, 1e-200, 1.0, 2.0), "too far for float64"),
         (lambda: D.discrete([], None), "values must be a non-empty"),
         (lambda: D.discrete([1.0, 2.0], [0.0, 0.0]), "sum to a positive"),
         (lambda: D.discrete([1.0, 2.0], [1.0]), "one entry per value"),
