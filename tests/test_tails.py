@@ -126,3 +126,23 @@ def test_moments_exactness_boundary(count, degree, ok):
     truth = ref.cdf(0.5) - ref.cdf(0.2)
     lower, upper = (float(v) for v in mr.RiskModel(problem, degree).bounds())
     assert lower <= truth <= upper
+
+
+@pytest.mark.parametrize(
+    "dist,lower,upper,truth",
+    [
+        (D.uniform(-1.0, 3.0), 2.999, 3.0, 0.001 / 4.0),
+        (D.beta(0.05, 2.0), 0.0, 1e-12, scipy.special.betainc(0.05, 2.0, 1e-12)),
+        (D.beta(3.0, 0.1), 1.0 - 1e-9, 1.0, scipy.special.betaincc(3.0, 0.1, 1.0 - 1e-9)),
+        (D.truncated_normal(0.0, 1.0, -1.0, 40.0), 3.0, 40.0, float(np.exp(_log_mass(3.0, 40.0)) / scipy.special.ndtr(1.0))),
+        (D.truncated_normal(0.0, 1.0, 30.0, 31.0), 30.0, 30.05, _tail_probability(30.0, 31.0, 30.05)),
+        (D.truncated_normal(0.0, 1.0, -31.0, -30.0), -30.05, -30.0, _tail_probability(30.0, 31.0, 30.05)),
+        (D.discrete([0.0, 1.0, 2.0], [0.001, 0.499, 0.5]), -0.5, 0.5, 0.001),
+    ],
+    ids=["uniform", "beta-left", "beta-right", "tn-central", "tn-upper-tail", "tn-lower-tail", "discrete"],
+)
+def test_monte_carlo_is_right_in_the_tails_of_every_kind(dist, lower, upper, truth):
+    problem = mr.Problem({"x": dist}, (mr.Constraint("x", lower, upper),))
+    n = 400_000
+    p, se = mr.monte_carlo(problem, n, seed=11, chunk=200_000)
+    assert abs(p - truth) <= 5 * math.sqrt(truth * (1 - truth) / n) + 1.0 / n
