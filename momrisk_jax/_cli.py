@@ -126,9 +126,18 @@ def _plain(value):
     raise TypeError(f"{type(value).__name__} is not JSON serialisable")
 
 
+def _unbounded_as_null(value):
+    # A one-sided constraint's missing end is -inf or inf, which JSON cannot hold: null.
+    if isinstance(value, dict):
+        return {k: _unbounded_as_null(v) for k, v in value.items()}
+    if isinstance(value, (list, tuple)):
+        return [_unbounded_as_null(v) for v in value]
+    return None if isinstance(value, float) and math.isinf(value) else value
+
+
 def _print_json(result: dict) -> str:
     # allow_nan=False: the output must be valid JSON for whatever reads it.
-    return json.dumps(result, indent=2, allow_nan=False, default=_plain)
+    return json.dumps(_unbounded_as_null(result), indent=2, allow_nan=False, default=_plain)
 
 
 def _table(rows: list[tuple[str, str]]) -> str:

@@ -9,7 +9,7 @@ scaling = "auto"            # "auto" (default) or "none"
 
 [[constraints]]             # the unsafe set is the intersection of all constraints
 polynomial = "-x1^4 + 0.5*(x1^2 - x2^2) + 0.1*q"
-lower = -0.1
+lower = -0.1                # a missing lower or upper (or -inf / inf) is unbounded
 upper = 0.2
 
 [variables.x1]
@@ -56,12 +56,14 @@ class Constraint:
     """One constraint `lower <= polynomial <= upper` of the unsafe set.
 
     `polynomial` may also be given as a string, which is parsed when the
-    `Problem` holding the constraint is validated.
+    `Problem` holding the constraint is validated. A missing end (`-inf` for
+    `lower`, `inf` for `upper`, the defaults) is unbounded: `Constraint(p, upper=0)`
+    is `p <= 0`. At least one end must be finite.
     """
 
     polynomial: Polynomial
-    lower: float
-    upper: float
+    lower: float = -math.inf
+    upper: float = math.inf
 
 
 @dataclasses.dataclass(frozen=True, eq=False)
@@ -174,11 +176,29 @@ def _polynomial(value, where: str) -> Polynomial:
         raise MomriskError(f"{where}:{str(e).removeprefix('polynomial:')}") from None
 
 
+def _end(value, where: str, unbounded: float) -> float:
+    """An end of a constraint's interval: a finite number, or `unbounded` (-inf or inf) itself."""
+    if isinstance(value, (int, float, np.integer, np.floating)) and not isinstance(value, bool) and value == unbounded:
+        return unbounded
+    try:
+        return finite_number(value, where)
+    except MomriskError:
+        side = "lower" if unbounded < 0 else "upper"
+        shown = float(value) if isinstance(value, (np.integer, np.floating)) else value  # no numpy repr
+        raise MomriskError(
+            f"{where} must be a finite number or {unbounded} (unbounded; or leave {side} out), got {shown!r}"
+        ) from None
+
+
 def _constraint(c, where: str) -> Constraint:
     if not isinstance(c, Constraint):
         raise MomriskError(f"{where} must be a Constraint(polynomial, lower, upper), got {type(c).__name__}")
     poly = _polynomial(c.polynomial, f"{where}.polynomial")
-    lower, upper = finite_number(c.lower, f"{where}.lower"), finite_number(c.upper, f"{where}.upper")
+    lower, upper = _end(c.lower, f"{where}.lower", -math.inf), _end(c.upper, f"{where}.upper", math.inf)
+    if math.isinf(lower) and math.isinf(upper):
+        raise MomriskError(
+            f"{where}: both ends are unbounded, so the constraint always holds; give lower, upper or both"
+        )
     if lower > upper:
         raise MomriskError(
             f"{where}: empty interval, lower must be <= upper (got lower = {lower}, upper = {upper})"
@@ -381,9 +401,13 @@ def _from_document(doc: dict) -> Problem:
         path = f"constraints[{i}]"
         _table(table, path, "[[constraints]] with polynomial, lower and upper")
         _check_keys(table, _CONSTRAINT_KEYS, f"in {path}")
-        _require(table, _CONSTRAINT_KEYS, path, "a constraint")
+        _require(table, ("polynomial",), path, "a constraint")
+        if "lower" not in table and "upper" not in table:
+            raise MomriskError(f"{path}: give lower, upper or both (a missing end is unbounded)")
         # Types and values are checked by Problem, like for a Problem built in Python.
-        constraints.append(Constraint(table["polynomial"], table["lower"], table["upper"]))
+        constraints.append(
+            Constraint(table["polynomial"], table.get("lower", -math.inf), table.get("upper", math.inf))
+        )
 
     tables = _table(doc.get("variables", {}), "variables", "[variables.x1]")
     variables = {}

@@ -69,9 +69,10 @@ def scale_constraint(index: int, poly, lower: float, upper: float, box, mode: st
                 "which leaves [-1, 1]; use scaling = \"auto\" or rescale the polynomial"
             )
         for field, v in (("lower", lower), ("upper", upper)):
-            if not -1.0 <= v <= 1.0:
+            if not (-1.0 <= v <= 1.0 or math.isinf(v)):
                 raise MomriskError(f"{where}.{field} = {v} is outside [-1, 1], required with scaling = \"none\"")
-        return Scaling((lo, hi), 0.0, 1.0, (lower, upper), None)
+        # An unbounded end (one-sided set) is clipped to the enclosure [-1, 1].
+        return Scaling((lo, hi), 0.0, 1.0, (max(lower, -1.0), min(upper, 1.0)), None)
     if mode != "auto":
         raise MomriskError(f"scaling must be \"auto\" or \"none\", got {mode!r}")
     if upper < lo or lower > hi:

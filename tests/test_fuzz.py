@@ -237,7 +237,7 @@ def test_mutated_example_files_parse_or_raise(text, edits):
         "degree = 1e400",
         "degree = 99999999999999999999999999",
         "[[constraints]]\npolynomial = 'x'\nlower = nan\nupper = 1\n[variables.x]\ndistribution = 'uniform'\nlow = 0\nhigh = 1",
-        "[[constraints]]\npolynomial = 'x'\nlower = -inf\nupper = 1\n[variables.x]\ndistribution = 'uniform'\nlow = 0\nhigh = 1",
+        "[[constraints]]\npolynomial = 'x'\nlower = inf\nupper = 1\n[variables.x]\ndistribution = 'uniform'\nlow = 0\nhigh = 1",
         "[[constraints]]\npolynomial = 'x'\nlower = 0\nupper = 1\n[variables.x]\ndistribution = 'uniform'\nlow = -inf\nhigh = 1",
         "[[constraints]]\npolynomial = 'ξ'\nlower = 0\nupper = 1\n[variables.ξ]\ndistribution = 'uniform'\nlow = 0\nhigh = 1",
         "[[constraints]]\npolynomial = 'x'\nlower = 0\nupper = 1\n[variables.x]\ndistribution = 'discrete'\nvalues = []",
