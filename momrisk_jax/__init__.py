@@ -8,7 +8,7 @@ Bounds are float64 only: enable ``jax.config.update("jax_enable_x64", True)``
 before building a model (the library checks and says so; it never flips it).
 """
 
-from importlib.metadata import PackageNotFoundError, version
+from importlib.metadata import PackageNotFoundError as _PackageNotFoundError, version as _version
 
 from ._certificate import (
     MAX_DEGREE as MAX_DEGREE,
@@ -42,6 +42,6 @@ from ._problem import (
 from ._risk import RiskModel as RiskModel, union_bounds as union_bounds
 
 try:
-    __version__ = version("momrisk-jax")
-except PackageNotFoundError:  # running from a source tree that was never installed
+    __version__ = _version("momrisk-jax")
+except _PackageNotFoundError:  # running from a source tree that was never installed
     __version__ = "0.0.0"

@@ -40,7 +40,7 @@ from typing import Any
 import numpy as np
 from numpy.polynomial import chebyshev as C
 
-from ._errors import MomriskError
+from ._errors import MomriskError, show
 
 
 MAX_DEGREE = 400
@@ -72,12 +72,12 @@ class CertificateCacheWarning(UserWarning):
 
 def _check_degree(degree: Any, name: str = "degree") -> int:
     if isinstance(degree, bool):
-        raise MomriskError(f"{name} must be an integer between 1 and {MAX_DEGREE} (MAX_DEGREE), got {degree!r}")
+        raise MomriskError(f"{name} must be an integer between 1 and {MAX_DEGREE} (MAX_DEGREE), got {show(degree)}")
     try:
         d = operator.index(degree)
     except TypeError:
         raise MomriskError(
-            f"{name} must be an integer between 1 and {MAX_DEGREE} (MAX_DEGREE), got {degree!r}"
+            f"{name} must be an integer between 1 and {MAX_DEGREE} (MAX_DEGREE), got {show(degree)}"
         ) from None
     if not 1 <= d <= MAX_DEGREE:
         raise MomriskError(f"{name} must be between 1 and {MAX_DEGREE} (MAX_DEGREE), got {d}")
@@ -86,11 +86,11 @@ def _check_degree(degree: Any, name: str = "degree") -> int:
 
 def _check_float(value: Any, name: str) -> float:
     if isinstance(value, bool):
-        raise MomriskError(f"{name} must be a real number, got {value!r}")
+        raise MomriskError(f"{name} must be a real number, got {show(value)}")
     try:
         x = float(value)
     except (TypeError, ValueError, OverflowError):
-        raise MomriskError(f"{name} must be a real number, got {value!r}") from None
+        raise MomriskError(f"{name} must be a real number, got {show(value)}") from None
     if not math.isfinite(x):
         raise MomriskError(f"{name} must be finite, got {x!r}")
     # -0.0 and 0.0 are the same interval end: one cache key, one file.

@@ -14,6 +14,8 @@ import jax.numpy as jnp
 import numpy as np
 from jaxtyping import Array, Float
 
+from ._errors import MomriskError, show
+
 
 def chebyshev_moments(
     z: Float[Array, " n"], w: Float[Array, " n"], degree: int
@@ -73,6 +75,8 @@ def chebvander(z: Float[Array, "*batch"], degree: int) -> Float[Array, "*batch d
 
     **Returns:** an array of shape `z.shape + (d + 1,)`.
     """
+    if isinstance(degree, bool) or not isinstance(degree, (int, np.integer)) or degree < 0:
+        raise MomriskError(f"degree must be an integer >= 0 (static), got {show(degree)}")
     z = jnp.asarray(z)
     one = jnp.ones_like(z)
     if degree == 0:

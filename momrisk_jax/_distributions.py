@@ -24,7 +24,7 @@ import scipy.linalg
 import scipy.special
 import scipy.stats
 
-from ._errors import MomriskError, finite_number
+from ._errors import MomriskError, finite_number, show
 
 
 def _interval(low, high) -> tuple[float, float]:
@@ -335,7 +335,7 @@ def discrete(values, weights=None) -> Discrete:
     try:
         v = np.asarray(values, dtype=np.float64)
     except (TypeError, ValueError):
-        raise MomriskError(f"values must be a list of numbers, got {values!r}") from None
+        raise MomriskError(f"values must be a list of numbers, got {show(values)}") from None
     if v.ndim != 1 or v.size == 0:
         raise MomriskError("values must be a non-empty list of numbers")
     if not np.all(np.isfinite(v)):
@@ -346,7 +346,7 @@ def discrete(values, weights=None) -> Discrete:
         try:
             w = np.asarray(weights, dtype=np.float64)
         except (TypeError, ValueError):
-            raise MomriskError(f"weights must be a list of numbers, got {weights!r}") from None
+            raise MomriskError(f"weights must be a list of numbers, got {show(weights)}") from None
         if w.shape != v.shape:
             raise MomriskError(f"weights must have one entry per value ({v.size}), got {w.size}")
         if not np.all(np.isfinite(w)) or np.any(w < 0) or not w.sum() > 0:
@@ -369,13 +369,13 @@ def moments(moments, low, high) -> Moments:
     try:
         m = np.asarray(moments, dtype=np.float64)
     except (TypeError, ValueError):
-        raise MomriskError(f"moments must be a list of numbers, got {moments!r}") from None
+        raise MomriskError(f"moments must be a list of numbers, got {show(moments)}") from None
     if m.ndim != 1 or m.size < 3:
         raise MomriskError("moments must list at least m_0, m_1, m_2")
     if not np.all(np.isfinite(m)):
         raise MomriskError("moments must be finite")
     if abs(m[0] - 1.0) > 1e-12:
-        raise MomriskError(f"moments[0] must be 1 (total probability), got {m[0]!r}")
+        raise MomriskError(f"moments[0] must be 1 (total probability), got {show(m[0])}")
     low, high = _interval(low, high)
     dist = Moments(m, low, high)
     r, mt = _scaled_moments(m, low, high)

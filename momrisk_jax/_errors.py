@@ -18,13 +18,33 @@ class SolverError(RuntimeError):
     """The offline solver failed to produce a certificate (not a user-input problem)."""
 
 
+def show(value) -> str:
+    """`repr(value)` with numpy and JAX scalars and arrays written as plain numbers and lists.
+
+    An error message is read by a person: `np.float64(2.0)` or `Array(2., dtype=float64)`
+    in it is noise, and `2.0` is what they typed.
+    """
+
+    def plain(v):
+        if isinstance(v, (list, tuple)):
+            return type(v)(plain(x) for x in v)
+        if hasattr(v, "dtype") and hasattr(v, "tolist"):
+            try:
+                return v.tolist()
+            except Exception:  # noqa: BLE001 - a tracer has no value to show
+                return v
+        return v
+
+    return repr(plain(value))
+
+
 def finite_number(value, where: str) -> float:
     """`value` as a finite float, or a `MomriskError` naming `where`.
 
     bool is an int in Python, but `lower = true` in a problem file is a mistake, not 1.0.
     """
     if isinstance(value, bool) or not isinstance(value, (int, float, np.integer, np.floating)):
-        raise MomriskError(f"{where} must be a number, got {value!r}")
+        raise MomriskError(f"{where} must be a number, got {show(value)}")
     value = float(value)
     if not math.isfinite(value):
         raise MomriskError(f"{where} must be finite, got {value!r}")

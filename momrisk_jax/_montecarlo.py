@@ -15,13 +15,13 @@ import jax
 import jax.numpy as jnp
 import numpy as np
 
-from ._errors import MomriskError
+from ._errors import MomriskError, show
 from ._problem import Problem
 
 
 def _positive_int(value, name: str) -> int:
     if isinstance(value, bool) or not isinstance(value, (int, np.integer)) or value < 1:
-        raise MomriskError(f"{name} must be an integer >= 1, got {value!r}")
+        raise MomriskError(f"{name} must be an integer >= 1, got {show(value)}")
     return int(value)
 
 
@@ -52,7 +52,7 @@ def monte_carlo(
     n_samples = _positive_int(n_samples, "n_samples")
     chunk = _positive_int(chunk, "chunk")
     if isinstance(seed, bool) or not isinstance(seed, (int, np.integer)):
-        raise MomriskError(f"seed must be an integer, got {seed!r}")
+        raise MomriskError(f"seed must be an integer, got {show(seed)}")
     s = problem.validate_state(state)
     used = set().union(*(c.polynomial.variables for c in problem.constraints))
     # Unused variables cannot change the indicator, so they are not sampled; the

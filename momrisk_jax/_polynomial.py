@@ -30,7 +30,7 @@ import jax.numpy as jnp
 import numpy as np
 from jax.typing import ArrayLike
 
-from ._errors import MomriskError
+from ._errors import MomriskError, show
 
 Monomial = tuple[tuple[str, int], ...]
 Terms = dict[Monomial, float]
@@ -275,7 +275,7 @@ class Polynomial:
         """The constant polynomial `c` (finite)."""
         value = _as_scalar(c)
         if value is None or not math.isfinite(value):
-            raise MomriskError(f"Polynomial.constant: c must be a finite number, got {c!r}")
+            raise MomriskError(f"Polynomial.constant: c must be a finite number, got {show(c)}")
         return cls._from_terms({(): value})
 
     @classmethod
@@ -386,7 +386,7 @@ class Polynomial:
         if value is None:
             return None
         if not math.isfinite(value):
-            raise MomriskError(f"polynomial arithmetic: scalars must be finite, got {other!r}")
+            raise MomriskError(f"polynomial arithmetic: scalars must be finite, got {show(other)}")
         return {(): value}
 
     @staticmethod
@@ -439,7 +439,7 @@ class Polynomial:
 
     def __pow__(self, n):
         if isinstance(n, bool) or not isinstance(n, numbers.Integral) or n < 0:
-            raise MomriskError(f"polynomial power: exponent must be a non-negative integer, got {n!r}")
+            raise MomriskError(f"polynomial power: exponent must be a non-negative integer, got {show(n)}")
         return self._result(lambda: _pow_terms(self._terms, int(n)), "'**'")
 
     def __truediv__(self, other):
@@ -447,7 +447,7 @@ class Polynomial:
         if value is None:
             return NotImplemented
         if value == 0.0 or not math.isfinite(value):
-            raise MomriskError(f"polynomial division: the divisor must be a nonzero finite number, got {other!r}")
+            raise MomriskError(f"polynomial division: the divisor must be a nonzero finite number, got {show(other)}")
         return self._result(lambda: _div_terms(self._terms, value), "'/'")
 
     def __eq__(self, other):
@@ -550,11 +550,16 @@ class _Parser:
 
     def bad_character(self, i: int) -> MomriskError:
         char = self.tokens[i]
-        hint = (
-            "variable names are ASCII letters, digits and '_'"
-            if char.isalnum() or ord(char) > 127
-            else "expected a number, a variable or one of + - * / ^ ( )"
-        )
+        if char in "<>=!":
+            # "x1^2 + x2^2 <= 1": the bound belongs in the constraint's fields.
+            hint = (
+                "a polynomial is one side of the constraint: put the bound in lower/upper, "
+                "e.g. polynomial = \"x1^2 + x2^2\" with upper = 1"
+            )
+        elif char.isalnum() or ord(char) > 127:
+            hint = "variable names are ASCII letters, digits and '_'"
+        else:
+            hint = "expected a number, a variable or one of + - * / ^ ( )"
         return self.error(f"unexpected character {char!r}", i, hint)
 
     def number(self, i: int) -> float:
@@ -753,6 +758,13 @@ class _Parser:
                 continue
             if kind == "end":
                 break
+            if text == "(" and _kind(tokens[i - 1]) == "name":
+                raise self.error(
+                    f"{tokens[i - 1]}(...) reads as a function call",
+                    i - 1,
+                    "only polynomials are accepted: numbers, variables, + - * / ^ and parentheses "
+                    f"(for a product write {tokens[i - 1]}*(...))",
+                )
             if kind == "number" or kind == "name" or text == "(":
                 raise self.error(
                     f"missing operator before {text!r}", i, "implicit multiplication is not allowed, write '*'"

@@ -45,7 +45,7 @@ import numpy as np
 
 from . import _distributions
 from ._distributions import Distribution
-from ._errors import MomriskError, finite_number
+from ._errors import MomriskError, finite_number, show
 from ._polynomial import Polynomial, _check_name, parse_polynomial
 
 SCALINGS = ("auto", "none")
@@ -184,9 +184,8 @@ def _end(value, where: str, unbounded: float) -> float:
         return finite_number(value, where)
     except MomriskError:
         side = "lower" if unbounded < 0 else "upper"
-        shown = float(value) if isinstance(value, (np.integer, np.floating)) else value  # no numpy repr
         raise MomriskError(
-            f"{where} must be a finite number or {unbounded} (unbounded; or leave {side} out), got {shown!r}"
+            f"{where} must be a finite number or {unbounded} (unbounded; or leave {side} out), got {show(value)}"
         ) from None
 
 
@@ -291,7 +290,7 @@ def _validate(problem: Problem) -> None:
     degree = problem.degree
     if degree is not None:
         if isinstance(degree, bool) or not isinstance(degree, (int, np.integer)) or degree < 1:
-            raise MomriskError(f"degree must be an integer >= 1, got {degree!r}")
+            raise MomriskError(f"degree must be an integer >= 1, got {show(degree)}")
         degree = int(degree)
 
     scaling = problem.scaling

@@ -253,7 +253,7 @@ class RiskModel:
             if L.shape != self.sqrt_cov_bound.shape:
                 raise MomriskError(f"sqrt_cov must have shape {self.sqrt_cov_bound.shape}, got {L.shape}")
             b = self.sqrt_cov_bound
-            _check_concrete(L, -b, b, lambda i: f"sqrt_cov{np.unravel_index(i, b.shape)}", "raise sqrt_cov_bound")
+            _check_concrete(L, -b, b, lambda i: f"sqrt_cov[{', '.join(map(str, np.unravel_index(i, b.shape)))}]", "raise sqrt_cov_bound")
             ok = ok & jnp.all(jnp.abs(L) <= b)
             L = _clip(L, -b, b)
             coefs = {v: L[i, np.flatnonzero(b[i] > 0)] for i, v in enumerate(names)}

@@ -234,7 +234,7 @@ def test_separable_parts_are_the_connected_components():
         ("(x1 + 1", "unclosed '(' at column 1"),
         ("2x1", "missing operator before 'x1' at column 2"),
         ("x1 x2", "implicit multiplication"),
-        ("x1(x2)", "missing operator before '(' at column 3"),
+        ("x1(x2)", "x1(...) reads as a function call at column 1; only polynomials are accepted"),
         ("x1^-1", "exponent must be a non-negative integer at column 4"),
         ("x1^1.5", "exponent must be a non-negative integer at column 4"),
         ("x1^q", "exponent must be a non-negative integer"),
