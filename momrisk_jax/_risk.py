@@ -41,7 +41,7 @@ from jaxtyping import Array, ArrayLike, Bool, Float
 from ._certificate import Certificate, _check_degree, get_certificate
 from ._chebyshev import chebvander
 from ._distributions import TruncatedNormal
-from ._enclosure import enclosure
+from ._enclosure import enclosure, proven_extremes
 from ._errors import MomriskError
 from ._moments import MomentPlan, Part, check_x64, plan_moments, rule_for
 from ._problem import Problem, load_problem
@@ -77,10 +77,16 @@ def scale_constraint(index: int, poly, lower: float, upper: float, box, mode: st
         raise MomriskError(f"scaling must be \"auto\" or \"none\", got {mode!r}")
     if upper < lo or lower > hi:
         return Scaling((lo, hi), 0.5 * (lo + hi), 0.5 * (hi - lo), (0.0, 0.0), 0.0)
-    if lower <= lo and upper >= hi:
+    # An end of K at an attained extreme of P (atoms at the end of a support) would
+    # leave a sliver [-1, z(lower)) of the complement inside the enclosure's rounding
+    # margin; it holds no mass, but the complement's certificate must be >= 1 on it and
+    # so ~1 on the atoms next to it. Where the extreme is proven, the end maps to -1 (1).
+    near = 1e-6 * (hi - lo)
+    pmin, pmax = proven_extremes(poly, box) if (lo < lower <= lo + near or hi - near <= upper < hi) else (lo, hi)
+    if lower <= pmin and upper >= pmax:
         return Scaling((lo, hi), 0.5 * (lo + hi), 0.5 * (hi - lo), (-1.0, 1.0), 1.0)
     c, h = 0.5 * (lo + hi), 0.5 * (hi - lo)
-    k = (max(-1.0, (lower - c) / h), min(1.0, (upper - c) / h))
+    k = (-1.0 if lower <= pmin else max(-1.0, (lower - c) / h), 1.0 if upper >= pmax else min(1.0, (upper - c) / h))
     return Scaling((lo, hi), c, h, k, None)
 
 

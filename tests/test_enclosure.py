@@ -74,3 +74,31 @@ def test_enclosure_contains_samples_and_is_tight(pb):
     elo, ehi = _extremes(poly, box, starts=4)
     scale = 1.0 + np.abs(poly.coeffs).sum() * 4.0**poly.degree
     assert elo - lo <= 1e-6 * scale and hi - ehi <= 1e-6 * scale
+
+
+def test_proven_extremes_are_exact_where_attained_at_float_points():
+    from momrisk_jax._enclosure import proven_extremes
+
+    # Closed-form ranges: corners, a dyadic vertex, sums of disjoint parts, float ends
+    # that are not dyadic (0.1, 0.3: exact float arithmetic decides).
+    cases = [
+        ("x", {"x": (0.0, 1.0)}, (0.0, 1.0)),
+        ("x", {"x": (0.1, 0.3)}, (0.1, 0.3)),
+        ("(x - 0.5)^2", {"x": (0.0, 1.0)}, (0.0, 0.25)),
+        ("x^2 + y^2", {"x": (-1.0, 1.0), "y": (-1.0, 1.0)}, (0.0, 2.0)),
+        ("x^3 - x", {"x": (-1.5, 1.5)}, (-1.875, 1.875)),
+        ("2*x - 3*y + 1", {"x": (0.0, 0.5), "y": (-1.0, 1.0)}, (-2.0, 5.0)),
+    ]
+    for text, box, (lo, hi) in cases:
+        p = mr.parse_polynomial(text)
+        assert proven_extremes(p, box) == (lo, hi), text
+        a, b = mr.enclosure(p, box)
+        assert a < lo and b > hi  # the plain enclosure keeps its rounding margin
+
+
+def test_proven_extremes_stay_rigorous_at_an_irrational_minimum():
+    from momrisk_jax._enclosure import proven_extremes
+
+    # x^3 - x on [0, 1]: minimum -2/(3 sqrt 3) at 1/sqrt 3, no float point attains it.
+    a, b = proven_extremes(mr.parse_polynomial("x^3 - x"), {"x": (0.0, 1.0)})
+    assert a <= -2.0 / (3.0 * 3.0**0.5) and a > -2.0 / (3.0 * 3.0**0.5) - 1e-9 and b == 0.0
