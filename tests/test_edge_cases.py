@@ -307,14 +307,16 @@ def test_zero_width_interval_of_a_continuous_variable_has_lower_bound_zero(degre
     assert float(lower) <= 0.0
 
 
-def test_interval_holding_every_atom_has_upper_bound_one():
-    # K = [min, max] of the atoms holds all of the mass, but the enclosure's margin
-    # keeps K from covering it, so a certificate is used.
+def test_interval_holding_every_atom_has_risk_exactly_one():
+    # K = [min, max] of the atoms holds all of the mass. The enclosure's margin keeps K
+    # from covering it, but the extremes are attained at the end atoms and proven, so
+    # the constraint is known to hold everywhere (it used to need a certificate, whose
+    # lower bound lost the end atoms to the margin's sliver: issue 11).
     values = [-0.789009440859541, -0.6009691120635734, -0.2697796635103429, 0.34398975591271874, 0.8842262210129956]
     weights = [0.1294957593808738, 0.31539265297457925, 0.09469582551078502, 0.40490675593208997, 0.05550900620167199]
     model = RiskModel(problem({"x": D.discrete(values, weights)}, [(x, values[0], values[-1])]), 20)
-    assert model.scalings[0].trivial is None
-    assert float(model.bounds()[1]) >= 1.0
+    assert model.scalings[0].trivial == 1.0
+    assert [float(b) for b in model.bounds()] == [1.0, 1.0]
 
 
 # --- memory ---------------------------------------------------------------------------------
