@@ -13,6 +13,14 @@ random problems from a seeded generator (case ``i`` of seed ``S`` uses
   polynomial's rigorous enclosure, and a few covering or missing it;
 - one or two constraints, ``scaling = "auto"``, degrees drawn from
   {10, 20, 40, 60, 100};
+- a quarter of the cases (picked by their own generator, so the other cases
+  draw what they always drew) from the classes of issue 11: truncated normals
+  whose support starts 2.5-9 std (``far_tail``) or 9-40 std (``beyond_9_sigma``)
+  out on either side; ``moments`` variables with 2k moments at degree 2k - 1 or
+  2k - 2 (``moments_boundary``: the k-node rule's exactness boundary); discrete
+  variables with K's ends at values the polynomial takes on atoms, often its
+  extremes (``atoms_on_ends``); and ordinary cases with one end of each
+  interval dropped (``one_sided``);
 - state-dependent models ``x = s + w`` at random states and at workspace
   corners, and square-root-covariance beliefs ``x = s + L xi`` (with
   ``gaussian_tail`` the truth uses the *untruncated* standard normal xi).
@@ -23,7 +31,8 @@ substituted into the polynomial here (``q(w) = P(s + L w)``), and then
 - one continuous variable (after summing over the atoms of the discrete ones):
   exact. The real roots of ``q - l`` and ``q - u`` cut the support into pieces
   on which the constraints hold or fail throughout; their probabilities come
-  from the CDF (``scipy.special``/``scipy.stats``). Error ~1e-12.
+  from the CDF (``scipy.special``/``scipy.stats``; the truncated normal's is
+  ``scipy.stats.truncnorm``, in log space, right however far out). Error ~1e-12.
 - two continuous variables: the exact 1-D probability of the inner variable,
   integrated over the quantile ``u in (0, 1)`` of the outer one with
   ``scipy.integrate.quad_vec`` (absolute error estimate kept, at least 1e-9);
@@ -90,12 +99,10 @@ class TruthDist:
         return self.kind == "discrete"
 
     def _tn(self):
-        # Standardised ends, and the mass between them computed on the side of the mean
-        # where it does not cancel.
-        alpha, beta = (self.low - self.mean) / self.std, (self.high - self.mean) / self.std
-        if alpha > 0:  # mirror: work with upper tails
-            return alpha, beta, True, scipy.special.ndtr(-alpha) - scipy.special.ndtr(-beta)
-        return alpha, beta, False, scipy.special.ndtr(beta) - scipy.special.ndtr(alpha)
+        # scipy's truncnorm works in log space: right 40 std out, where a difference of
+        # CDFs (and the old mirrored form) underflows.
+        return scipy.stats.truncnorm((self.low - self.mean) / self.std, (self.high - self.mean) / self.std,
+                                     loc=self.mean, scale=self.std)
 
     def cdf(self, x):
         x = np.asarray(x, dtype=np.float64)
@@ -105,13 +112,7 @@ class TruthDist:
             t = np.clip((x - self.low) / (self.high - self.low), 0.0, 1.0)
             return scipy.special.betainc(self.a, self.b, t)
         if self.kind == "truncnorm":
-            alpha, beta, mirrored, mass = self._tn()
-            t = (np.clip(x, self.low, self.high) - self.mean) / self.std
-            if mirrored:
-                f = (scipy.special.ndtr(-alpha) - scipy.special.ndtr(-t)) / mass
-            else:
-                f = (scipy.special.ndtr(t) - scipy.special.ndtr(alpha)) / mass
-            return np.clip(f, 0.0, 1.0)
+            return np.clip(self._tn().cdf(np.clip(x, self.low, self.high)), 0.0, 1.0)
         if self.kind == "normal":
             return scipy.special.ndtr((x - self.mean) / self.std)
         raise AssertionError(self.kind)
@@ -123,12 +124,7 @@ class TruthDist:
         if self.kind == "beta":
             return self.low + (self.high - self.low) * scipy.special.betaincinv(self.a, self.b, u)
         if self.kind == "truncnorm":
-            alpha, beta, mirrored, mass = self._tn()
-            if mirrored:
-                t = -scipy.special.ndtri(scipy.special.ndtr(-alpha) - u * mass)
-            else:
-                t = scipy.special.ndtri(scipy.special.ndtr(alpha) + u * mass)
-            return np.clip(self.mean + self.std * t, self.low, self.high)
+            return np.clip(self._tn().ppf(u), self.low, self.high)
         if self.kind == "normal":
             return self.mean + self.std * scipy.special.ndtri(u)
         raise AssertionError(self.kind)
@@ -238,11 +234,12 @@ def _cuts(c: np.ndarray, levels: np.ndarray) -> np.ndarray:
     the companion matrices, polished by two Newton steps on the polynomial itself.
     """
     nz = np.flatnonzero(c != 0.0)
-    if nz.size == 0 or nz[-1] == 0:
+    levels = np.asarray(levels, dtype=np.float64)
+    levels = levels[np.isfinite(levels)][:, None]  # an unbounded end (one-sided set) cuts nowhere
+    if nz.size == 0 or nz[-1] == 0 or levels.size == 0:
         return np.empty(0)
     n = int(nz[-1])
     c = c[: n + 1]
-    levels = np.asarray(levels, dtype=np.float64)[:, None]
     if n == 1:
         r = ((levels - c[0]) / c[1]).astype(complex)
     else:
@@ -332,7 +329,7 @@ def _depends(poly: dict, i: int) -> bool:
 def _tangencies(p, outer, inner, fixed, level, xa, xb) -> np.ndarray:
     """Outer values where `p - level` has a multiple root in the inner variable (candidates)."""
     deg_y = max(e[inner] for e in p)
-    if deg_y < 2:
+    if deg_y < 2 or not math.isfinite(level):
         return np.empty(0)
 
     def resultant(t):
@@ -449,13 +446,15 @@ class Case:
     sqrt_covs: list[np.ndarray] | None = None
     gaussian_tail: bool = False
     interval_kinds: list[str] = dataclasses.field(default_factory=list)
+    special: str | None = None  # the issue-11 class (SPECIAL_CLASSES), None for an ordinary case
 
     def describe(self) -> str:
         cons = "; ".join(f"{_fmt(t)} in [{lo:.6g}, {hi:.6g}]" for t, lo, hi in self.constraints)
         extra = f", state {self.state_vars}" if self.state_vars else ""
         if self.sqrt_cov_bound is not None:
             extra += f", sqrt_cov{' +gaussian_tail' if self.gaussian_tail else ''}"
-        return f"[{self.seed}:{self.index}] d={self.degree} {self.library} {cons}{extra}"
+        tag = f" <{self.special}>" if self.special else ""
+        return f"[{self.seed}:{self.index}]{tag} d={self.degree} {self.library} {cons}{extra}"
 
 
 def _fmt(terms) -> str:
@@ -528,7 +527,10 @@ def _tensor_size(cons, names, degree, linear):
     return size
 
 
-def draw_case(seed: int, index: int, degrees=DEGREES) -> Case:
+def draw_case(seed: int, index: int, degrees=DEGREES, special: bool = True) -> Case:
+    cls = special_class(seed, index) if special else None
+    if cls is not None:
+        return _draw_special(seed, index, cls, degrees)
     rng = np.random.default_rng([seed, index])
     n = int(rng.integers(1, 4))
     names = [f"x{i + 1}" for i in range(n)]
@@ -598,28 +600,124 @@ def draw_case(seed: int, index: int, degrees=DEGREES) -> Case:
         degree = max(d for d in degrees if d < degree) if any(d < degree for d in degrees) else 10
 
     # Intervals: placed by the range of the polynomial over everything it can see.
-    interval_kinds = []
     case = Case(seed, index, names, kinds, library, truth_dists, constraints, degree, state_vars,
-                workspace, states, sqrt_cov_bound, sqrt_covs, gaussian_tail, interval_kinds)
+                workspace, states, sqrt_cov_bound, sqrt_covs, gaussian_tail)
+    _place_intervals(case, rng, lambda terms: _sample_values(case, terms, rng))
+    return case
+
+
+def _place_intervals(case: Case, rng, values_of) -> None:
+    """Give each constraint `[terms, None, None]` of `case` an interval near its mass.
+
+    `values_of(terms)` draws values of the polynomial where the mass is.
+    """
     boxes = _library_box(case)
-    for c in constraints:
+    for c in case.constraints:
         lo_e, hi_e = _enclosure_of(c[0], boxes)
         cz, hz = 0.5 * (lo_e + hi_e), 0.5 * (hi_e - lo_e)
         # Where the mass is, in the scaled coordinate z = (P - c) / h.
-        zs = np.clip((_sample_values(case, c[0], rng) - cz) / hz, -1.0, 1.0)
+        zs = np.clip((values_of(c[0]) - cz) / hz, -1.0, 1.0)
         kind = str(rng.choice(["narrow", "wide", "random", "touch_low", "touch_high", "trivial"],
                               p=[0.2, 0.22, 0.24, 0.15, 0.15, 0.04]))
         if kind == "trivial":  # covers or misses the enclosure: no certificate
             lo, hi = (lo_e - hz, hi_e + hz) if rng.random() < 0.5 else (hi_e + 0.1 * hz, hi_e + hz)
         else:
-            if degree in POOLED:
-                zl, zu = _pooled(seed, degree, kind, float(rng.choice(zs)), rng)
+            if case.degree in POOLED:
+                zl, zu = _pooled(case.seed, case.degree, kind, float(rng.choice(zs)), rng)
             else:
                 zl, zu = _random_interval(kind, float(rng.choice(zs)), rng)
             lo, hi = _unscale(zl, lo_e, hi_e, rng), _unscale(zu, lo_e, hi_e, rng)
         c[1], c[2] = float(lo), float(hi)
-        interval_kinds.append(kind)
-    case.constraints = [tuple(c) for c in constraints]
+        case.interval_kinds.append(kind)
+    case.constraints = [tuple(c) for c in case.constraints]
+
+
+# ---------------------------------------------------------------------------------
+# Classes aimed at issue 11: far tails, moments at the exactness boundary, atoms on
+# the ends of K, one-sided sets. A separate generator picks them, so every other
+# case index draws exactly the problem it drew before.
+# ---------------------------------------------------------------------------------
+
+SPECIAL_CLASSES = ("far_tail", "beyond_9_sigma", "moments_boundary", "atoms_on_ends", "one_sided")
+SPECIAL_SHARE = 0.25
+
+
+def special_class(seed: int, index: int) -> str | None:
+    """The issue-11 class of case `index`, or None for an ordinary case."""
+    rng = np.random.default_rng([seed, index, 11])
+    return str(rng.choice(SPECIAL_CLASSES)) if rng.random() < SPECIAL_SHARE else None
+
+
+def _tail_normal(rng, beyond: float, within: float):
+    """A truncated normal whose support starts `beyond`..`within` std out, on a random side."""
+    a = float(rng.uniform(beyond, within))
+    width = float(np.exp(rng.uniform(np.log(0.3 / a), np.log(4.0))))  # in std; the mass is ~1/a wide
+    mean, std = float(rng.uniform(-1.0, 1.0)), float(np.exp(rng.uniform(np.log(0.1), np.log(2.0))))
+    side = 1.0 if rng.random() < 0.5 else -1.0
+    low, high = sorted((mean + side * a * std, mean + side * (a + width) * std))
+    return ("truncated_normal", dict(mean=mean, std=std, low=low, high=high)), TruthDist(
+        "truncnorm", low, high, mean=mean, std=std)
+
+
+def _draw_special(seed: int, index: int, cls: str, degrees) -> Case:
+    rng = np.random.default_rng([seed, index, 12])
+    if cls == "one_sided":
+        # An ordinary case with one end of each interval dropped (unbounded).
+        case = draw_case(seed, index, degrees, special=False)
+        ends = []
+        for terms, lo, hi in case.constraints:
+            ends.append((terms, -math.inf, hi) if rng.random() < 0.5 else (terms, lo, math.inf))
+        case.constraints = ends
+        case.interval_kinds = [k + "/one_sided" for k in case.interval_kinds]
+        case.special = cls
+        return case
+    cheap = [d for d in degrees if d <= 40] or [min(degrees)]
+    degree = int(rng.choice(cheap))
+    names = ["x1"] if rng.random() < 0.6 else ["x1", "x2"]
+    library, truth_dists, kinds = {}, {}, {}
+    linear = ()
+    if cls in ("far_tail", "beyond_9_sigma"):
+        library["x1"], truth_dists["x1"] = _tail_normal(rng, *((2.5, 9.0) if cls == "far_tail" else (9.0, 40.0)))
+        pdeg = int(rng.integers(1, 4))
+    elif cls == "moments_boundary":
+        # 2k moments make a k-node rule, exact to degree 2k - 1: use degree 2k - 1 or 2k - 2.
+        count = int(rng.choice([6, 8, 10, 12]))
+        degree = count - int(rng.choice([1, 2]))
+        a, b = (float(np.exp(rng.uniform(np.log(0.5), np.log(6.0)))) for _ in range(2))
+        high = float(np.exp(rng.uniform(np.log(0.1), np.log(3.0))))
+        k = np.arange(count)
+        m = np.concatenate([[1.0], np.cumprod((a + k[:-1]) / (a + b + k[:-1]))]) * high**k
+        library["x1"] = ("moments", dict(moments=m.tolist(), low=0.0, high=high))
+        truth_dists["x1"] = TruthDist("beta", 0.0, high, a=a, b=b)
+        linear, pdeg = ("x1",), 1
+    else:  # atoms_on_ends
+        library["x1"], truth_dists["x1"] = _draw_distribution(rng, "discrete")
+        pdeg = int(rng.integers(1, 4))
+    kinds["x1"] = library["x1"][0]
+    if len(names) == 2:
+        other = "discrete" if cls == "atoms_on_ends" else str(rng.choice(["uniform", "beta", "discrete"]))
+        library["x2"], truth_dists["x2"] = _draw_distribution(rng, other)
+        kinds["x2"] = other
+    constraints = [[_draw_terms(rng, names, pdeg, linear), None, None]]
+    case = Case(seed, index, names, kinds, library, truth_dists, constraints, degree, [], None, [], special=cls)
+    dists = [truth_dists[v] for v in names]
+
+    def values_of(terms):
+        # Where the mass is: far-tail mass sits in a sliver of the support box.
+        poly = substitute(terms, names, {v: (0.0, {v: 1.0}) for v in names}, names)
+        return np.asarray(evaluate(poly, [d.sample(rng, 2000) for d in dists]) + np.zeros(2000))
+
+    if cls != "atoms_on_ends":
+        _place_intervals(case, rng, values_of)
+        return case
+    # K's ends at values the polynomial takes on atoms: often its extremes (all atoms in K).
+    poly = substitute(constraints[0][0], names, {v: (0.0, {v: 1.0}) for v in names}, names)
+    grid = np.meshgrid(*[d.values for d in dists], indexing="ij")
+    vals = np.unique(np.asarray(evaluate(poly, [g.ravel() for g in grid]) + np.zeros(grid[0].size)))
+    i = 0 if rng.random() < 0.6 else int(rng.integers(vals.size))
+    j = vals.size - 1 if rng.random() < 0.6 else int(rng.integers(i, vals.size))
+    case.constraints = [(constraints[0][0], float(vals[i]), float(vals[j]))]
+    case.interval_kinds = ["atom_ends"]
     return case
 
 
@@ -947,6 +1045,14 @@ def summarise(results: list[Result], wall: float) -> dict:
         "truth_methods": dict(methods),
         "distribution_kinds": dict(kinds),
         "degrees": dict(collections.Counter(r.case.degree for r in results if r.evaluation == 0)),
+        "classes": {
+            str(c): {"problems": sum(r.evaluation == 0 and r.case.special == c for r in results),
+                     "evaluations": sum(r.case.special == c for r in results),
+                     "invalid": sum(r.invalid is not None and r.case.special == c for r in results),
+                     "errors": sum(r.error is not None and r.case.special == c for r in results),
+                     "median_width": float(np.median([r.upper - r.lower for r in done if r.case.special == c] or [np.nan]))}
+            for c in (None, *SPECIAL_CLASSES)
+        },
         "state_evaluations": sum(bool(r.case.state_vars) for r in results),
         "belief_evaluations": sum(r.case.sqrt_cov_bound is not None for r in results),
         "two_constraint_evaluations": sum(len(r.case.constraints) == 2 for r in results),
@@ -970,6 +1076,10 @@ def format_summary(s: dict) -> str:
         f"truth methods       {s['truth_methods']}",
         f"distributions       {s['distribution_kinds']}",
         f"degrees             {s['degrees']}",
+        "classes             " + "; ".join(
+            f"{c}: {v['problems']} problems, {v['evaluations']} evaluations, {v['invalid']} invalid, "
+            f"{v['errors']} errors, median width {v['median_width']:.3g}"
+            for c, v in s["classes"].items()),
         f"state / belief / l=2 evaluations  {s['state_evaluations']} / {s['belief_evaluations']} / "
         f"{s['two_constraint_evaluations']}",
         f"wall time           {s['wall_s']:.1f} s"

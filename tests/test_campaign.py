@@ -12,6 +12,7 @@ import math
 
 import numpy as np
 import pytest
+import scipy.special
 import scipy.stats
 
 from tests.campaign import (
@@ -87,6 +88,34 @@ def test_exact_truth_with_a_gaussian_on_the_whole_line():
     # z^2 <= 1 for z ~ N(0, 1).
     t = prob_1d([(np.array([0.0, 0.0, 1.0]), -1.0, 1.0, 0.0)], TruthDist("normal", -math.inf, math.inf))
     assert t == pytest.approx([scipy.stats.norm.cdf(1) - scipy.stats.norm.cdf(-1)] * 2, abs=1e-15)
+
+
+def test_truth_in_a_far_tail_and_for_a_one_sided_set():
+    # t ~ N(0, 1) given [30, 31]: P(t <= 30.05) in closed form from log_ndtr, and the
+    # one-sided constraint t <= 30.05 (lower = -inf) gives the same.
+    log_s = scipy.special.log_ndtr
+    truth_value = -math.expm1(log_s(-30.05) - log_s(-30.0)) / -math.expm1(log_s(-31.0) - log_s(-30.0))
+    d = TruthDist("truncnorm", 30.0, 31.0, mean=0.0, std=1.0)
+    c = np.array([0.0, 1.0])
+    for lo in (30.0, -math.inf):
+        assert prob_1d([(c, lo, 30.05, 0.0)], d) == pytest.approx([truth_value] * 2, abs=1e-12)
+    # Its sampler stays on the law (the ndtr-difference form collapsed onto an end).
+    x = d.sample(np.random.default_rng(0), 20_000)
+    assert scipy.stats.kstest(x, scipy.stats.truncnorm(30.0, 31.0).cdf).pvalue > 1e-4
+
+
+def test_special_classes_leave_the_other_cases_as_they_were():
+    # The issue-11 classes are picked by a generator of their own: an ordinary index
+    # draws the same problem with the classes switched off.
+    from tests.campaign import SPECIAL_CLASSES, special_class
+
+    seen = set()
+    for index in range(40):
+        cls = special_class(CI_SEED, index)
+        seen.add(cls)
+        if cls is None:
+            assert draw_case(CI_SEED, index).describe() == draw_case(CI_SEED, index, special=False).describe()
+    assert None in seen and len(seen) >= 3 and seen <= {None, *SPECIAL_CLASSES}
 
 
 def test_wilson_interval_covers_and_is_exact_at_the_ends():
