@@ -146,3 +146,19 @@ def test_monte_carlo_is_right_in_the_tails_of_every_kind(dist, lower, upper, tru
     n = 400_000
     p, se = mr.monte_carlo(problem, n, seed=11, chunk=200_000)
     assert abs(p - truth) <= 5 * math.sqrt(truth * (1 - truth) / n) + 1.0 / n
+
+
+def test_far_tail_coordinate_of_a_disk():
+    # (x + 9.5)^2 + y^2 <= 1/4 with x ~ N(0, 1) on [-12, -8.9] and y ~ U(-1, 1), written
+    # one-sided: P = E[sqrt(1/4 - (x + 9.5)^2)] over x in [-10, -9], by quadrature of
+    # scipy's (log-space) truncnorm density.
+    ref = scipy.stats.truncnorm(-12.0, -8.9)
+    truth = scipy.integrate.quad(lambda x: math.sqrt(max(0.25 - (x + 9.5) ** 2, 0.0)) * ref.pdf(x), -10.0, -9.0,
+                                 epsabs=1e-13, limit=200)[0]
+    assert 0.1 < truth < 0.12
+    problem = mr.Problem(
+        {"x": D.truncated_normal(0.0, 1.0, -12.0, -8.9), "y": D.uniform(-1.0, 1.0)},
+        (mr.Constraint("(x + 9.5)^2 + y^2", upper=0.25),),
+    )
+    lower, upper = (float(v) for v in mr.RiskModel(problem, 30).bounds())
+    assert lower <= truth <= upper and upper - lower < 0.3
