@@ -22,7 +22,6 @@ import jax.numpy as jnp
 import numpy as np
 import scipy.linalg
 import scipy.special
-import scipy.stats
 
 from ._errors import MomriskError, finite_number, show
 
