@@ -86,7 +86,10 @@ def scale_constraint(index: int, poly, lower: float, upper: float, box, mode: st
     if lower <= pmin and upper >= pmax:
         return Scaling((lo, hi), 0.5 * (lo + hi), 0.5 * (hi - lo), (-1.0, 1.0), 1.0)
     c, h = 0.5 * (lo + hi), 0.5 * (hi - lo)
-    k = (-1.0 if lower <= pmin else max(-1.0, (lower - c) / h), 1.0 if upper >= pmax else min(1.0, (upper - c) / h))
+    k = (
+        -1.0 if lower <= pmin else max(-1.0, (lower - c) / h),
+        1.0 if upper >= pmax else min(1.0, (upper - c) / h),
+    )
     return Scaling((lo, hi), c, h, k, None)
 
 
@@ -259,7 +262,8 @@ class RiskModel:
             if L.shape != self.sqrt_cov_bound.shape:
                 raise MomriskError(f"sqrt_cov must have shape {self.sqrt_cov_bound.shape}, got {L.shape}")
             b = self.sqrt_cov_bound
-            _check_concrete(L, -b, b, lambda i: f"sqrt_cov[{', '.join(map(str, np.unravel_index(i, b.shape)))}]", "raise sqrt_cov_bound")
+            index = lambda i: ", ".join(map(str, np.unravel_index(i, b.shape)))  # plain ints, no np.int64 reprs
+            _check_concrete(L, -b, b, lambda i: f"sqrt_cov[{index(i)}]", "raise sqrt_cov_bound")
             ok = ok & jnp.all(jnp.abs(L) <= b)
             L = _clip(L, -b, b)
             coefs = {v: L[i, np.flatnonzero(b[i] > 0)] for i, v in enumerate(names)}
