@@ -242,7 +242,12 @@ class Discrete(Distribution):
     def gauss_rule(self, n):
         if self.values.size <= n:
             return self.values, self.weights
-        return lanczos_rule(self.values, self.weights, n)
+        try:
+            return lanczos_rule(self.values, self.weights, n)
+        except MomriskError:
+            # Atoms of tiny weight (1e-40) stop Lanczos early, though the measure has more
+            # than n points: the atoms themselves are exact for every degree, only larger.
+            return self.values, self.weights
 
     def exact_degree(self, n):
         # The measure itself is returned when it has at most n atoms: exact for all degrees.

@@ -44,3 +44,13 @@ def test_atom_on_a_shared_end_with_a_continuous_part():
     variables = {"x": mr.discrete([0.0, 1.0]), "y": mr.uniform(0.0, 1.0)}
     lower, upper = _bounds(variables, [Constraint("x + y", 0.0, 0.5)], 40)
     assert lower <= 0.25 <= upper and upper - lower < 0.15
+
+
+def test_atoms_of_tiny_weight_are_not_refused():
+    # Five atoms, three of weight 1e-40: Lanczos breaks down after two steps, but the
+    # measure is well posed. Truth: P(x <= 0.5) = 1/2 (up to 1e-40).
+    d = mr.discrete([0.0, 1.0, 2.0, 3.0, 4.0], [1.0, 1e-40, 1e-40, 1e-40, 1.0])
+    x, w = d.gauss_rule(3)
+    assert sum(wi * xi**6 for xi, wi in zip(x, w)) == pytest.approx(0.5 * 4.0**6, rel=1e-14)
+    lower, upper = _bounds({"x": d}, [Constraint("x", upper=0.5)], 4)  # a 3-point rule: Lanczos
+    assert lower <= 0.5 <= upper
