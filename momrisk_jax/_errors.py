@@ -12,3 +12,23 @@ class MomriskError(ValueError):
 
 class SolverError(RuntimeError):
     """The offline solver failed to produce a certificate (not a user-input problem)."""
+
+
+def show(value) -> str:
+    """`repr(value)` with numpy and JAX scalars and arrays written as plain numbers and lists.
+
+    An error message is read by a person: `np.float64(2.0)` or `Array(2., dtype=float64)`
+    in it is noise, and `2.0` is what they typed.
+    """
+
+    def plain(v):
+        if isinstance(v, (list, tuple)):
+            return type(v)(plain(x) for x in v)
+        if hasattr(v, "dtype") and hasattr(v, "tolist"):
+            try:
+                return v.tolist()
+            except Exception:  # noqa: BLE001 - a tracer has no value to show
+                return v
+        return v
+
+    return repr(plain(value))

@@ -17,12 +17,13 @@ certificate serves every state.
 from __future__ import annotations
 
 import dataclasses
+import math
 
 import numpy as np
 from jaxtyping import ArrayLike
 
 from ._distributions import TruncatedNormal, gaussian_tail_mass
-from ._enclosure import enclosure
+from ._enclosure import enclosure, proven_extremes
 from ._errors import MomriskError
 from ._problem import Problem
 
@@ -48,7 +49,10 @@ class Scaling:
 
 
 def scale_constraint(index: int, poly, lower: float, upper: float, box, mode: str) -> Scaling:
-    """Enclose `poly` over `box` and map it, and `[lower, upper]`, into [-1, 1]."""
+    """Enclose `poly` over `box` and map it, and `[lower, upper]`, into [-1, 1].
+
+    An unbounded end of `[lower, upper]` (a one-sided set) is clipped to the enclosure.
+    """
     where = f"constraints[{index}]"
     lo, hi = enclosure(poly, box)
     if mode == "none":
@@ -58,17 +62,26 @@ def scale_constraint(index: int, poly, lower: float, upper: float, box, mode: st
                 "which leaves [-1, 1]; use scaling = \"auto\" or rescale the polynomial"
             )
         for field, v in (("lower", lower), ("upper", upper)):
-            if not -1.0 <= v <= 1.0:
+            if not (-1.0 <= v <= 1.0 or math.isinf(v)):
                 raise MomriskError(f"{where}.{field} = {v} is outside [-1, 1], required with scaling = \"none\"")
-        return Scaling((lo, hi), 0.0, 1.0, (lower, upper), None)
+        return Scaling((lo, hi), 0.0, 1.0, (max(lower, -1.0), min(upper, 1.0)), None)
     if mode != "auto":
         raise MomriskError(f"scaling must be \"auto\" or \"none\", got {mode!r}")
     if upper < lo or lower > hi:
         return Scaling((lo, hi), 0.5 * (lo + hi), 0.5 * (hi - lo), (0.0, 0.0), 0.0)
-    if lower <= lo and upper >= hi:
+    # An end of K at an attained extreme of P (atoms at the end of a support) would
+    # leave a sliver [-1, z(lower)) of the complement inside the enclosure's rounding
+    # margin; it holds no mass, but the complement's certificate must be >= 1 on it and
+    # so ~1 on the atoms next to it. Where the extreme is proven, the end maps to -1 (1).
+    near = 1e-6 * (hi - lo)
+    pmin, pmax = proven_extremes(poly, box) if (lo < lower <= lo + near or hi - near <= upper < hi) else (lo, hi)
+    if lower <= pmin and upper >= pmax:
         return Scaling((lo, hi), 0.5 * (lo + hi), 0.5 * (hi - lo), (-1.0, 1.0), 1.0)
     c, h = 0.5 * (lo + hi), 0.5 * (hi - lo)
-    k = (max(-1.0, (lower - c) / h), min(1.0, (upper - c) / h))
+    k = (
+        -1.0 if lower <= pmin else max(-1.0, (lower - c) / h),
+        1.0 if upper >= pmax else min(1.0, (upper - c) / h),
+    )
     return Scaling((lo, hi), c, h, k, None)
 
 

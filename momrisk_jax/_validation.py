@@ -12,7 +12,7 @@ from typing import Any
 
 import numpy as np
 
-from ._errors import MomriskError
+from ._errors import MomriskError, show
 
 MAX_DEGREE = 400
 """The highest degree anywhere: certificates, polynomials, moments. Beyond it
@@ -31,7 +31,7 @@ def check_degree(degree: Any, where: str = "degree") -> int:
         d = operator.index(degree)
     except TypeError:
         raise MomriskError(
-            f"{where} must be an integer between 1 and {MAX_DEGREE} (MAX_DEGREE), got {describe(degree)}"
+            f"{where} must be an integer between 1 and {MAX_DEGREE} (MAX_DEGREE), got {show(degree)}"
         ) from None
     if not 1 <= d <= MAX_DEGREE:
         raise MomriskError(f"{where} must be between 1 and {MAX_DEGREE} (MAX_DEGREE), got {d}")
@@ -48,7 +48,7 @@ def finite_number(value: Any, where: str) -> float:
     if isinstance(value, np.ndarray) and value.ndim == 0:
         value = value[()]
     if isinstance(value, (bool, np.bool_)) or not isinstance(value, (int, float, np.integer, np.floating)):
-        raise MomriskError(f"{where} must be a number, got {describe(value)}")
+        raise MomriskError(f"{where} must be a number, got {show(value)}")
     try:
         x = float(value)
     except OverflowError:
@@ -64,19 +64,9 @@ def float_vector(value: Any, where: str) -> np.ndarray:
     try:
         c = np.array(value, dtype=np.float64)
     except (TypeError, ValueError, OverflowError):
-        raise MomriskError(f"{where} must be a 1-D array of numbers, got {describe(value)}") from None
+        raise MomriskError(f"{where} must be a 1-D array of numbers, got {show(value)}") from None
     if c.ndim != 1 or c.size == 0:
         raise MomriskError(f"{where} must be a non-empty 1-D array of numbers, got shape {c.shape}")
     if not np.all(np.isfinite(c)):
         raise MomriskError(f"{where} must be finite, got a non-finite entry")
     return c
-
-
-def describe(value: Any) -> str:
-    """A short, plain rendering of a user's value for a message: no numpy or jax reprs."""
-    if isinstance(value, (np.generic, np.ndarray)) and np.ndim(value) == 0:
-        return repr(np.asarray(value).item())
-    if isinstance(value, np.ndarray):
-        return f"an array of shape {value.shape}"
-    text = repr(value)
-    return text if len(text) <= 80 else text[:77] + "..."
