@@ -107,19 +107,9 @@ class Distribution(abc.ABC):
         """The polynomial degree up to which `gauss_rule(n)` is exact."""
         return 2 * n - 1
 
-    def rule_for_degree(self, degree: int) -> tuple[np.ndarray, np.ndarray]:
-        """The smallest rule exact for polynomials of degree `degree`."""
-        return self.gauss_rule(degree // 2 + 1)
-
     @abc.abstractmethod
     def sample(self, key: jax.Array, shape: tuple[int, ...]) -> jax.Array:
         """Independent samples of the distribution (for Monte Carlo)."""
-
-    def mean_var(self) -> tuple[float, float]:
-        """Mean and variance, from the 2-point rule (exact for degree <= 3)."""
-        x, w = self.gauss_rule(2)
-        mean = float(w @ x)
-        return mean, float(w @ (x - mean) ** 2)
 
 
 @dataclasses.dataclass(frozen=True)
