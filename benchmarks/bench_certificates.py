@@ -4,7 +4,7 @@ Run: python benchmarks/bench_certificates.py [--degrees 20,40,...] [--sos-degree
 
 For K = [lower, upper] (default Example 1's [-0.1, 0.2]) this prints two markdown
 tables of the wall time of `offline.fit_certificate` (both polynomials, p_K and
-p_Kbar, with verification and lift; no cache), each the median of 3 runs: the
+p_Kbar, with verification and lift; no cache), each the times: median (min–max) of 3 runs: the
 "lp" formulation per degree with the lifts `verify_and_lift` needed and the
 objectives int p_K, int p_Kbar; and the paper's "sos" formulation at small
 degrees, with its lifts and the largest difference of the two formulations'
@@ -17,27 +17,22 @@ from __future__ import annotations
 
 import argparse
 import os
-import statistics
 import sys
-import time
 from pathlib import Path
 
 sys.path.insert(0, str(Path(__file__).resolve().parents[1]))
 sys.path.insert(0, str(Path(__file__).parent))
-from _common import machine  # noqa: E402
+from _common import machine, timing  # noqa: E402
 
 from momrisk_jax._certificate import FORMULATION_VERSION  # noqa: E402
 from offline import fit_certificate  # noqa: E402
 
 
 def timed_fit(lower: float, upper: float, degree: int, formulation: str, repeat: int = 3):
-    """The certificate of the last run and the median wall time of `repeat` runs."""
-    times = []
-    for _ in range(repeat):
-        start = time.perf_counter()
-        cert = fit_certificate(lower, upper, degree, formulation=formulation)
-        times.append(time.perf_counter() - start)
-    return cert, statistics.median(times)
+    """The certificate of the last run and the wall time (median, range) of `repeat` runs."""
+    certs = []
+    t = timing(lambda: certs.append(fit_certificate(lower, upper, degree, formulation=formulation)), repeat=repeat)
+    return certs[-1], t
 
 
 def main(argv=None) -> None:
@@ -50,7 +45,7 @@ def main(argv=None) -> None:
     parse = lambda text: [int(d) for d in text.split(",") if d]
 
     print(machine())
-    print(f"formulation version {FORMULATION_VERSION}; K = [{args.lower}, {args.upper}]; median of 3 runs")
+    print(f"formulation version {FORMULATION_VERSION}; K = [{args.lower}, {args.upper}]; times: median (min–max) of 3 runs")
     print(f"load average at start: {', '.join(f'{x:.2f}' for x in os.getloadavg())}\n")
     print('"lp" (default formulation):\n')
     print("| d | LP time (s) | lift p_K | lift p_Kbar | int p_K | int p_Kbar |")
@@ -58,7 +53,7 @@ def main(argv=None) -> None:
     for d in parse(args.degrees):
         lp, seconds = timed_fit(args.lower, args.upper, d, "lp")
         print(
-            f"| {d} | {seconds:.2f} | {lp.lift_inside:.1e} | {lp.lift_outside:.1e} | "
+            f"| {d} | {seconds.format(digits=2)} | {lp.lift_inside:.1e} | {lp.lift_outside:.1e} | "
             f"{lp.objective_inside:.10f} | {lp.objective_outside:.10f} |",
             flush=True,
         )
@@ -70,7 +65,7 @@ def main(argv=None) -> None:
         lp, lp_seconds = timed_fit(args.lower, args.upper, d, "lp")
         diff = max(abs(lp.objective_inside - sos.objective_inside), abs(lp.objective_outside - sos.objective_outside))
         print(
-            f"| {d} | {sos_seconds:.2f} | {lp_seconds:.2f} | {sos.lift_inside:.1e} | {sos.lift_outside:.1e} | {diff:.1e} |",
+            f"| {d} | {sos_seconds.format(digits=2)} | {lp_seconds.format(digits=2)} | {sos.lift_inside:.1e} | {sos.lift_outside:.1e} | {diff:.1e} |",
             flush=True,
         )
     print(f"\nload average at end: {', '.join(f'{x:.2f}' for x in os.getloadavg())}")

@@ -41,7 +41,7 @@ import numpy as np  # noqa: E402
 import momrisk_jax as mr  # noqa: E402
 
 sys.path.insert(0, str(Path(__file__).parent))
-from _common import machine, median_time  # noqa: E402
+from _common import Timing, machine, timing  # noqa: E402
 
 ROOT = Path(__file__).resolve().parents[1]
 MC_SAMPLES = 10_000
@@ -78,20 +78,19 @@ def monte_carlo_fn(problem: mr.Problem, seed: int = 0):
     return lambda states: jax.lax.map(one, states, batch_size=MC_CHUNK)
 
 
-def time_per_state(fn, args, batch: int) -> float:
-    """Median seconds per state of `fn(*args)`, compiled and run once first."""
+def time_per_state(fn, args, batch: int) -> Timing:
+    """Seconds per state of `fn(*args)` (median and range), compiled and run once first."""
     jax.block_until_ready(fn(*args))
     t = time.perf_counter()
     jax.block_until_ready(fn(*args))
     once = time.perf_counter() - t
     # About a second of timing per entry, between 3 and 200 runs (1 when one takes > 10 s).
     repeat = 1 if once > 10.0 else int(min(200, max(3, 1.0 / max(once, 1e-6))))
-    return median_time(lambda: jax.block_until_ready(fn(*args)), repeat=repeat) / batch
+    return timing(lambda: jax.block_until_ready(fn(*args)), repeat=repeat) / batch
 
 
-def fmt(seconds: float) -> str:
-    us = seconds * 1e6
-    return f"{us:.3g}" if us < 1000 else f"{us:.0f}"
+def fmt(t: Timing) -> str:
+    return t.format(1e6)  # µs: median (min–max)
 
 
 def main(argv=None) -> None:
@@ -133,6 +132,7 @@ def main(argv=None) -> None:
                 rows.append((noise, d, n, t_value, t_grad, t_mc))
                 print(f"  {noise} d={d} batch={n}: value {fmt(t_value)} us, value+grad {fmt(t_grad)} us, MC {fmt(t_mc)} us", flush=True)
     print(f"\nload average at end: {', '.join(f'{x:.2f}' for x in os.getloadavg())}\n")
+    print("µs per state, median (min–max) over the repeats:\n")
     print("| noise | d | batch | value (µs/state) | value+grad (µs/state) | MC, 10k samples (µs/state) |")
     print("|---|---|---|---|---|---|")
     for noise, d, n, t_value, t_grad, t_mc in rows:

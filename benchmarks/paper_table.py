@@ -27,7 +27,7 @@ import numpy as np  # noqa: E402
 import momrisk_jax as mr  # noqa: E402
 
 sys.path.insert(0, str(Path(__file__).parent))
-from _common import machine, median_time  # noqa: E402
+from _common import machine, timing  # noqa: E402
 
 ROOT = Path(__file__).resolve().parents[1]
 PAPER = {
@@ -40,6 +40,7 @@ TRUTH = {"illustrative": 0.70094, "example1": 0.32324, "example2": 0.51919}
 
 def main(argv=None) -> None:
     parser = argparse.ArgumentParser(description=__doc__.splitlines()[0])
+    parser.add_argument("--degrees", default="", help="only these degrees (default: the paper's, then --extra-degrees)")
     parser.add_argument("--extra-degrees", default="100,150,200")
     parser.add_argument("--mc-samples", type=int, default=10_000_000)
     parser.add_argument("--problems", default="illustrative,example1,example2")
@@ -64,7 +65,8 @@ def main(argv=None) -> None:
         enc = mr.enclosure(poly, box)
         print(f"   enclosure [{enc[0]:.6f}, {enc[1]:.6f}] ({time.perf_counter() - t:.2f} s) vs sampled range "
               f"[{z.min():.6f}, {z.max():.6f}] of 1e6 draws")
-        for d in sorted(set(PAPER[name]) | set(extra)):
+        only = [int(d) for d in args.degrees.split(",") if d]
+        for d in only or sorted(set(PAPER[name]) | set(extra)):
             t = time.perf_counter()
             model = mr.RiskModel(problem, d, cache=cache)
             build = time.perf_counter() - t
@@ -81,23 +83,21 @@ def main(argv=None) -> None:
 
             online_fn = jax.jit(online_fn)
             jax.block_until_ready(online_fn(sc.center))
-            t = time.perf_counter()
-            jax.block_until_ready(online_fn(sc.center))
-            online = time.perf_counter() - t
-            if online < 1.0:  # repeat only where it is cheap (Example 2 at d = 200 takes minutes)
-                online = median_time(lambda: jax.block_until_ready(online_fn(sc.center)), repeat=5)
+            online = timing(lambda: jax.block_until_ready(online_fn(sc.center)), repeat=1)
+            if online.median < 1.0:  # repeat only where it is cheap (Example 2 at d = 200 takes minutes)
+                online = timing(lambda: jax.block_until_ready(online_fn(sc.center)), repeat=5)
             alo, ahi = (float(b) for b in mr.RiskModel(auto, d, cache=cache).bounds())
             paper = PAPER[name].get(d)
             rows.append(
                 (name, d, f"[{lo:.3f}, {hi:.3f}]", f"[{alo:.3f}, {ahi:.3f}]",
                  "" if paper is None else f"[{paper[0]}, {paper[1]}]",
                  f"{cert.solve_seconds:.2f}", f"{max(cert.lift_inside, cert.lift_outside):.1e}",
-                 f"{build:.2f}", f"{online * 1e3:.2f}", f"{mc:.4f} ± {se:.4f}")
+                 f"{build:.2f}", online.format(1e3), f"{mc:.4f} ± {se:.4f}")
             )
             print("  ", rows[-1], flush=True)
     print()
     head = ("problem", "d", "bounds (scaling none)", "bounds (auto)", "paper", "solve s (2 LPs)",
-            "max lift", "build s", "online ms (moments + bounds)", "Monte Carlo")
+            "max lift", "build s", "online ms (moments + bounds; median (min–max) of 5)", "Monte Carlo")
     print("| " + " | ".join(head) + " |")
     print("|" + "|".join("---" for _ in head) + "|")
     for r in rows:
