@@ -31,7 +31,7 @@ sys.path.insert(0, str(Path(__file__).parent))
 from _common import Timing, load, machine, table, timing  # noqa: E402
 
 import momrisk_jax as mr  # noqa: E402
-from offline._multivariate import fit_multivariate  # noqa: E402
+from offline import fit_multivariate  # noqa: E402
 
 ROOT = Path(__file__).resolve().parents[1]
 TRUTH = {"example1": 0.32324, "example2": 0.51919}
@@ -53,6 +53,7 @@ def multivariate_rows(name: str, degrees: list[int], objective: str, repeat: int
         r = results[-1]
         t_u = Timing.of([x.inside.seconds for x in results])
         t_l = Timing.of([x.outside.seconds for x in results])
+        cpu = f"{Timing.of([x.inside.cpu_seconds for x in results]).median:.3g} / {Timing.of([x.outside.cpu_seconds for x in results]).median:.3g}"
         paper = PAPER_MULTI[name].get(d, "")
         paper_text = "out of memory" if d in PAPER_MULTI[name] and paper is None else (
             f"[{paper[0]}, {paper[1]}] in {paper[3]} s / {paper[2]} s" if paper else "")
@@ -60,7 +61,7 @@ def multivariate_rows(name: str, degrees: list[int], objective: str, repeat: int
         sampled = min(r.inside.sampled_set_min, r.outside.sampled_set_min)
         valid = "yes" if r.lower <= TRUTH[name] <= r.upper else "NO"
         rows.append((name, f"multivariate ({objective})", d, f"[{r.lower:.4f}, {r.upper:.4f}]", valid, paper_text,
-                     t_u.format(), t_l.format(), f"{lift:.1e}", f"{sampled:.1e}", r.inside.largest_gram))
+                     t_u.format(), t_l.format(), cpu, f"{lift:.1e}", f"{sampled:.1e}", r.inside.largest_gram))
         print("  ", rows[-1], f"(total {t.median:.1f} s)", flush=True)
     return rows
 
@@ -77,7 +78,7 @@ def univariate_rows(name: str) -> list[tuple]:
         cert = model.certificates[0]
         valid = "yes" if lo <= TRUTH[name] <= hi else "NO"
         rows.append((name, f"univariate (this library, scaling {scaling})", d, f"[{lo:.4f}, {hi:.4f}]", valid,
-                     f"[{pl}, {pu}] in {tu} s / {tl} s", f"{cert.solve_seconds:.2f} (both LPs)", "",
+                     f"[{pl}, {pu}] in {tu} s / {tl} s", f"{cert.solve_seconds:.2f} (both LPs)", "", "",
                      f"{max(cert.lift_inside, cert.lift_outside):.1e}", "", ""))
         print("  ", rows[-1], flush=True)
     return rows
@@ -101,7 +102,7 @@ def main(argv=None) -> None:
             rows += univariate_rows(name)
     print(f"\nload average at end: {load()}\n")
     head = ("problem", "method", "d", "bounds [lower, upper]", "brackets truth", "paper [p_l, p_u] in t_u / t_l",
-            "t_u s", "t_l s", "lift", "sampled min p - 1 on set", "largest Gram")
+            "t_u s", "t_l s", "CPU s (u / l)", "lift", "sampled min p - 1 on set", "largest Gram")
     print(table(head, rows))
     print(f"\nTruth (tests/test_paper.py): Example 1 {TRUTH['example1']}, Example 2 {TRUTH['example2']}.")
 

@@ -73,7 +73,9 @@ from momrisk_jax._problem import Problem
 
 _EPS = np.finfo(np.float64).eps
 OBJECTIVES = ("lebesgue", "expectation")
-_CLARABEL = {"tol_gap_abs": 1e-9, "tol_gap_rel": 1e-9, "tol_feas": 1e-9, "max_iter": 300}
+# faer's supernodal LDL: the KKT system holds a dense block of size m(m+1)/2 per Gram
+# matrix, on which it is several times faster than the default QDLDL.
+_CLARABEL = {"tol_gap_abs": 1e-9, "tol_gap_rel": 1e-9, "tol_feas": 1e-9, "max_iter": 300, "direct_solve_method": "faer"}
 _OPTIONS = {"CLARABEL": _CLARABEL}
 # Relative widening of K's generators (see the module docstring).
 _WIDEN = 1e-12
@@ -88,7 +90,8 @@ class Indicator:
     (added to the constant term), `box_violation` (rigorous, Bernstein and Putinar:
     the smaller), `set_violation` (rigorous, Putinar), `sampled_set_min` (sampled
     $\\min p - 1$ on the set before the lift; informational), `objective` (the
-    solver's), `seconds` (build + solve wall time), `solver_seconds` (Clarabel's own),
+    solver's), `seconds` (build + solve wall time), `cpu_seconds` (the same in process CPU
+    time, all threads: on a shared machine the steadier number), `solver_seconds` (the solver's own),
     `largest_gram` (the size of the largest Gram matrix).
     """
 
@@ -100,6 +103,7 @@ class Indicator:
     sampled_set_min: float
     objective: float
     seconds: float
+    cpu_seconds: float
     solver_seconds: float
     largest_gram: int
 
@@ -401,7 +405,7 @@ class _Identity:
 
 def _solve(setup: _Setup, pieces: list[list[tuple[dict, int, float]]], objective: str, solver: str):
     """min objective(p) s.t. p >= 0 on B and p >= 1 on each piece; returns raw p and stats."""
-    start = time.perf_counter()
+    start, cpu = time.perf_counter(), time.process_time()
     box = [(g, 2, 1.0) for g in setup.box_gens]
     nonneg = _Identity(setup, box, 0.0)
     ones = [_Identity(setup, box + piece, 1.0) for piece in pieces]
@@ -418,10 +422,10 @@ def _solve(setup: _Setup, pieces: list[list[tuple[dict, int, float]]], objective
         raise SolverError(f"the {solver} solve of the multivariate SOS program failed: {e}") from None
     if prob.status not in (cp.OPTIMAL, cp.OPTIMAL_INACCURATE):
         raise SolverError(f"the {solver} solve of the multivariate SOS program ended with status {prob.status!r}")
-    seconds = time.perf_counter() - start
+    seconds, cpu = time.perf_counter() - start, time.process_time() - cpu
     solver_seconds = float(prob.solver_stats.solve_time or float("nan"))
     grams = max(m for ident in [nonneg, *ones] for *_, m in ident.terms)
-    return np.asarray(p.value, dtype=np.float64), nonneg, ones, float(prob.value), seconds, solver_seconds, grams
+    return np.asarray(p.value, dtype=np.float64), nonneg, ones, float(prob.value), (seconds, cpu, solver_seconds), grams
 
 
 def _in_piece(setup: _Setup, tests: list[tuple[str, int]], x: dict) -> np.ndarray:
@@ -443,9 +447,9 @@ def _indicator(setup: _Setup, set_pieces: list[_Piece], objective: str, solver: 
     basis = setup.basis
     n_coef = len(basis.exps)
     if not set_pieces:  # the set is empty: p = 0 is optimal
-        return Indicator(np.zeros(n_coef), 0.0, 0.0, 0.0, 0.0, math.inf, 0.0, 0.0, 0.0, 0)
+        return Indicator(np.zeros(n_coef), 0.0, 0.0, 0.0, 0.0, math.inf, 0.0, 0.0, 0.0, 0.0, 0)
     pieces = [gens for gens, _ in set_pieces]
-    raw, nonneg, ones, objective_value, seconds, solver_seconds, grams = _solve(setup, pieces, objective, solver)
+    raw, nonneg, ones, objective_value, times, grams = _solve(setup, pieces, objective, solver)
     # p >= 0 on the box: Bernstein on the monomial form, or the Putinar identity.
     mono, conv_margin = _cheb_to_monomial(raw, basis.exps, setup.names)
     if mono.variables:
@@ -470,7 +474,7 @@ def _indicator(setup: _Setup, set_pieces: list[_Piece], objective: str, solver: 
             sampled = min(sampled, float(vals[keep].min() - 1.0))
     w = setup.weights["expectation"]
     expectation = float(w @ coeffs) + 8.0 * n_coef * _EPS * float(np.abs(w) @ np.abs(coeffs))
-    return Indicator(coeffs, expectation, lift, box_violation, set_violation, sampled, objective_value, seconds, solver_seconds, grams)
+    return Indicator(coeffs, expectation, lift, box_violation, set_violation, sampled, objective_value, *times, grams)
 
 
 def fit_multivariate(

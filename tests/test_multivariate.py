@@ -8,7 +8,7 @@ import scipy.special
 from numpy.polynomial import chebyshev as C
 
 import momrisk_jax as mr
-from offline._multivariate import fit_multivariate
+from offline import fit_multivariate
 from tests.test_paper import true_risk_example1
 
 DISK = """
