@@ -66,7 +66,7 @@ import numpy as np
 import scipy.sparse as sp
 from numpy.polynomial import chebyshev as C
 
-from momrisk_jax._enclosure import enclosure
+from momrisk_jax._enclosure import _along, enclosure
 from momrisk_jax._errors import MomriskError, SolverError
 from momrisk_jax._polynomial import Polynomial
 from momrisk_jax._problem import Problem
@@ -222,7 +222,7 @@ def _to_chebyshev(poly: Polynomial, names: tuple[str, ...], center, half) -> dic
             full[j] = e
         dense[tuple(full)] += coeff
     for axis, size in enumerate(dense.shape):
-        dense = _along(_change_basis(size - 1, C.poly2cheb), dense, axis)
+        dense = _along(dense, _change_basis(size - 1, C.poly2cheb), axis)
     return {tuple(int(i) for i in ix): float(c) for ix, c in np.ndenumerate(dense) if c != 0.0}
 
 
@@ -233,10 +233,6 @@ def _change_basis(d: int, convert) -> np.ndarray:
         col = convert(np.eye(d + 1)[k])
         out[: len(col), k] = col
     return out
-
-
-def _along(matrix: np.ndarray, tensor: np.ndarray, axis: int) -> np.ndarray:
-    return np.moveaxis(np.tensordot(matrix, tensor, axes=([1], [axis])), 0, axis)
 
 
 def _evaluate(coeffs: np.ndarray, exps: np.ndarray, t: np.ndarray, chunk: int = 4096) -> np.ndarray:
@@ -260,7 +256,7 @@ def _cheb_to_monomial(coeffs: np.ndarray, exps: np.ndarray, names: tuple[str, ..
     absdense = np.abs(dense)
     conv = _change_basis(d, C.cheb2poly)
     for axis in range(dense.ndim):
-        dense, absdense = _along(conv, dense, axis), _along(np.abs(conv), absdense, axis)
+        dense, absdense = _along(dense, conv, axis), _along(absdense, np.abs(conv), axis)
     # Each pass adds at most (d + 2) eps relative to the absolute sums; |t^J| <= 1 on the box.
     margin = 2.0 * dense.ndim * (d + 2) * _EPS * float(absdense.sum())
     nz = np.argwhere(dense != 0.0)
