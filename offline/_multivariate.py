@@ -365,8 +365,10 @@ class _Identity:
             k = (d - deg) // 2
             if k < 0:
                 continue
-            a, m = _gram_map(basis, k, basis if deg == 0 else _Basis(basis.n, 2 * k))
-            mult = None if deg == 0 else _multiply_map(g, _Basis(basis.n, 2 * k), basis)
+            # g = 1: v^T Q v straight into p's basis; else into degree 2k, then times g.
+            inner = basis if deg == 0 else _Basis(basis.n, 2 * k)
+            a, m = _gram_map(basis, k, inner)
+            mult = None if deg == 0 else _multiply_map(g, inner, basis)
             q = cp.Variable((m, m), PSD=True)
             self.terms.append((a, mult, q, gmax, m))
 
