@@ -113,7 +113,10 @@ def test_atlas_bounds_are_differentiable_and_batch(models):
         assert min(abs(fd - g[i]) for fd in sides) <= 1e-4 * max(1.0, abs(g[i])), (g[i], sides)
     states = np.stack([np.linspace(0.2, 0.45, 8), np.zeros(8)], axis=1)
     batch = jax.vmap(lambda st: atlas.bounds(st))(states)
-    np.testing.assert_allclose(batch.upper, [float(upper(st)) for st in states], rtol=0, atol=1e-14)
+    # Batched and single evaluations round differently; members' large coefficients make
+    # that visible, but never beyond the rounding margin each bound carries.
+    margin = float(atlas.row_margins.max())
+    np.testing.assert_allclose(batch.upper, [float(upper(st)) for st in states], rtol=0, atol=margin)
 
 
 def test_a_problem_without_state_gets_its_sharp_certificate():
