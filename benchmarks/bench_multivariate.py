@@ -73,9 +73,11 @@ def univariate_rows(name: str) -> list[tuple]:
     rows = []
     for scaling in ("none", "auto"):
         cache = mr.CertificateCache(tempfile.mkdtemp(prefix="momrisk-bench-"))
-        model = mr.RiskModel(dataclasses.replace(problem, scaling=scaling), d, cache=cache, method="paper")
-        lo, hi = (float(b) for b in model.bounds())
-        cert = model.certificates[0]
+        staged = mr.scale(dataclasses.replace(problem, scaling=scaling))
+        built = mr.plan(staged, mr.certify(staged, d, cache=cache, method="paper"), d)
+        model = mr.RiskModel(built)
+        lo, hi = float(model.lower()), float(model.upper())
+        cert = built.certificates[0]
         valid = "yes" if lo <= TRUTH[name] <= hi else "NO"
         rows.append((name, f"univariate (this library, scaling {scaling})", d, f"[{lo:.4f}, {hi:.4f}]", valid,
                      f"[{pl}, {pu}] in {tu} s / {tl} s", f"{cert.solve_seconds:.2f} (both LPs)", "", "",

@@ -68,6 +68,7 @@ from numpy.polynomial import chebyshev as C
 
 from .._enclosure import _along, enclosure
 from .._errors import MomriskError, SolverError
+from .._moments import rule_for
 from .._polynomial import Polynomial
 from .._problem import Problem
 
@@ -297,9 +298,9 @@ def _check(problem, degree, objective, solver) -> tuple[int, str, str]:
     return int(degree), objective, solver.upper()
 
 
-def _univariate_moments(dist, center: float, half: float, d: int) -> np.ndarray:
+def _univariate_moments(name: str, dist, center: float, half: float, d: int) -> np.ndarray:
     """$E[T_k(t)]$, $k = 0..d$, for $t = (x - c)/h$, exact by the distribution's Gauss rule."""
-    x, w = dist.rule_for_degree(d)
+    x, w = rule_for(dist, d, name)
     t = np.clip((np.asarray(x) - center) / half, -1.0, 1.0)
     return np.asarray(w) @ C.chebvander(t, d)
 
@@ -312,7 +313,7 @@ def _setup(problem: Problem, d: int) -> _Setup:
     if not (half > 0).all():
         raise MomriskError("variables: the multivariate baseline needs every support to be an interval of positive length")
     basis = _Basis(len(names), d)
-    moments = [_univariate_moments(problem.variables[v], c, h, d) for v, c, h in zip(names, center, half)]
+    moments = [_univariate_moments(v, problem.variables[v], c, h, d) for v, c, h in zip(names, center, half)]
     ks = np.arange(d + 1)
     lebesgue = np.where(ks % 2 == 0, 1.0 / (1.0 - np.where(ks % 2 == 0, ks, 0).astype(float) ** 2), 0.0)
     weights = {
