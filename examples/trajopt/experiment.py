@@ -156,6 +156,7 @@ def run(config: Config, out_dir: str | os.PathLike, *, verbose: bool = True) -> 
         scenario,
         {"momrisk plan": summary["momrisk_per_step"], "risk-unaware warm start": summary["warm_start"]["per_step"]},
         os.path.join(out_dir, "risk_per_step.png"),
+        mc_samples=summary["mc_samples"],
     )
     summary["total_wall_s"] = time.perf_counter() - started
     with open(os.path.join(out_dir, "summary.json"), "w") as f:
