@@ -1,53 +1,30 @@
 """The certificate atlas in the model: valid against independent truths, never looser than the paper's.
 
 References: scipy quadrature of a disk obstacle's hit probability (CDF differences in
-one coordinate, quadrature over the other and the radius), closed forms for a 1-D
-problem, dense numpy evaluation of every member, central finite differences.
+one coordinate, quadrature over the other and the radius: `benchmarks/bench_tightness.py`'s
+`truth`, which never calls the library), closed forms for a 1-D problem, dense numpy
+evaluation of every member, central and one-sided finite differences.
 """
 
-import math
 
 import jax
 import jax.numpy as jnp
 import numpy as np
 import pytest
-import scipy.integrate
 import scipy.stats
 from numpy.polynomial import chebyshev as C
 
 import momrisk_jax as mr
+from benchmarks.bench_tightness import disk_problem
+from benchmarks.bench_tightness import truth as disk_truth
 
 D = 14
-R = (0.25, 0.35)
-SIGMA = 0.04
 EPS = np.finfo(np.float64).eps
 
 
 def disk(noise):
-    w = mr.uniform(-0.1, 0.1) if noise == "uniform" else mr.truncated_normal(0.0, SIGMA, -3 * SIGMA, 3 * SIGMA)
-    return mr.Problem(
-        variables={"x1": w, "x2": w, "r": mr.uniform(*R)},
-        constraints=(mr.Constraint(mr.parse_polynomial("x1^2 + x2^2 - r^2"), -1.0, 0.0),),
-        state=mr.StateSpec(("x1", "x2"), np.array([-1.0, -1.0]), np.array([1.0, 1.0])),
-    )
-
-
-def disk_truth(noise, s):
-    law = scipy.stats.uniform(-0.1, 0.2) if noise == "uniform" else scipy.stats.truncnorm(-3.0, 3.0, scale=SIGMA)
-    lo, hi = law.support()
-
-    def given_r(r):
-        def inner(w1):
-            x1 = s[0] + w1
-            if abs(x1) >= r:
-                return 0.0
-            h = math.sqrt(r * r - x1 * x1)
-            return law.pdf(w1) * max(law.cdf(h - s[1]) - law.cdf(-h - s[1]), 0.0)
-
-        a, b = max(lo, -r - s[0]), min(hi, r - s[0])
-        return 0.0 if a >= b else scipy.integrate.quad(inner, a, b, epsabs=0, epsrel=1e-10, limit=200)[0]
-
-    return scipy.integrate.quad(given_r, *R, epsabs=0, epsrel=1e-9, limit=100)[0] / (R[1] - R[0])
+    """The benchmark's disk of uncertain radius with this position noise (``uniform`` or ``truncnorm``)."""
+    return disk_problem(noise)[0]
 
 
 def small_atlas(problem):
