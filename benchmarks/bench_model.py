@@ -99,7 +99,7 @@ def main(argv=None) -> None:
     parser.add_argument("--degrees", default="20,40,88")
     parser.add_argument("--batches", default="1,100,10000")
     parser.add_argument("--noise", default="uniform,gaussian")
-    parser.add_argument("--method", default="atlas", choices=("atlas", "paper"), help="certificates (default atlas)")
+    parser.add_argument("--method", default="paper", choices=("paper", "atlas"), help="certificates (default paper)")
     args = parser.parse_args(argv)
     degrees = [int(d) for d in args.degrees.split(",")]
     batches = [int(b) for b in args.batches.split(",")]

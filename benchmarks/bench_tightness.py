@@ -15,7 +15,7 @@ Truths are independent of the library: given r and w1, the hit set in w2 is an
 interval, so the risk is a 1-D scipy quadrature of CDF differences over w1 and then
 over r (uniform and truncated normal); for the untruncated Gaussian belief it is
 the noncentral chi-square CDF averaged over r. For each state: the truth, the upper
-bound of the paper's certificate (method="paper"), of the atlas (the default), and
+bound of the paper's certificate (the default), of the atlas (method="atlas"), and
 the sharp degree-d bound for that state's own moment vector (an LP solved here,
 verified; the best any degree-d certificate can do, before the local support).
 Ratios upper / truth are summarised per risk band; below 1e-6 the bounds themselves
@@ -129,7 +129,7 @@ def main(argv=None) -> None:
         t_paper = time.perf_counter() - t
         t = time.perf_counter()
         scaling = mr.scale(problem, **kwargs)
-        built = mr.plan(scaling, mr.certify(scaling, d, cache=cache), d)
+        built = mr.plan(scaling, mr.certify(scaling, d, cache=cache, method="atlas"), d)
         atlas = mr.RiskModel(built)
         t_atlas = time.perf_counter() - t
         L = np.diag([SIGMA, SIGMA]) if noise == "belief" else None

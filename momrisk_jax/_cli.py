@@ -261,8 +261,8 @@ def _parser() -> argparse.ArgumentParser:
     bounds.add_argument(
         "--method",
         choices=("atlas", "paper", "sharp"),
-        default="atlas",
-        help="certificates: atlas (default), the paper's alone, or sharp (an LP for this problem's own moments)",
+        default="paper",
+        help="certificates: the paper's (default), an atlas, or sharp (an LP for this problem's own moments)",
     )
     bounds.set_defaults(run=_run_bounds)
 

@@ -58,14 +58,14 @@ from ._validation import EPS, check_degree
 # --- stage 2: certificates ------------------------------------------------------------
 
 
-METHODS = ("atlas", "paper")
+METHODS = ("paper", "atlas")
 
 
 def certify(
     scaling: ProblemScaling,
     degree: int,
     *,
-    method: str = "atlas",
+    method: str = "paper",
     references: np.ndarray | None = None,
     cache: CertificateCache | None | bool = None,
     solve: bool | Solver = True,
@@ -76,9 +76,11 @@ def certify(
 
     - `scaling`: the result of `scale`.
     - `degree`: the certificates' degree $d$.
-    - `method`: `"atlas"` (default): the paper's certificate and one per reference
-      law of $z$, the bound the least of them (`Atlas`); `"paper"`: the paper's
-      certificate alone. Several constraints use the paper's.
+    - `method`: `"paper"` (default): the paper's certificate alone; `"atlas"`: the
+      paper's certificate and one per reference law of $z$, the bound the least of
+      them (`Atlas`): far tighter at low risk, but slower to fit and, for a state
+      model, several times slower online (its expansion needs higher orders).
+      Several constraints use the paper's.
     - `references`: the atlas's reference moments, `(M, d + 1)`; by default the
       laws that matter for this model (`model_references`).
     - `cache`, `solve`: as for `get_certificate`.
@@ -415,7 +417,7 @@ class RiskModel(eqx.Module):
         gaussian_tail: bool = False,
         orders: Sequence[int] | None = None,
         local_support: bool = True,
-        method: str = "atlas",
+        method: str = "paper",
         selection: int = 4,
     ):
         r"""**Arguments:**
@@ -431,7 +433,7 @@ class RiskModel(eqx.Module):
         - `orders`: the online expansion's orders (see `plan`); `like.orders` of
           another model gives this one the same structure.
         - `local_support`: see `plan` (default on).
-        - `method`: `"atlas"` (default) or `"paper"`, see `certify`.
+        - `method`: `"paper"` (default) or `"atlas"`, see `certify`.
         - `selection`: with an atlas, how many members (besides the paper's) are
           evaluated at each state: those whose reference laws are nearest the law of
           $z$ there (mean and spread, from $E[T_1(z)]$ and $E[T_2(z)]$). Every member
@@ -440,7 +442,7 @@ class RiskModel(eqx.Module):
         check_x64()
         if isinstance(problem, ModelPlan):
             if (degree is not None or sqrt_cov_bound is not None or gaussian_tail or orders is not None
-                    or not local_support or method != "atlas"):
+                    or not local_support or method != "paper"):
                 raise MomriskError(
                     "RiskModel(plan): the plan fixes degree, sqrt_cov_bound, gaussian_tail, orders, local_support "
                     "and method"

@@ -31,7 +31,7 @@ def small_atlas(problem):
     """The model with a few members of the default family (the benchmark measures all of it)."""
     scaling = mr.scale(problem)
     refs = mr.default_references(*scaling.scalings[0].interval, D, widths=(0.03, 0.1), beta_widths=(0.05,), offsets=(1.28, 3.09, 4.75))
-    atlases = mr.certify(scaling, D, references=refs)
+    atlases = mr.certify(scaling, D, method="atlas", references=refs)
     return mr.RiskModel(mr.plan(scaling, atlases, D)), atlases
 
 
@@ -100,7 +100,7 @@ def test_a_problem_without_state_gets_its_sharp_certificate():
     # x ~ Beta(2, 5) on [0, 1], K = [0.6, 0.7]: the truth is a Beta CDF difference.
     problem = mr.Problem(variables={"x": mr.beta(2.0, 5.0)}, constraints=(mr.Constraint(mr.parse_polynomial("x"), 0.6, 0.7),))
     truth = scipy.stats.beta(2.0, 5.0).cdf(0.7) - scipy.stats.beta(2.0, 5.0).cdf(0.6)
-    atlas, paper = mr.RiskModel(problem, 12), mr.RiskModel(problem, 12, method="paper")
+    atlas, paper = mr.RiskModel(problem, 12, method="atlas"), mr.RiskModel(problem, 12)
     assert atlas.members == 2  # the paper's and the sharp one for this law
     lower, upper = float(atlas.lower()), float(atlas.upper())
     assert lower - 1e-12 <= truth <= upper + 1e-12

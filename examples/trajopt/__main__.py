@@ -18,7 +18,7 @@ def main(argv=None) -> None:
     parser.add_argument("--quick", action="store_true", help="a small instance (20 steps, one window, the paper's certificates)")
     parser.add_argument("--mc-samples", type=int, help="Monte Carlo runs per trajectory (default 100000)")
     parser.add_argument("--degree", type=int, help="certificate degree (default 20)")
-    parser.add_argument("--method", choices=("atlas", "paper"), help="momrisk's certificates (default atlas, quick paper)")
+    parser.add_argument("--method", choices=("atlas", "paper"), help="momrisk's certificates (default paper)")
     args = parser.parse_args(argv)
     config = Config.quick() if args.quick else Config.full()
     overrides = {"mc_samples": args.mc_samples, "degree": args.degree, "method": args.method}

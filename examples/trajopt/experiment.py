@@ -43,7 +43,7 @@ class Config:
     sampled_draws: int = 1000
     maxiter: int = 200
     seed: int = 0
-    method: str = "atlas"
+    method: str = "paper"
 
     @classmethod
     def full(cls) -> "Config":
@@ -51,8 +51,7 @@ class Config:
 
     @classmethod
     def quick(cls) -> "Config":
-        # The paper's certificates: an atlas takes a minute or two to fit per obstacle.
-        return cls(steps=20, degree=20, windows=1, method="paper")
+        return cls(steps=20, degree=20, windows=1)
 
 
 def _method(name: str, scenario: Scenario, config: Config) -> RiskMethod:

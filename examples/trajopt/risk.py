@@ -166,7 +166,7 @@ def _noise_radius(sigmas: float, lmax: np.ndarray) -> np.ndarray:
 
 
 def momrisk_models(
-    scenario: Scenario, window: tuple[int, int], width: float = 0.3, method: str = "atlas"
+    scenario: Scenario, window: tuple[int, int], width: float = 0.3, method: str = "paper"
 ) -> tuple[mr.RiskModel, ...]:
     """One `RiskModel` per obstacle for the steps of `window`.
 
@@ -190,10 +190,10 @@ def momrisk_models(
     return tuple(models)
 
 
-def momrisk_method(scenario: Scenario, n_windows: int = 3, width: float = 0.3, method: str = "atlas") -> RiskMethod:
+def momrisk_method(scenario: Scenario, n_windows: int = 3, width: float = 0.3, method: str = "paper") -> RiskMethod:
     """The certified chance constraint: `RiskModel.bounds(s, sqrt_cov=L)` per obstacle and window.
 
-    `method`: the models' certificates, `"atlas"` (the library's default) or `"paper"`.
+    `method`: the models' certificates, `"paper"` (the library's default) or `"atlas"`.
     """
     spans = windows(scenario.steps, n_windows)
     models = [momrisk_models(scenario, span, width, method) for span in spans]
