@@ -37,6 +37,9 @@ from ._validation import EPS
 BLEND = 0.1
 
 
+_SYMBOL_PREFIXES = ("_shift_", "_loading_")
+
+
 def _shift_name(v: str) -> str:
     return f"_shift_{v}"
 
@@ -98,10 +101,10 @@ def local_support(
     **Returns:** a `LocalSupport`.
     """
     names = set(poly.variables) | {b for bs in (mixing or {}).values() for b in bs}
-    for v in state_variables:
-        for taken in (_shift_name(v),):
-            if taken in names:
-                raise MomriskError(f"variables: the name {taken!r} is reserved by momrisk-jax; rename it")
+    # The symbols for s and L are told apart from the box variables by their prefix
+    # (`symbolic` below), so no variable of the problem may carry it.
+    for taken in sorted(n for n in names if n.startswith(_SYMBOL_PREFIXES)):
+        raise MomriskError(f"variables: names starting with {_SYMBOL_PREFIXES} are reserved by momrisk-jax; rename {taken!r}")
     index = {v: i for i, v in enumerate(state_variables)}
     subs = {}
     for v in state_variables:
@@ -116,7 +119,7 @@ def local_support(
                 noise = noise + Polynomial.variable(_loading_name(index[v], index[b])) * Polynomial.variable(b)
             subs[v] = s + noise
     q = poly.substitute(subs)
-    symbolic = lambda name: name.startswith("_shift_") or name.startswith("_loading_")
+    symbolic = lambda name: name.startswith(_SYMBOL_PREFIXES)
     box_vars = [v for v in q.variables if not symbolic(v)]
     degrees = [q.degree_in(v) for v in box_vars]
     # Group q's terms by their exponents in the box variables.

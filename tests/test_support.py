@@ -127,3 +127,12 @@ def test_without_local_support_the_certificate_floor_remains(problem):
     plain = mr.RiskModel(problem, D, local_support=False, method="paper")
     assert plain.supports is None
     assert float(plain.upper(np.array([0.0, -0.8]))) > 0.0
+
+
+def test_reserved_symbol_names_are_refused():
+    # The support's symbols for s and L are told apart by prefix: a user variable with it
+    # would be mistaken for one, so it is refused with the name.
+    poly = mr.parse_polynomial("x^2 + _loading_0_0")
+    box = {"x": (-0.1, 0.1), "_loading_0_0": (0.0, 1.0)}
+    with pytest.raises(mr.MomriskError, match="_loading_0_0"):
+        mr.local_support(poly, box, ("x",))
