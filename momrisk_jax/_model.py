@@ -371,7 +371,54 @@ class _Joint(eqx.Module):
     outside: Float[Array, "l d+1"]
 
 
-class RiskModel(eqx.Module):
+class _Bounded(eqx.Module):
+    # What every model offers on top of its `bounds`: one copy for RiskModel and TiledModel.
+
+    def bounds(self, state=None, sqrt_cov=None, *, throw: bool = False) -> Bounds:
+        raise NotImplementedError
+
+    # `jax.jit(model.bounds)` hashes the bound method, and with it the model: by
+    # identity, as for any closure (its arrays are then constants of that program).
+    # Passing the model as an argument instead shares one compilation between models.
+    def __hash__(self) -> int:
+        return id(self)
+
+    def __eq__(self, other) -> bool:
+        return self is other
+
+    def upper(self, state: ArrayLike | None = None, sqrt_cov: ArrayLike | None = None) -> Float[Array, ""]:
+        """The certified upper bound alone (what a chance constraint needs); 1 out of range."""
+        return self.bounds(state, sqrt_cov).upper
+
+    def lower(self, state: ArrayLike | None = None, sqrt_cov: ArrayLike | None = None) -> Float[Array, ""]:
+        """The certified lower bound alone; 0 out of range."""
+        return self.bounds(state, sqrt_cov).lower
+
+    def batch_bounds(
+        self, states: ArrayLike, sqrt_covs: ArrayLike | None = None, *, chunk_size: int = 4096
+    ) -> Bounds:
+        """`bounds` over a batch of states (and L's), `chunk_size` at a time.
+
+        `jax.vmap` over the whole batch at once holds every state's quadrature in
+        memory together; this maps over chunks (`jax.lax.map(..., batch_size=)`) so a
+        batch of any length runs in bounded memory. Same numbers as `vmap`.
+
+        **Arguments:**
+
+        - `states`: shape `(batch, n_state)`.
+        - `sqrt_covs`: shape `(batch, n_state, n_state)` for a mixed-noise model.
+        - `chunk_size`: states evaluated together.
+
+        **Returns:** a `Bounds` whose fields have shape `(batch,)`.
+        """
+        states = jnp.asarray(states, dtype=jnp.float64)
+        if sqrt_covs is None:
+            return jax.lax.map(lambda s: self.bounds(s), states, batch_size=chunk_size)
+        return jax.lax.map(lambda a: self.bounds(*a), (states, jnp.asarray(sqrt_covs)), batch_size=chunk_size)
+
+
+
+class RiskModel(_Bounded):
     r"""Certified bounds on $P(l_j \le P_j(x, q) \le u_j \ \forall j)$ as JAX functions of the state.
 
     An `equinox.Module`: arrays are leaves and the structure (degree, state names,
@@ -501,15 +548,6 @@ class RiskModel(eqx.Module):
                 f64(np.stack([c.outside for c in certs])),
             )
 
-    # `jax.jit(model.bounds)` hashes the bound method, and with it the model: by
-    # identity, as for any closure (its arrays are then constants of that program).
-    # Passing the model as an argument instead shares one compilation between models.
-    def __hash__(self) -> int:
-        return id(self)
-
-    def __eq__(self, other) -> bool:
-        return self is other
-
     @classmethod
     def from_toml(cls, path, degree: int | None = None, **kwargs) -> "RiskModel":
         """Load a problem file (see the README for the format) and build its model."""
@@ -521,48 +559,6 @@ class RiskModel(eqx.Module):
         return None if self.expectation is None else self.expectation.orders
 
     # -- the pure functions -------------------------------------------------------
-    def _inputs(self, state, sqrt_cov):
-        """Shifts and mixing coefficients, clipped into range, and the `RESULTS` of the check.
-
-        Wrong shapes and missing arguments are static: they raise here, at trace time.
-        Values are data: out of range, they are clipped (so all numbers stay finite)
-        and reported.
-        """
-        names = list(self.state_variables)
-        if sqrt_cov is not None and self.sqrt_cov_bound is None:
-            raise MomriskError("sqrt_cov: build the model with sqrt_cov_bound= to use a square-root covariance")
-        result = RESULTS.successful
-        if not names:
-            if state is not None:
-                raise MomriskError("state: this model has no [state] table, so it takes no state; pass None")
-            return None, None, {}, {}, result
-        if state is None:
-            raise MomriskError(f"state: this model takes a state; pass an array of shape ({len(names)},) for {names}")
-        s = jnp.asarray(state)
-        if s.shape != (len(names),):
-            raise MomriskError(f"state must have shape ({len(names)},) for {names}, got {s.shape}")
-        s = s.astype(jnp.float64)
-        lo, hi = self.workspace_low, self.workspace_high
-        inside = jnp.all((s >= lo) & (s <= hi))
-        s = _clip(s, lo, hi)
-        shifts = dict(zip(names, s))
-        loadings, L = {}, None
-        if self.sqrt_cov_bound is not None:
-            n = len(names)
-            if sqrt_cov is None:
-                raise MomriskError(f"sqrt_cov: this model mixes the state noise; pass an ({n}, {n}) L")
-            L = jnp.asarray(sqrt_cov)
-            if L.shape != (n, n):
-                raise MomriskError(f"sqrt_cov must have shape ({n}, {n}), got {L.shape}")
-            L = L.astype(jnp.float64)
-            b = self.sqrt_cov_bound
-            below = jnp.all(jnp.abs(L) <= b)
-            L = _clip(L, -b, b)
-            loadings = {v: L[i, np.asarray(self.mixing[i], dtype=int)] for i, v in enumerate(names)}
-            result = RESULTS.where(below, result, RESULTS.sqrt_cov_above_bound)
-        result = RESULTS.where(inside, result, RESULTS.state_outside_workspace)
-        return s, L, shifts, loadings, result
-
     def _raw_bounds(self, shifts, loadings) -> tuple[Array, Array]:
         if self.constant is not None:
             v = jnp.asarray(self.constant, dtype=jnp.float64)
@@ -621,55 +617,76 @@ class RiskModel(eqx.Module):
         workspace boundary the derivative is the one-sided one from inside.
         """
         check_x64()
-        s, L, shifts, loadings, result = self._inputs(state, sqrt_cov)
+        s, L, shifts, loadings, result = _inputs(self, state, sqrt_cov)
         lower, upper = self._raw_bounds(shifts, loadings)
-        lower, upper = jnp.clip(lower, 0.0, 1.0), jnp.clip(upper, 0.0, 1.0)
-        if self.supports is not None:
-            # Where K misses the range P can take at this state the (truncated) risk is
-            # 0, where it covers it 1: blended in smoothly, both bounds stay valid.
-            touch, cover = 1.0, 1.0
-            for support, (lo, hi) in zip(self.supports, self.intervals):
-                t, c = support_weights(*support(s, L), lo, hi)
-                touch, cover = touch * t, cover * c
-            lower, upper = lower + cover * (1.0 - lower), touch * upper
-        tail = self.tail_mass
-        lower = (1.0 - tail) * lower
-        upper = (1.0 - tail) * upper + tail
-        ok = result == RESULTS.successful
-        lower, upper = jnp.where(ok, lower, 0.0), jnp.where(ok, upper, 1.0)
-        if throw:
-            lower, upper = result.error_if((lower, upper), ~ok)
-        return Bounds(lower, upper, result)
+        return _finish(self, s, L, lower, upper, result, throw)
 
-    def upper(self, state: ArrayLike | None = None, sqrt_cov: ArrayLike | None = None) -> Float[Array, ""]:
-        """The certified upper bound alone (what a chance constraint needs); 1 out of range."""
-        return self.bounds(state, sqrt_cov).upper
 
-    def lower(self, state: ArrayLike | None = None, sqrt_cov: ArrayLike | None = None) -> Float[Array, ""]:
-        """The certified lower bound alone; 0 out of range."""
-        return self.bounds(state, sqrt_cov).lower
+def _inputs(self, state, sqrt_cov):
+    # `self`: a RiskModel or TiledModel (state_variables, workspace_*, sqrt_cov_bound, mixing).
+    """Shifts and mixing coefficients, clipped into range, and the `RESULTS` of the check.
 
-    def batch_bounds(
-        self, states: ArrayLike, sqrt_covs: ArrayLike | None = None, *, chunk_size: int = 4096
-    ) -> Bounds:
-        """`bounds` over a batch of states (and L's), `chunk_size` at a time.
+    Wrong shapes and missing arguments are static: they raise here, at trace time.
+    Values are data: out of range, they are clipped (so all numbers stay finite)
+    and reported.
+    """
+    names = list(self.state_variables)
+    if sqrt_cov is not None and self.sqrt_cov_bound is None:
+        raise MomriskError("sqrt_cov: build the model with sqrt_cov_bound= to use a square-root covariance")
+    result = RESULTS.successful
+    if not names:
+        if state is not None:
+            raise MomriskError("state: this model has no [state] table, so it takes no state; pass None")
+        return None, None, {}, {}, result
+    if state is None:
+        raise MomriskError(f"state: this model takes a state; pass an array of shape ({len(names)},) for {names}")
+    s = jnp.asarray(state)
+    if s.shape != (len(names),):
+        raise MomriskError(f"state must have shape ({len(names)},) for {names}, got {s.shape}")
+    s = s.astype(jnp.float64)
+    lo, hi = self.workspace_low, self.workspace_high
+    inside = jnp.all((s >= lo) & (s <= hi))
+    s = _clip(s, lo, hi)
+    shifts = dict(zip(names, s))
+    loadings, L = {}, None
+    if self.sqrt_cov_bound is not None:
+        n = len(names)
+        if sqrt_cov is None:
+            raise MomriskError(f"sqrt_cov: this model mixes the state noise; pass an ({n}, {n}) L")
+        L = jnp.asarray(sqrt_cov)
+        if L.shape != (n, n):
+            raise MomriskError(f"sqrt_cov must have shape ({n}, {n}), got {L.shape}")
+        L = L.astype(jnp.float64)
+        b = self.sqrt_cov_bound
+        below = jnp.all(jnp.abs(L) <= b)
+        L = _clip(L, -b, b)
+        loadings = {v: L[i, np.asarray(self.mixing[i], dtype=int)] for i, v in enumerate(names)}
+        result = RESULTS.where(below, result, RESULTS.sqrt_cov_above_bound)
+    result = RESULTS.where(inside, result, RESULTS.state_outside_workspace)
+    return s, L, shifts, loadings, result
 
-        `jax.vmap` over the whole batch at once holds every state's quadrature in
-        memory together; this maps over chunks (`jax.lax.map(..., batch_size=)`) so a
-        batch of any length runs in bounded memory. Same numbers as `vmap`.
 
-        **Arguments:**
 
-        - `states`: shape `(batch, n_state)`.
-        - `sqrt_covs`: shape `(batch, n_state, n_state)` for a mixed-noise model.
-        - `chunk_size`: states evaluated together.
-
-        **Returns:** a `Bounds` whose fields have shape `(batch,)`.
-        """
-        states = jnp.asarray(states, dtype=jnp.float64)
-        if sqrt_covs is None:
-            return jax.lax.map(lambda s: self.bounds(s), states, batch_size=chunk_size)
-        return jax.lax.map(lambda a: self.bounds(*a), (states, jnp.asarray(sqrt_covs)), batch_size=chunk_size)
+def _finish(self, s, L, lower, upper, result, throw: bool) -> Bounds:
+    # The common end of `bounds` (a RiskModel or TiledModel): clip, the local support,
+    # the Gaussian tail and the validity of the inputs.
+    lower, upper = jnp.clip(lower, 0.0, 1.0), jnp.clip(upper, 0.0, 1.0)
+    if self.supports is not None:
+        # Where K misses the range P can take at this state the (truncated) risk is
+        # 0, where it covers it 1: blended in smoothly, both bounds stay valid.
+        touch, cover = 1.0, 1.0
+        for support, (lo, hi) in zip(self.supports, self.intervals):
+            t, c = support_weights(*support(s, L), lo, hi)
+            touch, cover = touch * t, cover * c
+        lower, upper = lower + cover * (1.0 - lower), touch * upper
+    tail = self.tail_mass
+    lower = (1.0 - tail) * lower
+    upper = (1.0 - tail) * upper + tail
+    ok = result == RESULTS.successful
+    lower, upper = jnp.where(ok, lower, 0.0), jnp.where(ok, upper, 1.0)
+    if throw:
+        lower, upper = result.error_if((lower, upper), ~ok)
+    return Bounds(lower, upper, result)
 
 
 def _clip(x: Array, lo, hi) -> Array:

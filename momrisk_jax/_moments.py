@@ -38,6 +38,7 @@ contraction per state. The bound on everything cut is reported
 
 from __future__ import annotations
 
+import functools
 import math
 from collections.abc import Iterable, Mapping, Sequence
 
@@ -399,10 +400,17 @@ class MomentPlan(eqx.Module):
             # on the matrix path: size the batch so a batch stays near 2^24 floats.
             per_shift = sum(p.size * (plan.degree + 1) for plan in nodal.groups for p in plan.parts)
             batch = max(1, min(4096, (1 << 24) // max(1, per_shift)))
-            f = jax.jit(lambda s: jax.lax.map(lambda t: nodal(dict(zip(names, t))), s, batch_size=batch))
-            values = np.asarray(f(jnp.stack(mesh, axis=-1))).reshape(*(n + 1 for n in degrees), -1)
+            values = _series_values(nodal, jnp.stack(mesh, axis=-1), tuple(names), batch)
+            values = np.asarray(values).reshape(*(n + 1 for n in degrees), -1)
         tensor, truncation = _truncated_coefficients(values, degrees, orders)
         return tensor, truncation, Series(tuple(names), tuple(c for c, _ in scalings), tuple(h for _, h in scalings))
+
+
+# One compiled program per structure of `nodal`, not per plan: plans of one shape
+# (the tiles of a `TiledModel`, models rebuilt with new parameters) share it.
+@functools.partial(jax.jit, static_argnames=("names", "batch"))
+def _series_values(nodal: "Expectation", mesh: Array, names: tuple[str, ...], batch: int) -> Array:
+    return jax.lax.map(lambda t: nodal(dict(zip(names, t))), mesh, batch_size=batch)
 
 
 def _truncated_coefficients(

@@ -1,0 +1,151 @@
+"""TiledModel: bounds from overlapping tiles of the workspace, the same at any workspace size.
+
+References: the disk obstacle's risk by 1-D quadratures of CDF differences (uniform
+noise) and the noncentral chi-square CDF (Gaussian belief), from
+`benchmarks/bench_tightness.py`, which does not use the library; central finite
+differences for the gradient.
+"""
+
+import dataclasses
+import sys
+from pathlib import Path
+
+import jax
+import jax.numpy as jnp
+import numpy as np
+import pytest
+
+import momrisk_jax as mr
+
+sys.path.insert(0, str(Path(__file__).resolve().parents[1] / "benchmarks"))
+from bench_tightness import SIGMA, disk_problem, truth  # noqa: E402
+
+D = 12
+EPS = np.finfo(np.float64).eps
+# Quadrature truths are good to about 1e-9; the bounds are compared with this slack.
+TOL = 1e-8
+L0 = np.diag([SIGMA, SIGMA])
+# States across the disk's edge (r in [0.25, 0.35]): inside, on it, outside, far away.
+STATES = np.array([[0.0, 0.05], [0.2, 0.1], [0.3, 0.05], [0.33, -0.12], [0.42, 0.0], [0.45, 0.2], [0.7, -0.6]])
+
+
+def within(problem, half):
+    return dataclasses.replace(problem, state=mr.StateSpec(("x1", "x2"), -half * np.ones(2), half * np.ones(2)))
+
+
+@pytest.fixture(scope="module")
+def uniform():
+    problem, _ = disk_problem("uniform")
+    return problem
+
+
+@pytest.fixture(scope="module")
+def tiled(uniform):
+    return mr.TiledModel(within(uniform, 1.0), D)
+
+
+@pytest.fixture(scope="module")
+def tiled_large(uniform):
+    return mr.TiledModel(within(uniform, 2.0), D)
+
+
+@pytest.fixture(scope="module")
+def belief():
+    problem, kwargs = disk_problem("belief")
+    return mr.TiledModel(within(problem, 1.0), D, **kwargs)
+
+
+@pytest.fixture(scope="module")
+def bounds_fn():
+    # One compilation per model structure: the model is an argument.
+    return jax.jit(lambda m, s: m.bounds(s)), jax.jit(lambda m, s, l: m.bounds(s, l))
+
+
+def pair(b):
+    return np.array([float(b.lower), float(b.upper)])
+
+
+def test_default_width_is_the_noise_half_width(tiled, belief):
+    # Uniform noise on [-0.1, 0.1]; the belief's xi truncated to +-5 with L = 0.04 I.
+    np.testing.assert_allclose(np.asarray(tiled.width), [0.1, 0.1], rtol=1e-12)
+    np.testing.assert_allclose(np.asarray(belief.width), [5 * SIGMA, 5 * SIGMA], rtol=1e-12)
+    total, active = tiled.size
+    assert total == 21 * 21 and 0 < active < total
+
+
+@pytest.mark.parametrize("kind", ["uniform", "belief"])
+def test_bounds_bracket_the_quadrature_truth(kind, tiled, belief, bounds_fn):
+    model = tiled if kind == "uniform" else belief
+    f = (lambda s: bounds_fn[0](model, s)) if kind == "uniform" else (lambda s: bounds_fn[1](model, s, L0))
+    rng = np.random.default_rng(7)
+    states = np.concatenate([STATES, rng.uniform(-0.5, 0.5, size=(5, 2))])
+    for s in states:
+        t = truth(kind, s)
+        b = f(jnp.asarray(s))
+        assert int(b.result._value) == int(mr.RESULTS.successful._value)
+        lo, up = pair(b)
+        assert lo - TOL <= t <= up + TOL, (s, lo, t, up)
+
+
+def test_the_workspace_size_does_not_change_the_bounds(uniform, tiled, tiled_large, bounds_fn):
+    # The grid is anchored at the origin: a state sees the same tiles in both workspaces.
+    f = bounds_fn[0]
+    for s in STATES:
+        np.testing.assert_allclose(pair(f(tiled_large, s)), pair(f(tiled, s)), rtol=0, atol=1e-13)
+    # ... where one scaling for the whole workspace loosens as the workspace grows.
+    s = jnp.asarray([0.42, 0.0])
+    plain = [float(mr.RiskModel(within(uniform, h), D).upper(s)) for h in (1.0, 2.0)]
+    assert float(f(tiled, s).upper) < plain[0] < plain[1]
+
+
+def test_far_from_the_obstacle_the_bound_is_exact(tiled, belief, bounds_fn):
+    s = jnp.asarray([0.8, -0.7])
+    assert pair(bounds_fn[0](tiled, s)).tolist() == [0.0, 0.0]
+    # A Gaussian belief: the tail mass beyond +-5 sigma, and nothing else.
+    lo, up = pair(bounds_fn[1](belief, s, L0))
+    assert lo == 0.0 and up == pytest.approx(float(belief.tail_mass), rel=1e-12)
+
+
+def test_jit_vmap_and_batches_agree_with_eager(tiled, bounds_fn):
+    states = jnp.asarray(STATES)
+    eager = np.array([pair(tiled.bounds(s)) for s in states])
+    jitted = np.array([pair(bounds_fn[0](tiled, s)) for s in states])
+    mapped = jax.jit(jax.vmap(lambda m, s: m.bounds(s), in_axes=(None, 0)))(tiled, states)
+    batched = tiled.batch_bounds(states, chunk_size=3)
+    np.testing.assert_allclose(jitted, eager, rtol=0, atol=1e-14)
+    np.testing.assert_allclose(np.stack([mapped.lower, mapped.upper], 1), eager, rtol=0, atol=1e-14)
+    np.testing.assert_allclose(np.stack([batched.lower, batched.upper], 1), eager, rtol=0, atol=1e-14)
+
+
+@pytest.mark.parametrize("s", [[0.42, 0.03], [0.29, 0.16], [0.35, -0.05]])
+def test_gradient_matches_central_differences(tiled, s):
+    # States between tile centres, where the blend's weights move too.
+    s = np.asarray(s)
+    grad = np.asarray(jax.jit(jax.grad(lambda x: tiled.upper(x)))(jnp.asarray(s)))
+    f = jax.jit(lambda x: tiled.upper(x))
+    h = np.sqrt(EPS) * 1.0
+    fd = [(float(f(s + h * e)) - float(f(s - h * e))) / (2 * h) for e in np.eye(2)]
+    np.testing.assert_allclose(grad, fd, rtol=1e-5, atol=1e-6)
+
+
+def test_out_of_range_inputs_are_data(tiled, belief):
+    outside = jnp.asarray([1.5, 0.0])
+    for b in (tiled.bounds(outside), jax.jit(lambda m, s: m.bounds(s))(tiled, outside)):
+        assert pair(b).tolist() == [0.0, 1.0]
+        assert int(b.result._value) == int(mr.RESULTS.state_outside_workspace._value)
+    b = belief.bounds(jnp.zeros(2), 2 * L0)
+    assert pair(b).tolist() == [0.0, 1.0]
+    assert int(b.result._value) == int(mr.RESULTS.sqrt_cov_above_bound._value)
+    with pytest.raises(Exception, match="outside the workspace"):
+        jax.jit(lambda s: tiled.bounds(s, throw=True))(outside)
+
+
+def test_bad_arguments_are_named(uniform):
+    with pytest.raises(mr.MomriskError, match="width must be finite and > 0"):
+        mr.TiledModel(within(uniform, 1.0), D, width=[0.1, -1.0])
+    with pytest.raises(mr.MomriskError, match="width must be a number or 2 numbers"):
+        mr.TiledModel(within(uniform, 1.0), D, width=[0.1, 0.2, 0.3])
+    with pytest.raises(mr.MomriskError, match=r"no \[state\] table"):
+        mr.TiledModel(dataclasses.replace(uniform, state=None), D)
+    with pytest.raises(mr.MomriskError, match="state must have shape"):
+        mr.TiledModel(within(uniform, 1.0), 4, width=0.5).bounds(jnp.zeros(3))
