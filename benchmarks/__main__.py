@@ -46,6 +46,10 @@ MODES: dict[str, dict[str, list[str]]] = {
     "bench_tightness": {
         "quick": ["--degree", "20", "--quick"],
     },
+    "bench_workspace": {
+        "quick": ["--degree", "20", "--quick", "--noise", "uniform,belief"],
+        "smoke": ["--degree", "6", "--quick", "--noise", "belief"],
+    },
     "bench_multivariate": {
         "quick": ["--example1", "4,6,8", "--example2", "6"],
         "smoke": ["--example1", "4", "--example2", ""],

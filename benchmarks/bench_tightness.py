@@ -74,11 +74,17 @@ def truth(noise: str, s: np.ndarray) -> float:
     if noise == "belief":
         f = lambda r: scipy.stats.ncx2.cdf(r * r / SIGMA**2, 2, d2 / SIGMA**2)
         return scipy.integrate.quad(f, *R, epsabs=0, epsrel=1e-10, limit=200)[0] / (R[1] - R[0])
+    # The laws' pdf and CDF in closed form: scipy.stats' frozen laws cost ~100 µs a call,
+    # and the nested quadratures make ~1e5 calls per state.
     if noise == "uniform":
-        law = scipy.stats.uniform(-0.1, 0.2)
+        lo, hi = -0.1, 0.1
+        pdf = lambda w: 5.0 if lo <= w <= hi else 0.0
+        cdf = lambda w: min(max((w - lo) / (hi - lo), 0.0), 1.0)
     else:
-        law = scipy.stats.truncnorm(-3.0, 3.0, scale=SIGMA)
-    lo, hi = law.support()
+        lo, hi = -3 * SIGMA, 3 * SIGMA
+        mass = scipy.special.ndtr(3.0) - scipy.special.ndtr(-3.0)
+        pdf = lambda w: np.exp(-0.5 * (w / SIGMA) ** 2) / (SIGMA * np.sqrt(2 * np.pi) * mass) if lo <= w <= hi else 0.0
+        cdf = lambda w: min(max((scipy.special.ndtr(w / SIGMA) - scipy.special.ndtr(-3.0)) / mass, 0.0), 1.0)
 
     def given_r(r):
         def inner(w1):
@@ -87,7 +93,7 @@ def truth(noise: str, s: np.ndarray) -> float:
                 return 0.0
             h = np.sqrt(r * r - x1 * x1)
             a, b = -h - s[1], h - s[1]
-            return law.pdf(w1) * max(law.cdf(b) - law.cdf(a), 0.0)
+            return pdf(w1) * max(cdf(b) - cdf(a), 0.0)
 
         # The hit interval in w1 is where |s1 + w1| < r.
         a, b = max(lo, -r - s[0]), min(hi, r - s[0])
