@@ -118,12 +118,17 @@ def sharp_upper(built: mr.ModelPlan, s: np.ndarray, sqrt_cov) -> float:
     return (1 - sc.tail_mass) * up + sc.tail_mass
 
 
-def main(argv=None) -> None:
-    parser = argparse.ArgumentParser(description=__doc__.splitlines()[0])
+def arguments(doc: str, quick: str, argv=None) -> argparse.Namespace:
+    """The disk benchmarks' command line: `--degree`, `--noise`, `--quick` (doing what `quick` says)."""
+    parser = argparse.ArgumentParser(description=doc.splitlines()[0])
     parser.add_argument("--degree", type=int, default=40)
     parser.add_argument("--noise", default="uniform,truncnorm,belief")
-    parser.add_argument("--quick", action="store_true", help="fewer states, no sharp LPs")
-    args = parser.parse_args(argv)
+    parser.add_argument("--quick", action="store_true", help=quick)
+    return parser.parse_args(argv)
+
+
+def main(argv=None) -> None:
+    args = arguments(__doc__, "fewer states, no sharp LPs", argv)
     d = args.degree
     print(f"machine: {machine()}\n")
     cache = mr.CertificateCache(tempfile.mkdtemp(prefix="momrisk-bench-"))

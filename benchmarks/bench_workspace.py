@@ -17,7 +17,6 @@ chunks of 1,000, compiled first, median of repeats).
 
 from __future__ import annotations
 
-import argparse
 import dataclasses
 import sys
 import tempfile
@@ -36,7 +35,7 @@ import momrisk_jax as mr  # noqa: E402
 sys.path.insert(0, str(Path(__file__).parent))
 from _common import load, machine  # noqa: E402
 from bench_model import time_per_state  # noqa: E402
-from bench_tightness import BANDS, SIGMA, disk_problem, truth  # noqa: E402
+from bench_tightness import BANDS, SIGMA, arguments, disk_problem, truth  # noqa: E402
 
 WORKSPACES = {"2 m": 1.0, "10 m": 5.0}
 FAR = [np.array([0.9, -0.8]), np.array([-0.7, 0.9]), np.array([4.5, -3.0]), np.array([-4.0, 4.8])]
@@ -48,11 +47,7 @@ def within(problem: mr.Problem, half: float) -> mr.Problem:
 
 
 def main(argv=None) -> None:
-    parser = argparse.ArgumentParser(description=__doc__.splitlines()[0])
-    parser.add_argument("--degree", type=int, default=40)
-    parser.add_argument("--noise", default="uniform,truncnorm,belief")
-    parser.add_argument("--quick", action="store_true", help="fewer states, no timing")
-    args = parser.parse_args(argv)
+    args = arguments(__doc__, "fewer states, no timing", argv)
     d = args.degree
     print(f"machine: {machine()}")
     print(f"load average at start: {load()}\n")
