@@ -1,32 +1,56 @@
-"""Online cost of the risk model: time per state of the bounds and of their gradient.
+"""Online cost of the risk model: time per state of the bounds and of their gradient, and peak memory.
 
-Run: python benchmarks/bench_model.py [--degrees 20,40,88] [--batches 1,100,10000] [--noise uniform,gaussian]
+Run: python benchmarks/bench_model.py [--degrees 20,40,88,200] [--batches 1,1000,100000]
+[--noise uniform,truncnorm,mixed,belief]
 
 For Example 1's obstacle `-0.1 <= -x1^4 + 0.5*(x1^2 - x2^2) + 0.1*q <= 0.2`,
-q ~ Beta(4, 4), with the rover at x = s + w for uniform noise w ~ U[-0.05, 0.05]^2
-(`examples/problems/example1_state.toml`) and for truncated-Gaussian noise
-w_i ~ N(0, 0.02^2) truncated to [-0.06, 0.06], this prints a markdown table of the
-time per state of
+q ~ Beta(4, 4), with the rover at `x = s + w` (`examples/problems/example1_state.toml`)
+for four kinds of position noise:
 
-- `value`: `jit(vmap(lambda m, s: m.bounds(s)))` with the model passed as an
-  argument (one state: `jit` alone; more than 1,000: `m.batch_bounds` in chunks
-  of 1,000);
-- `value+grad`: the same for `value_and_grad(m.upper)` (likewise `lax.map` in
-  chunks of 1,000 for more than 1,000 states);
-- `MC`: a JAX Monte Carlo estimate of the same risk with 10,000 noise samples
-  drawn once and shifted by each state (value only), `jit(vmap(...))` in chunks;
+- `uniform`: w_i ~ U[-0.05, 0.05] (the problem file);
+- `truncnorm` (alias `gaussian`): w_i ~ N(0, 0.02^2) truncated to [-0.06, 0.06];
+- `mixed`: w_1 uniform as above, w_2 truncated normal as above;
+- `belief`: a Gaussian belief `x = s + L xi`, xi ~ N(0, I), with the fixed lower
+  triangular `L = [[0.02, 0], [0.01, 0.02]]`; the model is built for xi truncated to
+  +-5 with `sqrt_cov_bound = 1.25 |L|` and `gaussian_tail=True` (the mass beyond is
+  added to the upper bound), and `L` is passed in at every call (`m.bounds(s, L)`);
 
-for batches of 1, 100 and 10,000 random states in the workspace. Every function is
-compiled (and run once) before timing; each entry is the median of repeated
-`time.perf_counter` timings divided by the batch size. Machine, versions and load
-are printed first: on a shared machine the load changes the numbers.
+this prints a markdown table of the time per state of
+
+- `value`: `jit(m.bounds)` for one state, `jit(vmap(m.bounds))` for up to 1,000, and
+  `lax.map` in chunks of 1,000 above (`m.batch_bounds`), the model passed as an
+  argument (a pytree, as a planner passes it: its arrays are inputs of the compiled
+  program, not constants folded into it);
+- `value+grad`: the same for `value_and_grad(m.upper)` with respect to the state (L
+  fixed, passed in);
+- `MC`: a JAX Monte Carlo estimate of the same risk with 10,000 noise samples drawn
+  once and shifted by each state (for `belief`, N(0, I) samples pushed through L,
+  untruncated), value only, `jit(lax.map)` in chunks of 256 states;
+
+and `value+grad / MC`, the ratio of their medians. Every function is compiled (and
+run once) before timing; each entry is the median (min–max) of repeated
+`time.perf_counter` timings divided by the batch size.
+
+Peak memory: each (noise, degree) runs in a fresh process, and each noise kind's
+Monte Carlo in another (it does not depend on the degree); a process runs its
+batches in increasing size and reports its peak resident set size
+(`resource.getrusage(RUSAGE_SELF).ru_maxrss`) after each one. So a row's "peak RSS"
+is the high-water mark of the whole process up to and including that batch: the
+Python and JAX runtime (printed separately as "runtime" before anything is built),
+the model's build (certificate, plan), compilation, the inputs and the evaluation
+(or the Monte Carlo's samples and evaluation). It is an upper bound on what that
+batch needs, not the batch's own increment. Machine, versions and load are printed
+first and by each process: on a shared machine the load changes the numbers.
 """
 
 from __future__ import annotations
 
 import argparse
 import dataclasses
+import json
 import os
+import resource
+import subprocess
 import sys
 import tempfile
 import time
@@ -42,7 +66,7 @@ import numpy as np  # noqa: E402
 import momrisk_jax as mr  # noqa: E402
 
 sys.path.insert(0, str(Path(__file__).parent))
-from _common import Timing, machine, timing  # noqa: E402
+from _common import Timing, load, machine, timing  # noqa: E402
 
 ROOT = Path(__file__).resolve().parents[1]
 MC_SAMPLES = 10_000
@@ -51,23 +75,49 @@ MC_CHUNK = 256
 # Batches above this run through `lax.map` in chunks of it (`RiskModel.batch_bounds`),
 # since one `vmap` over all of them may not fit in memory.
 CHUNK = 1000
+NOISES = ("uniform", "truncnorm", "mixed", "belief")
+ALIASES = {"gaussian": "truncnorm"}
+# The belief's square root of the covariance, its bound, and the truncation of xi.
+BELIEF_L = np.array([[0.02, 0.0], [0.01, 0.02]])
+BELIEF_BOUND = 1.25 * np.abs(BELIEF_L)
+BELIEF_K = 5.0
 
 
 def problems() -> dict[str, mr.Problem]:
-    """Example 1 with a state, for uniform and for truncated-Gaussian position noise."""
+    """Example 1 with a state, for each kind of position noise (see the module docstring)."""
     uniform = mr.load_problem(ROOT / "examples/problems/example1_state.toml")
-    noise = mr.truncated_normal(0.0, 0.02, -0.06, 0.06)
-    gaussian = dataclasses.replace(uniform, variables={**uniform.variables, "x1": noise, "x2": noise})
-    return {"uniform": uniform, "gaussian": gaussian}
+    box = uniform.variables["x1"]
+    normal = mr.truncated_normal(0.0, 0.02, -0.06, 0.06)
+    xi = mr.truncated_normal(0.0, 1.0, -BELIEF_K, BELIEF_K)
+    noise = {"uniform": (box, box), "truncnorm": (normal, normal), "mixed": (box, normal), "belief": (xi, xi)}
+    return {k: dataclasses.replace(uniform, variables={**uniform.variables, "x1": a, "x2": b}) for k, (a, b) in noise.items()}
 
 
-def monte_carlo_fn(problem: mr.Problem, seed: int = 0):
-    """`states -> risk estimates`, with one set of noise samples shared by every state."""
+def build_model(noise: str, degree: int, cache, method: str = "paper") -> mr.RiskModel:
+    """The state model of `noise` at `degree` (a belief model takes `sqrt_cov`)."""
+    kwargs = {"sqrt_cov_bound": BELIEF_BOUND, "gaussian_tail": True} if noise == "belief" else {}
+    return mr.RiskModel(problems()[noise], degree, cache=cache, method=method, **kwargs)
+
+
+def sqrt_cov(noise: str):
+    """The `L` passed with every state (`None` for bounded noise)."""
+    return jnp.asarray(BELIEF_L) if noise == "belief" else None
+
+
+def monte_carlo_fn(problem: mr.Problem, L=None, seed: int = 0):
+    """`states -> risk estimates`, with one set of noise samples shared by every state.
+
+    With `L`, the state variables' noise is `L xi` for xi ~ N(0, I) (untruncated).
+    """
     key = jax.random.key(seed)
     names = list(problem.variables)
     samples = {v: problem.variables[v].sample(jax.random.fold_in(key, i), (MC_SAMPLES,)) for i, v in enumerate(names)}
     (c,) = problem.constraints
     state_vars = problem.state.variables
+    if L is not None:
+        xi = jax.random.normal(jax.random.fold_in(key, len(names)), (MC_SAMPLES, len(state_vars)), jnp.float64)
+        noise = xi @ jnp.asarray(L).T
+        samples.update({v: noise[:, i] for i, v in enumerate(state_vars)})
 
     def one(s):
         values = dict(samples)
@@ -90,59 +140,127 @@ def time_per_state(fn, args, batch: int) -> Timing:
     return timing(lambda: jax.block_until_ready(fn(*args)), repeat=repeat) / batch
 
 
+def peak_rss_mib() -> float:
+    """This process's peak resident set size so far, MiB (Linux reports KiB)."""
+    return resource.getrusage(resource.RUSAGE_SELF).ru_maxrss / 1024
+
+
+def states_for(problem: mr.Problem, n: int, seed: int = 0) -> jax.Array:
+    """`n` random states in the workspace (the same for every process with the same seed)."""
+    lo, hi = problem.state.low, problem.state.high
+    rng = np.random.default_rng(seed + n)
+    return jnp.asarray(lo + (hi - lo) * rng.uniform(size=(n, lo.size)))
+
+
+def model_fns(noise: str):
+    """`{(kind, mode): fn(model, states)}` for kind value/grad, mode one/vmap/chunked."""
+    L = sqrt_cov(noise)
+    # L is an argument as the state is (a planner passes both); only the state is differentiated.
+    bounds = lambda m, s, L: m.bounds(s, L)
+    value_grad = lambda m, s, L: jax.value_and_grad(m.upper)(s, L)
+    fns = {}
+    for kind, f in (("value", bounds), ("grad", value_grad)):
+        one = jax.jit(f)
+        vmapped = jax.jit(jax.vmap(f, in_axes=(None, 0, None)))
+        chunked = jax.jit(lambda m, s, L, f=f: jax.lax.map(lambda x: f(m, x, L), s, batch_size=CHUNK))
+        fns[kind] = {
+            "one": lambda m, s, one=one: one(m, s[0], L),
+            "vmap": lambda m, s, g=vmapped: g(m, s, L),
+            "chunked": lambda m, s, g=chunked: g(m, s, L),
+        }
+    return fns
+
+
+def run_model(noise: str, degree: int, batches: list[int], cache_dir: str, method: str) -> list[dict]:
+    """Times value and value+grad of one model over the batches (one process)."""
+    runtime = peak_rss_mib()
+    t = time.perf_counter()
+    model = build_model(noise, degree, mr.CertificateCache(cache_dir), method)
+    built = time.perf_counter() - t
+    print(f"  {noise} d={degree}: runtime {runtime:.0f} MiB; built in {built:.1f} s, orders {model.orders}, "
+          f"load {load()}", file=sys.stderr, flush=True)
+    fns, rows = model_fns(noise), []
+    problem = problems()[noise]
+    for n in sorted(batches):
+        states = states_for(problem, n)
+        mode = "one" if n == 1 else "vmap" if n <= CHUNK else "chunked"
+        t_value = time_per_state(fns["value"][mode], (model, states), n)
+        t_grad = time_per_state(fns["grad"][mode], (model, states), n)
+        rows.append({"n": n, "value": dataclasses.astuple(t_value), "grad": dataclasses.astuple(t_grad),
+                     "rss": peak_rss_mib(), "runtime": runtime, "load": load()})
+        print(f"  {noise} d={degree} batch={n}: value {fmt(t_value)} us, value+grad {fmt(t_grad)} us, "
+              f"peak RSS {rows[-1]['rss']:.0f} MiB, load {load()}", file=sys.stderr, flush=True)
+    return rows
+
+
+def run_mc(noise: str, batches: list[int]) -> list[dict]:
+    """Times the Monte Carlo over the batches (one process)."""
+    runtime = peak_rss_mib()
+    problem = problems()[noise]
+    mc = jax.jit(monte_carlo_fn(problem, BELIEF_L if noise == "belief" else None))
+    rows = []
+    for n in sorted(batches):
+        t_mc = time_per_state(mc, (states_for(problem, n),), n)
+        rows.append({"n": n, "mc": dataclasses.astuple(t_mc), "rss": peak_rss_mib(), "runtime": runtime, "load": load()})
+        print(f"  {noise} MC batch={n}: {fmt(t_mc)} us, peak RSS {rows[-1]['rss']:.0f} MiB, load {load()}",
+              file=sys.stderr, flush=True)
+    return rows
+
+
+def child(args: list[str]) -> list[dict]:
+    """Runs `bench_model.py --child ...` in a fresh process; its JSON rows."""
+    proc = subprocess.run([sys.executable, __file__, "--child", *args], stdout=subprocess.PIPE, text=True)
+    if proc.returncode:
+        raise RuntimeError(f"bench_model.py --child {' '.join(args)} failed (exit status {proc.returncode})")
+    return json.loads(proc.stdout)
+
+
 def fmt(t: Timing) -> str:
     return t.format(1e6)  # µs: median (min–max)
 
 
 def main(argv=None) -> None:
     parser = argparse.ArgumentParser(description=__doc__.splitlines()[0])
-    parser.add_argument("--degrees", default="20,40,88")
-    parser.add_argument("--batches", default="1,100,10000")
-    parser.add_argument("--noise", default="uniform,gaussian")
+    parser.add_argument("--degrees", default="20,40,88,200")
+    parser.add_argument("--batches", default="1,1000,100000")
+    parser.add_argument("--noise", default=",".join(NOISES))
     parser.add_argument("--method", default="paper", choices=("paper", "atlas"), help="certificates (default paper)")
+    parser.add_argument("--child", nargs="+", help=argparse.SUPPRESS)  # internal: one process's share
     args = parser.parse_args(argv)
-    degrees = [int(d) for d in args.degrees.split(",")]
     batches = [int(b) for b in args.batches.split(",")]
+    if args.child:
+        what, noise, *rest = args.child
+        rows = run_mc(noise, batches) if what == "mc" else run_model(noise, int(rest[0]), batches, rest[1], args.method)
+        print(json.dumps(rows))
+        return
+    degrees = [int(d) for d in args.degrees.split(",")]
+    noises = [ALIASES.get(k, k) for k in args.noise.split(",")]
+    unknown = sorted(set(noises) - set(NOISES))
+    if unknown:
+        parser.error(f"unknown noise {unknown}; there are {list(NOISES)} (and the alias gaussian)")
     print(f"machine: {machine()}")
-    print(f"load average at start: {', '.join(f'{x:.2f}' for x in os.getloadavg())}")
-    print(f"devices: {jax.devices()}; method: {args.method}\n")
-    cache = mr.CertificateCache(tempfile.mkdtemp(prefix="momrisk-bench-"))
-    rng = np.random.default_rng(0)
+    print(f"load average at start: {load()}")
+    print(f"devices: {jax.devices()}; method: {args.method}\n", flush=True)
+    cache_dir = tempfile.mkdtemp(prefix="momrisk-bench-")
+    common = ["--batches", args.batches, "--method", args.method]
     rows = []
-    for noise in args.noise.split(","):
-        problem = problems()[noise]
-        lo, hi = problem.state.low, problem.state.high
-        mc = jax.jit(monte_carlo_fn(problem))
+    for noise in noises:
+        mc = {r["n"]: r for r in child(["mc", noise, *common])}
         for d in degrees:
-            model = mr.RiskModel(problem, d, cache=cache, method=args.method)
-            # The model is an argument (a pytree), as a planner passes it: its arrays
-            # are inputs of the compiled program, not constants folded into it.
-            bounds = lambda m, s: m.bounds(s)
-            value_grad = lambda m, s: jax.value_and_grad(m.upper)(s)
-            value1, grad1 = jax.jit(bounds), jax.jit(value_grad)
-            value = jax.jit(jax.vmap(bounds, in_axes=(None, 0)))
-            grad = jax.jit(jax.vmap(value_grad, in_axes=(None, 0)))
-            value_chunked = jax.jit(lambda m, s: m.batch_bounds(s, chunk_size=CHUNK))
-            grad_chunked = jax.jit(lambda m, s: jax.lax.map(lambda x: value_grad(m, x), s, batch_size=CHUNK))
-            for n in batches:
-                states = jnp.asarray(lo + (hi - lo) * rng.uniform(size=(n, lo.size)))
-                if n == 1:
-                    t_value = time_per_state(value1, (model, states[0]), 1)
-                    t_grad = time_per_state(grad1, (model, states[0]), 1)
-                elif n <= CHUNK:
-                    t_value, t_grad = time_per_state(value, (model, states), n), time_per_state(grad, (model, states), n)
-                else:
-                    t_value = time_per_state(value_chunked, (model, states), n)
-                    t_grad = time_per_state(grad_chunked, (model, states), n)
-                t_mc = time_per_state(mc, (states,), n)
-                rows.append((noise, d, n, t_value, t_grad, t_mc))
-                print(f"  {noise} d={d} batch={n}: value {fmt(t_value)} us, value+grad {fmt(t_grad)} us, MC {fmt(t_mc)} us", flush=True)
-    print(f"\nload average at end: {', '.join(f'{x:.2f}' for x in os.getloadavg())}\n")
-    print("µs per state, median (min–max) over the repeats:\n")
-    print("| noise | d | batch | value (µs/state) | value+grad (µs/state) | MC, 10k samples (µs/state) |")
-    print("|---|---|---|---|---|---|")
-    for noise, d, n, t_value, t_grad, t_mc in rows:
-        print(f"| {noise} | {d} | {n} | {fmt(t_value)} | {fmt(t_grad)} | {fmt(t_mc)} |")
+            for r in child(["model", noise, str(d), cache_dir, *common]):
+                rows.append((noise, d, r, mc[r["n"]]))
+    print(f"load average at end: {load()}\n")
+    print("µs per state, median (min–max) over the repeats; ratio = value+grad / MC (medians); peak RSS of the")
+    print("process up to that batch (model: one process per noise and d; MC: one per noise), MiB:\n")
+    print("| noise | d | batch | value (µs/state) | value+grad (µs/state) | MC, 10k samples (µs/state) | "
+          "value+grad / MC | peak RSS model (MiB) | peak RSS MC (MiB) | load (model) |")
+    print("|---|---|---|---|---|---|---|---|---|---|")
+    for noise, d, r, m in rows:
+        value, grad, t_mc = Timing(*r["value"]), Timing(*r["grad"]), Timing(*m["mc"])
+        print(f"| {noise} | {d} | {r['n']} | {fmt(value)} | {fmt(grad)} | {fmt(t_mc)} | "
+              f"{grad.median / t_mc.median:.2f} | {r['rss']:.0f} | {m['rss']:.0f} | {r['load'].split(',')[0]} |")
+    runtimes = sorted({round(r["runtime"]) for _, _, r, _ in rows})
+    print(f"\nruntime alone (Python, JAX, the library imported, nothing built): {runtimes[0]}–{runtimes[-1]} MiB")
 
 
 if __name__ == "__main__":
