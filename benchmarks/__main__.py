@@ -40,7 +40,7 @@ MODES: dict[str, dict[str, list[str]]] = {
         "smoke": ["--degrees", "20", "--sos-degrees", "10"],
     },
     "bench_model": {
-        "quick": ["--degrees", "20,40", "--batches", "1,100", "--noise", "uniform,gaussian"],
+        "quick": ["--degrees", "20,40", "--batches", "1,1000"],
         "smoke": ["--degrees", "20", "--batches", "1", "--noise", "uniform", "--method", "paper"],
     },
     "bench_tightness": {

@@ -1,7 +1,7 @@
 """Online cost of the risk model: time per state of the bounds and of their gradient, and peak memory.
 
 Run: python benchmarks/bench_model.py [--degrees 20,40,88,200] [--batches 1,1000,100000]
-[--noise uniform,truncnorm,mixed,belief]
+[--noise uniform,truncnorm,mixed,belief,belief-diag]
 
 For Example 1's obstacle `-0.1 <= -x1^4 + 0.5*(x1^2 - x2^2) + 0.1*q <= 0.2`,
 q ~ Beta(4, 4), with the rover at `x = s + w` (`examples/problems/example1_state.toml`)
@@ -11,9 +11,12 @@ for four kinds of position noise:
 - `truncnorm` (alias `gaussian`): w_i ~ N(0, 0.02^2) truncated to [-0.06, 0.06];
 - `mixed`: w_1 uniform as above, w_2 truncated normal as above;
 - `belief`: a Gaussian belief `x = s + L xi`, xi ~ N(0, I), with the fixed lower
-  triangular `L = [[0.02, 0], [0.01, 0.02]]`; the model is built for xi truncated to
-  +-5 with `sqrt_cov_bound = 1.25 |L|` and `gaussian_tail=True` (the mass beyond is
-  added to the upper bound), and `L` is passed in at every call (`m.bounds(s, L)`);
+  triangular `L = [[0.02, 0], [0.01, 0.02]]` (correlated axes); the model is built
+  for xi truncated to +-5 with `sqrt_cov_bound = 1.25 |L|` and `gaussian_tail=True`
+  (the mass beyond is added to the upper bound), and `L` is passed in at every call
+  (`m.bounds(s, L)`);
+- `belief-diag`: the same with `L = 0.02 I` (independent axes; the zeros of
+  `sqrt_cov_bound` keep x1 and x2 in separate parts of the expansion);
 
 this prints a markdown table of the time per state of
 
@@ -27,7 +30,9 @@ this prints a markdown table of the time per state of
   once and shifted by each state (for `belief`, N(0, I) samples pushed through L,
   untruncated), value only, `jit(lax.map)` in chunks of 256 states;
 
-and `value+grad / MC`, the ratio of their medians. Every function is compiled (and
+and `value+grad / MC`, the ratio of their medians. A correlated belief couples x1 and
+x2 into one two-dimensional part, whose tensor Gauss rule has about 2 d^2 nodes per
+state; the batches it would spend more than a few minutes on are not run (`LIMITS`). Every function is compiled (and
 run once) before timing; each entry is the median (min–max) of repeated
 `time.perf_counter` timings divided by the batch size.
 
@@ -75,12 +80,15 @@ MC_CHUNK = 256
 # Batches above this run through `lax.map` in chunks of it (`RiskModel.batch_bounds`),
 # since one `vmap` over all of them may not fit in memory.
 CHUNK = 1000
-NOISES = ("uniform", "truncnorm", "mixed", "belief")
+NOISES = ("uniform", "truncnorm", "mixed", "belief", "belief-diag")
 ALIASES = {"gaussian": "truncnorm"}
-# The belief's square root of the covariance, its bound, and the truncation of xi.
-BELIEF_L = np.array([[0.02, 0.0], [0.01, 0.02]])
-BELIEF_BOUND = 1.25 * np.abs(BELIEF_L)
+# The beliefs' square roots of the covariance (bounds: 1.25 |L|), and the truncation of xi.
+BELIEF_L = {"belief": np.array([[0.02, 0.0], [0.01, 0.02]]), "belief-diag": np.diag([0.02, 0.02])}
 BELIEF_K = 5.0
+# The largest batch run per (noise, degree), where more would take more than a few
+# minutes on 2 cores (measured: the correlated belief's value+grad costs about 0.4 ms
+# per state at d = 40 and 26 ms at d = 88; the diagonal one about 76 us at d = 88).
+LIMITS = {("belief", 40): 10_000, ("belief", 88): 1_000, ("belief", 200): 1, ("belief-diag", 200): 1_000}
 
 
 def problems() -> dict[str, mr.Problem]:
@@ -89,19 +97,20 @@ def problems() -> dict[str, mr.Problem]:
     box = uniform.variables["x1"]
     normal = mr.truncated_normal(0.0, 0.02, -0.06, 0.06)
     xi = mr.truncated_normal(0.0, 1.0, -BELIEF_K, BELIEF_K)
-    noise = {"uniform": (box, box), "truncnorm": (normal, normal), "mixed": (box, normal), "belief": (xi, xi)}
+    noise = {"uniform": (box, box), "truncnorm": (normal, normal), "mixed": (box, normal)}
+    noise.update({k: (xi, xi) for k in BELIEF_L})
     return {k: dataclasses.replace(uniform, variables={**uniform.variables, "x1": a, "x2": b}) for k, (a, b) in noise.items()}
 
 
 def build_model(noise: str, degree: int, cache, method: str = "paper") -> mr.RiskModel:
     """The state model of `noise` at `degree` (a belief model takes `sqrt_cov`)."""
-    kwargs = {"sqrt_cov_bound": BELIEF_BOUND, "gaussian_tail": True} if noise == "belief" else {}
+    kwargs = {"sqrt_cov_bound": 1.25 * np.abs(BELIEF_L[noise]), "gaussian_tail": True} if noise in BELIEF_L else {}
     return mr.RiskModel(problems()[noise], degree, cache=cache, method=method, **kwargs)
 
 
 def sqrt_cov(noise: str):
     """The `L` passed with every state (`None` for bounded noise)."""
-    return jnp.asarray(BELIEF_L) if noise == "belief" else None
+    return jnp.asarray(BELIEF_L[noise]) if noise in BELIEF_L else None
 
 
 def monte_carlo_fn(problem: mr.Problem, L=None, seed: int = 0):
@@ -182,6 +191,8 @@ def run_model(noise: str, degree: int, batches: list[int], cache_dir: str, metho
     fns, rows = model_fns(noise), []
     problem = problems()[noise]
     for n in sorted(batches):
+        if n > LIMITS.get((noise, degree), n):
+            continue
         states = states_for(problem, n)
         mode = "one" if n == 1 else "vmap" if n <= CHUNK else "chunked"
         t_value = time_per_state(fns["value"][mode], (model, states), n)
@@ -197,7 +208,7 @@ def run_mc(noise: str, batches: list[int]) -> list[dict]:
     """Times the Monte Carlo over the batches (one process)."""
     runtime = peak_rss_mib()
     problem = problems()[noise]
-    mc = jax.jit(monte_carlo_fn(problem, BELIEF_L if noise == "belief" else None))
+    mc = jax.jit(monte_carlo_fn(problem, sqrt_cov(noise)))
     rows = []
     for n in sorted(batches):
         t_mc = time_per_state(mc, (states_for(problem, n),), n)
@@ -247,19 +258,23 @@ def main(argv=None) -> None:
     for noise in noises:
         mc = {r["n"]: r for r in child(["mc", noise, *common])}
         for d in degrees:
-            for r in child(["model", noise, str(d), cache_dir, *common]):
-                rows.append((noise, d, r, mc[r["n"]]))
+            done = {r["n"]: r for r in child(["model", noise, str(d), cache_dir, *common])}
+            rows += [(noise, d, n, done.get(n), mc[n]) for n in sorted(batches)]
     print(f"load average at end: {load()}\n")
     print("µs per state, median (min–max) over the repeats; ratio = value+grad / MC (medians); peak RSS of the")
     print("process up to that batch (model: one process per noise and d; MC: one per noise), MiB:\n")
     print("| noise | d | batch | value (µs/state) | value+grad (µs/state) | MC, 10k samples (µs/state) | "
           "value+grad / MC | peak RSS model (MiB) | peak RSS MC (MiB) | load (model) |")
     print("|---|---|---|---|---|---|---|---|---|---|")
-    for noise, d, r, m in rows:
-        value, grad, t_mc = Timing(*r["value"]), Timing(*r["grad"]), Timing(*m["mc"])
-        print(f"| {noise} | {d} | {r['n']} | {fmt(value)} | {fmt(grad)} | {fmt(t_mc)} | "
+    for noise, d, n, r, m in rows:
+        t_mc = Timing(*m["mc"])
+        if r is None:
+            print(f"| {noise} | {d} | {n} | not run (LIMITS) | not run | {fmt(t_mc)} | | | {m['rss']:.0f} | |")
+            continue
+        value, grad = Timing(*r["value"]), Timing(*r["grad"])
+        print(f"| {noise} | {d} | {n} | {fmt(value)} | {fmt(grad)} | {fmt(t_mc)} | "
               f"{grad.median / t_mc.median:.2f} | {r['rss']:.0f} | {m['rss']:.0f} | {r['load'].split(',')[0]} |")
-    runtimes = sorted({round(r["runtime"]) for _, _, r, _ in rows})
+    runtimes = sorted({round(r["runtime"]) for *_, r, _ in rows if r is not None})
     print(f"\nruntime alone (Python, JAX, the library imported, nothing built): {runtimes[0]}–{runtimes[-1]} MiB")
 
 
