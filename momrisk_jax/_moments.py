@@ -72,6 +72,10 @@ _UNROLL_POINTS = 1 << 13
 # Above this many grid shifts the state series (see `Expectation`) is not formed:
 # plan time and memory grow with it.
 _SERIES_GRID = 1 << 18
+# The coupled series (one group moving with several shifts, see `_coupled_series`)
+# holds its coefficient tensor twice while it is built, this many floats each at
+# most (1 GiB): Example 2 at d = 200 needs 2 x 381^3.
+_COUPLED_FLOATS = 1 << 27
 
 
 def check_x64() -> None:
@@ -318,7 +322,13 @@ class MomentPlan(eqx.Module):
         return [self.parts[0::2], self.parts[1::2]]
 
     def expectation(
-        self, coeffs, center: float = 0.0, halfwidth: float = 1.0, *, orders: Sequence[int] | None = None
+        self,
+        coeffs,
+        center: float = 0.0,
+        halfwidth: float = 1.0,
+        *,
+        orders: Sequence[int] | None = None,
+        coupled: bool | None = None,
     ) -> "Expectation":
         r"""$E[p_i((P - c)/h)]$ for the fixed Chebyshev series $p_i = \sum_k C_{ik} T_k$, $k \le d$.
 
@@ -333,6 +343,12 @@ class MomentPlan(eqx.Module):
           built with the same orders, from plans of the same structure, have one
           pytree structure: they trace once and stack. Orders below the automatic
           ones cut more, and the larger tail is bounded and reported all the same.
+        - `coupled`: for one moving group in several shifted variables (a
+          non-separable polynomial of the state, no mixing), expand $E[p(z)]$ in
+          all its shifts at once (`_coupled_series`). `None` (default): where its
+          coefficient tensor fits (`_COUPLED_FLOATS`), else the groups' rules;
+          `True`: always, raising `MomriskError` where it does not fit; `False`:
+          never (the groups' tensor rules, evaluated per state).
 
         **Returns:** an `Expectation`, called as `expectation(shifts, loadings)`.
         """
@@ -359,8 +375,31 @@ class MomentPlan(eqx.Module):
         z = (y[..., None] + u - center) / halfwidth
         values = np.moveaxis(np_chebyshev.chebval(z, coeffs.T) @ om, 0, -1)  # (*grid, r)
         names = self._series_names(groups)
-        group_orders = None if orders is None or names is not None else orders
+        several = None if names is not None or coupled is False else self._coupled_names(groups)
+        if coupled and several is None:
+            raise MomriskError(
+                "coupled=True: needs one moving group whose variables are all shifted state variables "
+                "(no mixing), in at least two of them"
+            )
+        group_orders = None if orders is None or names is not None or several is not None else orders
         tensor, truncation = _truncated_coefficients(values, [d] * len(groups), group_orders)
+        if several is not None:
+            size = self._coupled_size(several, groups[0], tensor.shape[1] - 1, coeffs.shape[0])
+            if size > _COUPLED_FLOATS:
+                if coupled:
+                    raise MomriskError(
+                        f"degree {d}: the coupled expansion of E[p(z)] in {several} needs {size} coefficients "
+                        f"(more than {_COUPLED_FLOATS}; order {tensor.shape[1] - 1} in the group); lower the "
+                        "degree or pass coupled=None/False for the per-state tensor rule"
+                    )
+                several = None
+                if orders is not None:
+                    tensor, truncation = _truncated_coefficients(values, [d] * len(groups), orders)
+        if several is not None:
+            cA, hA = scalings[0]
+            tensor, extra, shifts = self._coupled_series(several, groups[0], tensor, cA, hA, orders)
+            result = Expectation((), (), tensor, truncation + extra, shifts)
+            return result if not squeeze else eqx.tree_at(lambda e: e.tensor, result, result.tensor[0])
         distributions = dict(self.distributions)
         plans = tuple(
             MomentPlan(tuple(p.at_degree(distributions, e) for p in g), 0.0, e)
@@ -406,6 +445,95 @@ class MomentPlan(eqx.Module):
         return tensor, truncation, Series(tuple(names), tuple(c for c, _ in scalings), tuple(h for _, h in scalings))
 
 
+    def _coupled_names(self, groups) -> list[str] | None:
+        # One group whose every variable is a shifted state variable (no mixing), in
+        # two or more of them: E[p(z)] is then a polynomial in all those shifts together.
+        if len(groups) != 1 or any(p.mixing for p in groups[0]):
+            return None
+        names = sorted({u for p in groups[0] for u in p.poly.variables})
+        if len(names) < 2 or not set(names) <= {v for v, _, _ in self.shift_ranges}:
+            return None
+        return names
+
+    @staticmethod
+    def _coupled_degrees(names, group, order: int) -> list[int]:
+        degree_in = lambda v: max(max((e for m in p.poly.monomials for u, e in m if u == v), default=0) for p in group)
+        return [degree_in(v) * order for v in names]
+
+    def _coupled_size(self, names, group, order: int, rows: int) -> int:
+        return rows * math.prod(n + 1 for n in self._coupled_degrees(names, group, order))
+
+    def _coupled_series(self, names, group, coeffs, center, halfwidth, orders):
+        r"""The Chebyshev coefficients of $f(s) = E_w[g(s + w)]$ in all the scaled shifts, exactly.
+
+        `coeffs` (shape `(r, e + 1)`) are the series in the group's scaled value
+        $X = (\sum_{p \in 	ext{group}} f_p - c)/h$ with the fixed parts integrated in,
+        so $g(y) = \sum_j C_{ij} T_j(X(y))$ is a polynomial of degree $n_v = \deg_v \cdot e$
+        in each variable $y_v$ over the box $Y = $ workspace $+$ noise support. Then
+
+        1. $g$ at the tensor grid of the $n_v + 1$ Chebyshev–Lobatto points of each
+           $Y_v$ determines its Chebyshev coefficients $G$ in the scaled $y$ exactly
+           (the inverse of a DCT-I per axis, `lobatto_compression`);
+        2. the noise acts on each axis alone (independent $w_v$):
+           $E_w[T_a((s_v + w_v - c_Y)/h_Y)] = \sum_l M_{al} T_l((s_v - c_S)/h_S)$,
+           a polynomial of degree $a$ in $s_v$ whose coefficients $M$ come from the
+           noise's Gauss rule (exact for degree $n_v$) at the Lobatto points of the
+           workspace;
+        3. $F = G \times_1 M_1 \cdots \times_k M_k$ are the coefficients of $f$ in
+           the scaled shifts, exact up to rounding.
+
+        Steps 1 and 2 are one matrix per axis, $A_v = V_v^{-1} M_v$, applied to the
+        values slab by slab along the first axis (one slab of values in memory at a
+        time), so no expectation is ever evaluated on a grid of shifts. The tensor
+        is then cut like every other expansion (`_cut_coefficients`).
+        """
+        e = coeffs.shape[1] - 1
+        degrees = self._coupled_degrees(names, group, e)
+        ranges = {v: (lo, hi) for v, lo, hi in self.shift_ranges}
+        distributions = dict(self.distributions)
+        grids, maps, scalings = [], [], []
+        for v, n in zip(names, degrees):
+            dist = distributions[v]
+            cs, hs = map(float, _center_halfwidth(*ranges[v]))
+            cy, hy = map(float, _center_halfwidth(ranges[v][0] + float(dist.low), ranges[v][1] + float(dist.high)))
+            t, inverse = lobatto_compression(n)
+            w, omega = rule_for(dist, n, v)
+            # phi[k, a] = E_w[T_a((s_k + w - c_Y)/h_Y)] at the workspace's Lobatto points s_k.
+            phi = np.stack([np_chebyshev.chebvander((cs + hs * tk + w - cy) / hy, n).T @ omega for tk in t])
+            # Values at Y's points -> coefficients of g (inverse) -> coefficients of E_w (M).
+            maps.append(inverse @ (inverse.T @ phi).T)
+            grids.append(cy + hy * t)
+            scalings.append((cs, hs))
+        terms = [(np.asarray(p.poly.coeffs), p.poly.monomials) for p in group]
+        index = {v: i for i, v in enumerate(names)}
+
+        def slab(y0):
+            # X on the grid of the other axes, the first at y0.
+            x = np.zeros(tuple(g.size for g in grids[1:]))
+            for cf, monomials in terms:
+                for c, m in zip(cf, monomials):
+                    term = np.full((), float(c))
+                    for u, k in m:
+                        i = index[u]
+                        axis = (y0 if i == 0 else grids[i]) ** k
+                        term = term * (axis if i == 0 else axis.reshape((1,) * (i - 1) + (-1,) + (1,) * (len(names) - 1 - i)))
+                    x = x + term
+            vals = np_chebyshev.chebval((x - center) / halfwidth, coeffs.T)  # (r, *other axes)
+            if len(maps) == 3:  # two matrix products per series (BLAS, no transposed copies)
+                return maps[1].T @ vals @ maps[2]
+            for a in maps[1:]:
+                vals = np.tensordot(vals, a, axes=([1], [0]))  # each new axis goes last: order kept
+            return vals
+
+        partial = np.empty((grids[0].size, coeffs.shape[0], *(g.size for g in grids[1:])))
+        for i, y0 in enumerate(grids[0]):
+            partial[i] = slab(y0)
+        tensor = np.moveaxis(np.tensordot(partial, maps[0], axes=([0], [0])), -1, 1)  # (r, n_1 + 1, ...)
+        del partial
+        tensor, truncation = _cut_coefficients(tensor, orders)
+        return tensor, truncation, Series(tuple(names), tuple(c for c, _ in scalings), tuple(h for _, h in scalings))
+
+
 # One compiled program per structure of `nodal`, not per plan: plans of one shape
 # (the tiles of a `TiledModel`, models rebuilt with new parameters) share it.
 @functools.partial(jax.jit, static_argnames=("names", "batch"))
@@ -433,6 +561,15 @@ def _truncated_coefficients(
     # V^{-1}; each contraction moves the new axis last, so the order is kept).
     for n in degrees:
         tensor = np.tensordot(tensor, lobatto_compression(n)[1], axes=([1], [0]))
+    return _cut_coefficients(tensor, orders)
+
+
+def _cut_coefficients(tensor: np.ndarray, orders: Sequence[int] | None = None) -> tuple[np.ndarray, float]:
+    r"""Cut Chebyshev coefficients `(r, n_1 + 1, ..., n_G + 1)` as `_truncated_coefficients` does.
+
+    **Returns:** `(kept, dropped)`, see `_truncated_coefficients`.
+    """
+    degrees = [k - 1 for k in tensor.shape[1:]]
     if orders is None:
         orders = []
         for g, n in enumerate(degrees):
@@ -442,9 +579,13 @@ def _truncated_coefficients(
             orders.append(max(1, int(np.argmax(cut))))
     elif len(orders) != len(degrees) or not all(isinstance(e, int) and e >= 1 for e in orders):
         raise MomriskError(f"orders must be {len(degrees)} integer(s) >= 1 (see Expectation.orders), got {orders!r}")
-    kept = tensor[(slice(None), *(slice(0, e + 1) for e in orders))]
-    axes = tuple(range(1, tensor.ndim))
-    dropped = np.abs(tensor).sum(axis=axes) - np.abs(kept).sum(axis=axes)
+    region = (slice(None), *(slice(0, e + 1) for e in orders))
+    kept = tensor[region]
+    # The dropped magnitudes summed themselves (not a difference of two large sums,
+    # whose rounding can exceed the tail).
+    dropped = np.abs(tensor)
+    dropped[region] = 0.0
+    dropped = dropped.sum(axis=tuple(range(1, tensor.ndim)))
     # Zero coefficients beyond the computed ones: the same polynomial, the requested shape.
     kept = np.pad(kept, [(0, 0)] + [(0, e + 1 - k) for e, k in zip(orders, kept.shape[1:])])
     return kept, float(max(dropped.max(initial=0.0), 0.0))
