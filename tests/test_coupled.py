@@ -1,0 +1,113 @@
+"""The coupled state series: Example 2 (a non-separable polynomial in three shifted variables).
+
+The new path (`MomentPlan._coupled_series`, an exact expansion of E[p(z)] in all
+three shifts) is checked against the independent per-state tensor Gauss rule
+(`coupled=False`), against Monte Carlo, eagerly and under jit, and its gradient
+against central differences.
+"""
+
+import dataclasses
+from pathlib import Path
+
+import jax
+import jax.numpy as jnp
+import numpy as np
+import pytest
+
+import momrisk_jax as mr
+from momrisk_jax import _moments
+from momrisk_jax._moments import plan_moments
+
+ROOT = Path(__file__).resolve().parents[1]
+D = 10
+STATES = np.array([[0.0, 0.0, 0.0], [0.21, -0.13, 0.05], [-0.3, 0.3, -0.17], [0.3, -0.3, 0.3], [-0.08, 0.27, -0.29]])
+
+
+@pytest.fixture(scope="module")
+def problem():
+    return mr.load_problem(ROOT / "examples/problems/example2_state.toml")
+
+
+@pytest.fixture(scope="module")
+def plans(problem):
+    scaling = mr.scale(problem)
+    built = mr.plan(scaling, mr.certify(scaling, D), D, local_support=False)
+    (j,) = scaling.active
+    s, atlas = scaling.scalings[j], built.atlases[j]
+    rows = np.concatenate([atlas.outside, atlas.inside])
+    nodal = built.moments.expectation(rows, s.center, s.halfwidth, coupled=False)
+    return built, dataclasses.replace(built, expectation=nodal)
+
+
+@pytest.fixture(scope="module")
+def models(plans):
+    return tuple(mr.RiskModel(p) for p in plans)
+
+
+def test_the_state_model_takes_the_coupled_series(plans):
+    coupled, nodal = (p.expectation for p in plans)
+    assert coupled.series is not None and coupled.series.names == ("x1", "x2", "x3")
+    assert coupled.groups == () and len(coupled.orders) == 3
+    assert nodal.series is None and len(nodal.groups) == 1
+    assert 0.0 <= float(coupled.truncation) <= 3e-13
+
+
+def test_agrees_with_the_per_state_tensor_rule(plans):
+    coupled, nodal = (p.expectation for p in plans)
+    slack = float(coupled.truncation) + float(nodal.truncation) + 1e-13
+    for s in STATES:
+        shifts = dict(zip(("x1", "x2", "x3"), jnp.asarray(s)))
+        np.testing.assert_allclose(coupled(shifts), nodal(shifts), rtol=0, atol=slack)
+
+
+def test_bounds_bracket_monte_carlo(problem, models):
+    model, _ = models
+    n = 200_000
+    for s in STATES[:3]:
+        b = model.bounds(jnp.asarray(s))
+        p, se = mr.monte_carlo(problem, n, seed=3, state=s)
+        assert float(b.lower) - 4 * se <= p <= float(b.upper) + 4 * se, (s, b, p, se)
+
+
+def test_jit_equals_eager_and_the_old_model(models):
+    model, old = models
+    jitted = jax.jit(lambda m, s: m.bounds(s))
+    for s in STATES:
+        eager, fast, ref = model.bounds(jnp.asarray(s)), jitted(model, jnp.asarray(s)), old.bounds(jnp.asarray(s))
+        np.testing.assert_allclose([fast.lower, fast.upper], [eager.lower, eager.upper], rtol=0, atol=1e-14)
+        np.testing.assert_allclose([eager.lower, eager.upper], [ref.lower, ref.upper], rtol=0, atol=5e-13)
+
+
+def test_gradient_matches_central_differences(models):
+    model, _ = models
+    grad = jax.jit(jax.grad(lambda s: model.upper(s)))
+    step = float(np.sqrt(np.finfo(float).eps)) * 0.3  # sqrt(eps) times the workspace's half-width
+    for s in STATES[[1, 4]]:
+        g = np.asarray(grad(jnp.asarray(s)))
+        for i in range(3):
+            e = np.zeros(3)
+            e[i] = step
+            fd = (float(model.upper(jnp.asarray(s + e))) - float(model.upper(jnp.asarray(s - e)))) / (2 * step)
+            assert abs(g[i] - fd) <= 1e-6 * max(1.0, abs(fd)), (s, i, g[i], fd)
+
+
+def test_coupled_true_refuses_what_does_not_fit(problem, plans, monkeypatch):
+    built, _ = plans
+    scaling = built.scaling
+    s = scaling.scalings[0]
+    rows = np.concatenate([built.atlases[0].outside, built.atlases[0].inside])
+    monkeypatch.setattr(_moments, "_COUPLED_FLOATS", 1000)
+    with pytest.raises(mr.MomriskError, match=f"degree {D}: the coupled expansion"):
+        built.moments.expectation(rows, s.center, s.halfwidth, coupled=True)
+    # The default falls back to the per-state rule, with the orders asked for.
+    fallback = built.moments.expectation(rows, s.center, s.halfwidth)
+    assert fallback.series is None and len(fallback.groups) == 1
+
+
+def test_coupled_true_refuses_a_separable_problem(problem):
+    scaling = mr.scale(problem)
+    moving = {v: (0.0, 0.1) for v in ("x1", "x2")}
+    poly = mr.parse_polynomial("x1^2 + x2^2")  # separable: each group has one shift
+    plan = plan_moments(poly, problem.variables, 4, scaling.box, None, moving)
+    with pytest.raises(mr.MomriskError, match="coupled=True"):
+        plan.expectation(np.eye(5)[:2], 0.0, 1.0, coupled=True)
