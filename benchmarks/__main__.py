@@ -46,6 +46,10 @@ MODES: dict[str, dict[str, list[str]]] = {
     "bench_tightness": {
         "quick": ["--degree", "20", "--quick"],
     },
+    "bench_coupled": {
+        "quick": ["--degrees", "48", "--batches", "1,100"],
+        "smoke": ["--degrees", "6", "--batches", "1", "--mc-samples", "10000", "--check-samples", "10000"],
+    },
     "bench_multivariate": {
         "quick": ["--example1", "4,6,8", "--example2", "6"],
         "smoke": ["--example1", "4", "--example2", ""],

@@ -12,6 +12,7 @@ TABLES = {
     "bench_certificates": "| d | LP time (s) |",
     "bench_model": "| noise | d | batch |",
     "bench_multivariate": "| problem | method | d | bounds [lower, upper] |",
+    "bench_coupled": "| d | batch | orders | kept floats |",
 }
 
 
