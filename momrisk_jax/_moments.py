@@ -32,8 +32,13 @@ sized for that order. When each group moves with a single shift $s_g$ over a kno
 range, its moments are polynomials of known degree in $s_g$, so $E[p(z)]$ is a
 polynomial in the shifts: it is interpolated once, exactly, on a Lobatto grid
 and cut the same way, which leaves two short recurrences and a small tensor
-contraction per state. The bound on everything cut is reported
-(`Expectation.truncation`) for the caller to add.
+contraction per state. When instead one group moves with several shifts (a
+polynomial coupling several state variables, such as Example 2), $E[p(z)]$ is a
+polynomial in all of them; its coefficients are found without any expectation on
+a grid of shifts: the values of $p(z)$ on a Lobatto grid of the box the variables
+range over, turned into coefficients and averaged over the (independent) noise by
+one matrix per axis (`MomentPlan._coupled_series`). The bound on everything cut
+is reported (`Expectation.truncation`) for the caller to add.
 """
 
 from __future__ import annotations
@@ -640,7 +645,9 @@ class Expectation(eqx.Module):
     polynomials of degree $\deg_{s_g} \cdot e_g$ in it; so $E[p_i(z)]$ is too, and
     `tensor` holds its Chebyshev coefficients in the scaled shifts
     $(s_g - c_g)/h_g \in [-1, 1]$, cut the same way: the online cost is two short
-    recurrences and a small tensor contraction (`groups` is then empty).
+    recurrences and a small tensor contraction (`groups` is then empty). The
+    same holds for one group moving with several shifts (no mixing): `tensor` then
+    has one axis per shift (`MomentPlan._coupled_series`).
 
     `truncation` bounds the error of every cut: the sum of the dropped $|C|$, since
     every $|\mu_j| \le 1$ and every $|T_j| \le 1$ on the ranges. With one group the
