@@ -509,34 +509,54 @@ class MomentPlan(eqx.Module):
             maps.append(inverse @ (inverse.T @ phi).T)
             grids.append(cy + hy * t)
             scalings.append((cs, hs))
-        terms = [(np.asarray(p.poly.coeffs), p.poly.monomials) for p in group]
-        index = {v: i for i, v in enumerate(names)}
-
-        def slab(y0):
-            # X on the grid of the other axes, the first at y0.
-            x = np.zeros(tuple(g.size for g in grids[1:]))
-            for cf, monomials in terms:
-                for c, m in zip(cf, monomials):
-                    term = np.full((), float(c))
-                    for u, k in m:
-                        i = index[u]
-                        axis = (y0 if i == 0 else grids[i]) ** k
-                        term = term * (axis if i == 0 else axis.reshape((1,) * (i - 1) + (-1,) + (1,) * (len(names) - 1 - i)))
-                    x = x + term
-            vals = np_chebyshev.chebval((x - center) / halfwidth, coeffs.T)  # (r, *other axes)
-            if len(maps) == 3:  # two matrix products per series (BLAS, no transposed copies)
-                return maps[1].T @ vals @ maps[2]
-            for a in maps[1:]:
-                vals = np.tensordot(vals, a, axes=([1], [0]))  # each new axis goes last: order kept
-            return vals
-
-        partial = np.empty((grids[0].size, coeffs.shape[0], *(g.size for g in grids[1:])))
-        for i, y0 in enumerate(grids[0]):
-            partial[i] = slab(y0)
+        others = math.prod(g.size for g in grids[1:])
+        batch = max(1, min(grids[0].size, (1 << 22) // (coeffs.shape[0] * others)))
+        with jax.ensure_compile_time_eval():
+            partial = _coupled_slabs(
+                tuple(p.poly for p in group), tuple(names), tuple(map(jnp.asarray, grids)),
+                tuple(map(jnp.asarray, maps[1:])), jnp.asarray(coeffs), center, halfwidth, batch,
+            )
+            partial = np.asarray(partial)
         tensor = np.moveaxis(np.tensordot(partial, maps[0], axes=([0], [0])), -1, 1)  # (r, n_1 + 1, ...)
         del partial
         tensor, truncation = _cut_coefficients(tensor, orders)
         return tensor, truncation, Series(tuple(names), tuple(c for c, _ in scalings), tuple(h for _, h in scalings))
+
+
+@functools.partial(jax.jit, static_argnames=("names", "batch"))
+def _coupled_slabs(polys, names, grids, maps, coeffs, center, halfwidth, batch: int) -> Array:
+    r"""$\sum_j C_{ij} T_j(X(y))$ on the Lobatto grid, slab by slab along the first axis, times `maps` on the others.
+
+    For each node $y_1$ of the first axis: $X = (\sum_p f_p(y) - c)/h$ on the grid
+    of the other axes, the series by Clenshaw's recurrence (stable for $|X| \le 1$),
+    and the maps of the other axes applied (the new axes last, in order).
+    **Returns:** shape `(n_1 + 1, r, n_2 + 1, ...)`.
+    """
+    k = len(names)
+    shape = tuple(g.size for g in grids[1:])
+
+    def slab(y0):
+        values = {names[0]: y0}
+        for i in range(1, k):
+            values[names[i]] = grids[i].reshape((1,) * (i - 1) + (-1,) + (1,) * (k - 1 - i))
+        x = sum(jnp.broadcast_to(p(values), shape) for p in polys)
+        z = ((x - center) / halfwidth)[None]
+        tail = coeffs[:, :0:-1].T.reshape(-1, coeffs.shape[0], *(1,) * len(shape))  # c_e .. c_1
+
+        def step(carry, c):
+            b1, b2 = carry
+            return (2.0 * z * b1 - b2 + c, b1), None
+
+        zero = jnp.zeros((coeffs.shape[0], *shape))
+        (b1, b2), _ = jax.lax.scan(step, (zero, zero), tail)
+        vals = z * b1 - b2 + coeffs[:, 0].reshape(-1, *(1,) * len(shape))
+        if k == 3:
+            return maps[0].T @ vals @ maps[1]
+        for a in maps:
+            vals = jnp.tensordot(vals, a, axes=([1], [0]))
+        return vals
+
+    return jax.lax.map(slab, grids[0], batch_size=batch)
 
 
 # One compiled program per structure of `nodal`, not per plan: plans of one shape
