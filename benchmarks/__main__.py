@@ -48,7 +48,7 @@ MODES: dict[str, dict[str, list[str]]] = {
     },
     "bench_coupled": {
         "quick": ["--degrees", "48", "--batches", "1,100"],
-        "smoke": ["--degrees", "6", "--batches", "1", "--mc-samples", "10000", "--check-samples", "10000"],
+        "smoke": ["--degrees", "6", "--batches", "1", "--mc-samples", "10000", "--check-samples", "10000", "--old-max-degree", "0"],
     },
     "bench_multivariate": {
         "quick": ["--example1", "4,6,8", "--example2", "6"],
