@@ -111,3 +111,25 @@ def test_coupled_true_refuses_a_separable_problem(problem):
     plan = plan_moments(poly, problem.variables, 4, scaling.box, None, moving)
     with pytest.raises(mr.MomriskError, match="coupled=True"):
         plan.expectation(np.eye(5)[:2], 0.0, 1.0, coupled=True)
+
+
+def test_two_coupled_shifts_with_skewed_noise_agree_with_the_tensor_rule():
+    # Two shifts (the general slab path), Beta noise off centre, a workspace off
+    # centre, three arbitrary series: the coupled series against the per-state rule.
+    poly = mr.parse_polynomial("x*y + 0.7*x^2*y^3 - 0.3*y + 0.2*x^3")
+    variables = {"x": mr.beta(2.0, 3.0, -0.05, 0.1), "y": mr.uniform(-0.1, 0.05)}
+    moving = {"x": (0.1, 0.4), "y": (-0.5, -0.2)}
+    box = {"x": (0.05, 0.5), "y": (-0.6, -0.15)}
+    d = 6
+    plan = plan_moments(poly, variables, d, box, None, moving)
+    rng = np.random.default_rng(5)
+    coeffs = rng.normal(size=(3, d + 1)) / np.arange(1, d + 2)
+    lo, hi = float(plan.low), float(plan.high)
+    center, halfwidth = 0.5 * (lo + hi), 0.5 * (hi - lo)
+    coupled = plan.expectation(coeffs, center, halfwidth, coupled=True)
+    nodal = plan.expectation(coeffs, center, halfwidth, coupled=False)
+    assert coupled.series.names == ("x", "y") and nodal.series is None
+    slack = float(coupled.truncation) + float(nodal.truncation) + 1e-13
+    for s in rng.uniform([0.1, -0.5], [0.4, -0.2], size=(6, 2)):
+        shifts = {"x": jnp.asarray(s[0]), "y": jnp.asarray(s[1])}
+        np.testing.assert_allclose(coupled(shifts), nodal(shifts), rtol=0, atol=slack)
