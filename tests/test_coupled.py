@@ -133,3 +133,18 @@ def test_two_coupled_shifts_with_skewed_noise_agree_with_the_tensor_rule():
     for s in rng.uniform([0.1, -0.5], [0.4, -0.2], size=(6, 2)):
         shifts = {"x": jnp.asarray(s[0]), "y": jnp.asarray(s[1])}
         np.testing.assert_allclose(coupled(shifts), nodal(shifts), rtol=0, atol=slack)
+
+
+def test_orders_fix_the_structure_and_models_stack(problem, models):
+    model, _ = models
+    lower = dataclasses.replace(problem.constraints[0], lower=0.86)
+    other = mr.RiskModel(dataclasses.replace(problem, constraints=(lower,)), D, orders=model.orders, local_support=False)
+    assert other.orders == model.orders
+    both = mr.stack_models([model, other])
+    s = jnp.asarray(STATES[1])
+    uppers = jax.vmap(lambda m: m.upper(s))(both)
+    np.testing.assert_allclose(uppers, [model.upper(s), other.upper(s)], rtol=0, atol=1e-14)
+    # Fewer orders cut more: the larger tail is bounded and added all the same.
+    short = mr.RiskModel(problem, D, orders=tuple(max(1, o - 6) for o in model.orders), local_support=False)
+    assert float(short.expectation.truncation) > float(model.expectation.truncation)
+    assert float(short.upper(s)) >= float(model.upper(s)) - float(short.expectation.truncation) - 1e-13
