@@ -449,7 +449,6 @@ class MomentPlan(eqx.Module):
         tensor, truncation = _truncated_coefficients(values, degrees, orders)
         return tensor, truncation, Series(tuple(names), tuple(c for c, _ in scalings), tuple(h for _, h in scalings))
 
-
     def _coupled_names(self, groups) -> list[str] | None:
         # One group whose every variable is a shifted state variable (no mixing), in
         # two or more of them: E[p(z)] is then a polynomial in all those shifts together.
@@ -472,7 +471,7 @@ class MomentPlan(eqx.Module):
         r"""The Chebyshev coefficients of $f(s) = E_w[g(s + w)]$ in all the scaled shifts, exactly.
 
         `coeffs` (shape `(r, e + 1)`) are the series in the group's scaled value
-        $X = (\sum_{p \in 	ext{group}} f_p - c)/h$ with the fixed parts integrated in,
+        $X = (\sum_{p \in \text{group}} f_p - c)/h$ with the fixed parts integrated in,
         so $g(y) = \sum_j C_{ij} T_j(X(y))$ is a polynomial of degree $n_v = \deg_v \cdot e$
         in each variable $y_v$ over the box $Y = $ workspace $+$ noise support. Then
 
