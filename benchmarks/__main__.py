@@ -50,6 +50,10 @@ MODES: dict[str, dict[str, list[str]]] = {
         "quick": ["--degree", "20", "--quick", "--noise", "uniform,belief"],
         "smoke": ["--degree", "6", "--quick", "--noise", "belief"],
     },
+    "bench_coupled": {
+        "quick": ["--degrees", "48", "--batches", "1,100"],
+        "smoke": ["--degrees", "6", "--batches", "1", "--mc-samples", "10000", "--check-samples", "10000", "--old-max-degree", "0"],
+    },
     "bench_multivariate": {
         "quick": ["--example1", "4,6,8", "--example2", "6"],
         "smoke": ["--example1", "4", "--example2", ""],

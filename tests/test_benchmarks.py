@@ -13,6 +13,7 @@ TABLES = {
     "bench_model": "| noise | d | batch |",
     "bench_multivariate": "| problem | method | d | bounds [lower, upper] |",
     "bench_workspace": "| noise | workspace | model | tiles |",
+    "bench_coupled": "| d | batch | orders | kept floats |",
 }
 
 
