@@ -49,6 +49,7 @@ from ._chebyshev import chebvander
 from ._errors import MomriskError
 from ._moments import Expectation, MomentPlan, Part, check_x64, plan_moments, rule_for
 from ._problem import Problem, load_problem
+from ._reduce import greatest, least
 from ._scaling import ProblemScaling, scale
 from ._support import LocalSupport, support_weights
 from ._support import local_support as build_support
@@ -574,7 +575,7 @@ class RiskModel(_Bounded):
             outside = e.contract(vectors, 2 + members) + e.truncation + self.row_margins[0, members]
             inside = e.contract(vectors, 2 + self.members + members) + e.truncation + self.row_margins[1, members]
             # Every member is a valid certificate: the least of their bounds is one.
-            return 1.0 - jnp.min(outside), jnp.min(inside)
+            return 1.0 - least(outside), least(inside)
         j = self.joint
         vanders, w = [], None
         for i, part in enumerate(j.parts):
@@ -584,7 +585,7 @@ class RiskModel(_Bounded):
         # contraction sum_{i_1..i_l} c_{1,i_1} ... c_{l,i_l} E[T_{i_1}(z_1) ... T_{i_l}(z_l)].
         inside = jnp.stack([v @ j.inside[i] for i, v in enumerate(vanders)])
         outside = sum(w @ (v @ j.outside[i]) for i, v in enumerate(vanders))
-        upper = jnp.minimum(w @ jnp.prod(inside, axis=0), jnp.min(inside @ w))
+        upper = jnp.minimum(w @ jnp.prod(inside, axis=0), least(inside @ w))
         return 1.0 - outside - self.margin_lower, upper + self.margin_upper
 
     def _select(self, t12: Array) -> Array:
@@ -706,7 +707,7 @@ def union_bounds(lowers: ArrayLike, uppers: ArrayLike, axis: int = 0) -> tuple[A
 
     **Returns:** `(lower, upper)` of the union.
     """
-    return jnp.max(jnp.asarray(lowers), axis=axis), jnp.minimum(1.0, jnp.sum(jnp.asarray(uppers), axis=axis))
+    return greatest(jnp.asarray(lowers), axis=axis), jnp.minimum(1.0, jnp.sum(jnp.asarray(uppers), axis=axis))
 
 
 def stack_models(models: Sequence[RiskModel]) -> RiskModel:

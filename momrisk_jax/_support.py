@@ -30,6 +30,7 @@ from jaxtyping import Array, Float
 from ._enclosure import bernstein_matrix
 from ._errors import MomriskError
 from ._polynomial import Polynomial, PolynomialFunction
+from ._reduce import greatest, least
 from ._validation import EPS
 
 # The blend from the certificate's bound to the exact 0 (or 1) takes this fraction of
@@ -78,8 +79,8 @@ class LocalSupport(eqx.Module):
         b = self.matrix @ a
         # Rounding in the coefficients (each a sum of a few products) and in the
         # product with the matrix: far below this margin, which scales with the sizes.
-        margin = 256.0 * EPS * (jnp.abs(self.matrix) @ size).max() + 1e-300
-        return jax.lax.stop_gradient(-margin) + b.min(), b.max() + jax.lax.stop_gradient(margin)
+        margin = jax.lax.stop_gradient(256.0 * EPS * (jnp.abs(self.matrix) @ size).max() + 1e-300)
+        return least(b) - margin, greatest(b) + margin
 
 
 def local_support(

@@ -136,3 +136,33 @@ def test_reserved_symbol_names_are_refused():
     box = {"x": (-0.1, 0.1), "_loading_0_0": (0.0, 1.0)}
     with pytest.raises(mr.MomriskError, match="_loading_0_0"):
         mr.local_support(poly, box, ("x",))
+
+
+def test_least_and_greatest_differentiate_as_the_average_of_ties():
+    # Exact ties share the derivative (as jnp.min's), and it is never 0/0.
+    from momrisk_jax._reduce import greatest, least
+
+    x = jnp.asarray([[3.0, 1.0, 1.0, 2.0], [0.5, 4.0, -2.0, 4.0]])
+    np.testing.assert_array_equal(np.asarray(least(x)), [1.0, -2.0])
+    np.testing.assert_array_equal(np.asarray(greatest(x)), [3.0, 4.0])
+    np.testing.assert_array_equal(np.asarray(greatest(x, axis=0)), [3.0, 4.0, 1.0, 4.0])
+    jac = np.asarray(jax.jit(jax.vmap(jax.jacfwd(least)))(x))
+    np.testing.assert_array_equal(jac, [[0.0, 0.5, 0.5, 0.0], [0.0, 0.0, 1.0, 0.0]])
+    jac = np.asarray(jax.jit(jax.vmap(jax.jacfwd(greatest)))(x))
+    np.testing.assert_array_equal(jac, [[1.0, 0.0, 0.0, 0.0], [0.0, 0.5, 0.0, 0.5]])
+    np.testing.assert_array_equal(np.asarray(jax.grad(lambda v: least(v[0]))(x))[0], [0.0, 0.5, 0.5, 0.0])
+
+
+def test_support_jacobian_is_finite_under_jit_vmap_jacfwd(belief):
+    # What a planner compiles: the per-step Jacobian of the enclosure, batched.
+    rng = np.random.default_rng(3)
+    states = jnp.asarray(rng.uniform([-0.5, -0.8], [0.5, -0.2], size=(256, 2)))
+    covs = jnp.asarray(np.broadcast_to(0.9 * np.array([[0.04, 0.0], [0.02, 0.04]]), (256, 2, 2)))
+    support = belief.supports[0]
+    jac = jax.jit(jax.vmap(jax.jacfwd(lambda s, l: jnp.stack(support(s, l)))))(states, covs)
+    assert np.all(np.isfinite(np.asarray(jac)))
+    # ... and it is the derivative of the enclosure's ends (central differences, one state).
+    s0, l0, h = np.asarray(states[0]), np.asarray(covs[0]), np.sqrt(EPS) * 0.5
+    f = jax.jit(lambda s: jnp.stack(support(s, jnp.asarray(l0))))
+    fd = np.stack([(np.asarray(f(s0 + h * e)) - np.asarray(f(s0 - h * e))) / (2 * h) for e in np.eye(2)], axis=1)
+    np.testing.assert_allclose(np.asarray(jac[0]), fd, rtol=1e-5, atol=1e-7)
