@@ -279,13 +279,7 @@ def plan(
     size = lambda c: float(np.abs(c).sum())
     margin_upper = len(certs) * _rounding_margin(math.prod(size(c.inside) for c in certs), d)
     margin_lower = sum(_rounding_margin(size(c.outside), d) for c in certs)
-    supports = None
-    if scaling.state_variables and local_support:
-        own = {v: (dist.low, dist.high) for v, dist in problem.variables.items()}
-        mixing = scaling.mixing if scaling.sqrt_cov_bound is not None else None
-        supports = tuple(
-            build_support(problem.constraints[j].polynomial, own, scaling.state_variables, mixing) for j in active
-        )
+    supports = state_supports(scaling) if scaling.state_variables and local_support else None
     if len(active) == 1:
         (j,) = active
         c, s, atlas = problem.constraints[j], scaling.scalings[j], atlases[j]
@@ -303,6 +297,22 @@ def plan(
         raise MomriskError("orders: only a model with one non-trivial constraint has an expansion to order")
     joint = _joint_rule(scaling, d)
     return ModelPlan(scaling, atlases, d, None, None, joint, margin_lower, margin_upper, supports)
+
+
+def state_supports(scaling: ProblemScaling) -> tuple[LocalSupport, ...]:
+    """The `LocalSupport` of each active constraint's polynomial over one state's own box."""
+    problem = scaling.problem
+    own = {v: (dist.low, dist.high) for v, dist in problem.variables.items()}
+    mixing = scaling.mixing if scaling.sqrt_cov_bound is not None else None
+    return tuple(
+        build_support(problem.constraints[j].polynomial, own, scaling.state_variables, mixing) for j in scaling.active
+    )
+
+
+def support_intervals(scaling: ProblemScaling) -> Array:
+    """`[[l_j, u_j], ...]` of the active constraints, in the order of `state_supports`."""
+    cs = [scaling.problem.constraints[j] for j in scaling.active]
+    return jnp.asarray([[c.lower, c.upper] for c in cs], dtype=jnp.float64)
 
 
 def _joint_rule(scaling: ProblemScaling, degree: int) -> tuple[Part, ...]:
@@ -418,7 +428,6 @@ class _Bounded(eqx.Module):
         return jax.lax.map(lambda a: self.bounds(*a), (states, jnp.asarray(sqrt_covs)), batch_size=chunk_size)
 
 
-
 class RiskModel(_Bounded):
     r"""Certified bounds on $P(l_j \le P_j(x, q) \le u_j \ \forall j)$ as JAX functions of the state.
 
@@ -532,10 +541,7 @@ class RiskModel(_Bounded):
                 [[_rounding_margin(float(np.abs(c).sum()), p.degree) for c in rows] for rows in (atlas.outside, atlas.inside)]
             )
         self.supports = p.supports
-        self.intervals = None
-        if p.supports is not None:
-            cs = [sc.problem.constraints[j] for j in sc.active]
-            self.intervals = f64([[c.lower, c.upper] for c in cs])
+        self.intervals = None if p.supports is None else support_intervals(sc)
         if p.joint is None:
             self.joint = None
         else:

@@ -432,8 +432,7 @@ class MomentPlan(eqx.Module):
         # Interpolate E[p(z)] once on a Lobatto grid of shifts and keep its Chebyshev
         # coefficients in the scaled shifts instead of the groups' rules.
         ranges = {v: (lo, hi) for v, lo, hi in self.shift_ranges}
-        degree_in = lambda v, g: max(max((e for m in p.poly.monomials for u, e in m if u == v), default=0) for p in g)
-        degrees = [degree_in(v, g) * plan.degree for v, g, plan in zip(names, groups, nodal.groups)]
+        degrees = [_degree_in(v, g) * plan.degree for v, g, plan in zip(names, groups, nodal.groups)]
         if math.prod(n + 1 for n in degrees) > _SERIES_GRID:
             return None
         scalings = [tuple(map(float, _center_halfwidth(*ranges[v]))) for v in names]
@@ -461,8 +460,7 @@ class MomentPlan(eqx.Module):
 
     @staticmethod
     def _coupled_degrees(names, group, order: int) -> list[int]:
-        degree_in = lambda v: max(max((e for m in p.poly.monomials for u, e in m if u == v), default=0) for p in group)
-        return [degree_in(v) * order for v in names]
+        return [_degree_in(v, group) * order for v in names]
 
     def _coupled_size(self, names, group, order: int, rows: int) -> int:
         return rows * math.prod(n + 1 for n in self._coupled_degrees(names, group, order))
@@ -556,6 +554,11 @@ def _coupled_slabs(polys, names, grids, maps, coeffs, center, halfwidth, batch: 
         return vals
 
     return jax.lax.map(slab, grids[0], batch_size=batch)
+
+
+def _degree_in(v: str, parts: Sequence[Part]) -> int:
+    """The degree in variable `v` of the sum of the parts' polynomials."""
+    return max(max((e for m in p.poly.monomials for u, e in m if u == v), default=0) for p in parts)
 
 
 # One compiled program per structure of `nodal`, not per plan: plans of one shape

@@ -42,12 +42,22 @@ from jaxtyping import Array, ArrayLike, Float, Int
 
 from ._cache import CertificateCache, Solver
 from ._errors import MomriskError
-from ._model import Bounds, RiskModel, _Bounded, _finish, _inputs, certify, plan, stack_models
+from ._model import (
+    Bounds,
+    RiskModel,
+    _Bounded,
+    _finish,
+    _inputs,
+    certify,
+    plan,
+    stack_models,
+    state_supports,
+    support_intervals,
+)
 from ._moments import check_x64
 from ._problem import Problem, StateSpec
-from ._scaling import scale
+from ._scaling import ProblemScaling, scale
 from ._support import LocalSupport, _smootherstep
-from ._support import local_support as build_support
 from ._validation import check_degree
 
 # Past this many tiles the grid is coarsened (by whole factors): scaling each tile
@@ -64,7 +74,11 @@ def tile_width(problem: Problem, *, sqrt_cov_bound: ArrayLike | None = None, gau
 
     **Returns:** shape `(n_state,)`.
     """
-    sc = scale(problem, sqrt_cov_bound=sqrt_cov_bound, gaussian_tail=gaussian_tail)
+    return _noise_half_widths(scale(problem, sqrt_cov_bound=sqrt_cov_bound, gaussian_tail=gaussian_tail))
+
+
+def _noise_half_widths(sc: ProblemScaling) -> np.ndarray:
+    # The box of each state variable is the workspace widened by the noise's spread.
     lo, hi = sc.workspace
     spread = np.array([sc.box[v][1] - sc.box[v][0] for v in sc.state_variables]) - (hi - lo)
     half = 0.5 * spread
@@ -140,7 +154,7 @@ class TiledModel(_Bounded):
         whole = scale(problem, **kwargs)
         lo, hi = whole.workspace
         if width is None:
-            w = tile_width(problem, **kwargs)
+            w = _noise_half_widths(whole)
         else:
             try:
                 w = np.broadcast_to(np.asarray(width, dtype=np.float64), (n,)).copy()
@@ -200,12 +214,7 @@ class TiledModel(_Bounded):
         self.tiles = tiles
         self.supports = self.intervals = None
         if local_support and whole.active and not whole.zero:
-            own = {v: (dist.low, dist.high) for v, dist in problem.variables.items()}
-            mixing = whole.mixing if lmax is not None else None
-            self.supports = tuple(
-                build_support(problem.constraints[j].polynomial, own, names, mixing) for j in whole.active
-            )
-            self.intervals = f64([[problem.constraints[j].lower, problem.constraints[j].upper] for j in whole.active])
+            self.supports, self.intervals = state_supports(whole), support_intervals(whole)
 
     @property
     def size(self) -> tuple[int, int]:
