@@ -68,8 +68,8 @@ def main(argv=None) -> None:
                 model = build(p, d, cache=cache, **kwargs)
                 built = time.perf_counter() - t
                 f = jax.jit(lambda m, s: m.bounds(s, L))
-                up = np.array([float(f(model, jnp.asarray(s)).upper) for s in ray])
-                low = np.array([float(f(model, jnp.asarray(s)).lower) for s in ray])
+                both = [f(model, jnp.asarray(s)) for s in ray]
+                up, low = (np.array([float(getattr(b, k)) for b in both]) for k in ("upper", "lower"))
                 assert np.all(up >= truths - 1e-9) and np.all(low <= truths + 1e-9), (noise, name, kind)
                 ups[name, kind] = up
                 tail = float(model.tail_mass)

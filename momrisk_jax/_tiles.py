@@ -191,13 +191,14 @@ class TiledModel(_Bounded):
             if orders[0] is not None and len(set(orders)) > 1:
                 common = tuple(max(o[i] for o in orders) for i in range(len(orders[0])))
                 built = [_with_orders(m, p, common) for m, p in zip(built, models)]
-            if len({jax.tree_util.tree_structure(m) for m in built}) > 1:
+            try:
+                tiles = stack_models(built)
+            except MomriskError as err:
                 # E.g. several constraints, of which some tiles can decide one and not another.
                 raise MomriskError(
                     "TiledModel: its tiles have different structures (different active constraints); "
                     "use RiskModel for this problem, or split its constraints into models of their own"
-                )
-            tiles = stack_models(built)
+                ) from err
 
         f64 = lambda x: jnp.asarray(x, dtype=jnp.float64)
         self.degree = d
