@@ -23,9 +23,19 @@ can be over the tile are exactly 0 (or 1) and hold no certificate. A tile only
 sees its neighbourhood, and the grid is fixed in space: the same state gets the
 same bounds in a 2 m and in a 10 m workspace.
 
-Online: the $2^n$ tiles' expansions (the non-trivial tiles are stacked into one
-`RiskModel` pytree, padded to common orders) and a weighted sum, then the local
-support and the Gaussian tail as for `RiskModel`.
+Online, for additive noise (every tile's bound a Chebyshev series in the state):
+over each cell of the grid (between $2^n$ neighbouring nodes) the weights are
+polynomials of degree 5 per axis, so the whole blend is one polynomial in the
+state there, of the tiles' orders + 5. It is interpolated exactly, once, on a
+Lobatto grid of the cell and cut like every expansion (the dropped tail and a
+rounding margin are added), so a state costs one cell's series: the gather of one
+small tensor instead of $2^n$ tiles'. For a belief (the loadings change per call)
+the $2^n$ tiles' expansions are evaluated at the state and blended (the non-trivial
+tiles are stacked into one `RiskModel` pytree, padded to common orders). Then the
+local support and the Gaussian tail as for `RiskModel`.
+
+The tiles' bounds are blended as they are, not clipped into $[0, 1]$ first (which
+would make the blend no polynomial): still a convex combination of valid bounds.
 """
 
 from __future__ import annotations
@@ -54,11 +64,12 @@ from ._model import (
     state_supports,
     support_intervals,
 )
-from ._moments import check_x64
+from ._chebyshev import lobatto_compression
+from ._moments import _chebyshev_vector, _truncated_coefficients, check_x64
 from ._problem import Problem, StateSpec
 from ._scaling import ProblemScaling, scale
 from ._support import LocalSupport, _smootherstep
-from ._validation import check_degree
+from ._validation import EPS, check_degree
 
 # Past this many tiles the grid is coarsened (by whole factors): scaling each tile
 # costs about a millisecond, and each non-trivial one a certificate and a plan.
@@ -97,14 +108,21 @@ class TiledModel(_Bounded):
     - `tiles`: the non-trivial tiles' `RiskModel`s, stacked (leading axis: tile), or `None`.
     - `slots`: per grid node (flattened, C order), the index into `tiles`, or $-1$
       where the tile's risk is known: then `known` holds its `(lower, upper)`.
+    - `cells`: for additive noise, the blend over each cell (between nodes $k$ and
+      $k + 1$ along every axis) as Chebyshev coefficients `(lower, upper)` in the
+      cell's coordinates $2 t - 1 \in [-1, 1]$, stacked; `cell_slots` (per cell,
+      flattened) indexes them, or is $-1$ where the cell's value is `cell_known`;
+      `cell_truncation` bounds each series' cut and rounding. `tiles` is then `None`.
     - `origin`, `width`: node $k$ (a multi-index from 0) is at `origin + k * width`.
-    - `shape`: static, the grid's nodes per axis.
+    - `shape`: static, the grid's nodes per axis; `nontrivial`: static, the number of
+      tiles that hold a certificate.
     """
 
     degree: int = eqx.field(static=True)
     state_variables: tuple[str, ...] = eqx.field(static=True)
     mixing: tuple[tuple[int, ...], ...] | None = eqx.field(static=True)
     shape: tuple[int, ...] = eqx.field(static=True)
+    nontrivial: int = eqx.field(static=True)
     workspace_low: Float[Array, " n"]
     workspace_high: Float[Array, " n"]
     sqrt_cov_bound: Float[Array, "n n"] | None
@@ -114,6 +132,10 @@ class TiledModel(_Bounded):
     slots: Int[Array, " T"]
     known: Float[Array, "T 2"]
     tiles: RiskModel | None
+    cells: Float[Array, "C 2 *orders"] | None
+    cell_slots: Int[Array, " cells"] | None
+    cell_known: Float[Array, "cells 2"] | None
+    cell_truncation: Float[Array, " C"] | None
     supports: tuple[LocalSupport, ...] | None
     intervals: Float[Array, "l 2"] | None
 
@@ -128,6 +150,7 @@ class TiledModel(_Bounded):
         sqrt_cov_bound: ArrayLike | None = None,
         gaussian_tail: bool = False,
         local_support: bool = True,
+        cells: bool = True,
     ):
         r"""**Arguments:**
 
@@ -138,6 +161,10 @@ class TiledModel(_Bounded):
           is tighter and costs more tiles; past `MAX_TILES` it is doubled until they fit.
         - `cache`, `solve`, `sqrt_cov_bound`, `gaussian_tail`, `local_support`: as for
           `RiskModel` (the tiles use the paper's certificates).
+        - `cells`: for additive noise, expand the blend over each grid cell as one
+          polynomial (see the module docs; the default). `False` blends the $2^n$
+          tiles at every state instead: the same bounds to rounding, several times
+          slower.
         """
         check_x64()
         if not isinstance(problem, Problem):
@@ -212,7 +239,14 @@ class TiledModel(_Bounded):
         self.origin, self.width = f64(origin), f64(w)
         self.slots = jnp.asarray(slots, dtype=jnp.int32)
         self.known = f64(known)
-        self.tiles = tiles
+        self.nontrivial = len(models)
+        self.tiles, self.cells, self.cell_slots, self.cell_known, self.cell_truncation = tiles, None, None, None, None
+        e = None if tiles is None else tiles.expectation
+        if cells and e is not None and e.series is not None and tiles.members == 1:
+            self.tiles = None
+            self.cells, self.cell_slots, self.cell_known, self.cell_truncation = map(
+                jnp.asarray, _cell_series(tiles, np.asarray(slots), np.asarray(known), shape, names, origin, w)
+            )
         self.supports = self.intervals = None
         if local_support and whole.active and not whole.zero:
             self.supports, self.intervals = state_supports(whole), support_intervals(whole)
@@ -220,7 +254,7 @@ class TiledModel(_Bounded):
     @property
     def size(self) -> tuple[int, int]:
         """`(tiles, non-trivial tiles)`."""
-        return math.prod(self.shape), 0 if self.tiles is None else int(self.tiles.margin_upper.shape[0])
+        return math.prod(self.shape), self.nontrivial
 
     def bounds(self, state: ArrayLike | None = None, sqrt_cov: ArrayLike | None = None, *, throw: bool = False) -> Bounds:
         r"""Certified bounds at a state: `Bounds(lower, upper, result)`, as `RiskModel.bounds`.
@@ -237,6 +271,15 @@ class TiledModel(_Bounded):
         cell = jnp.clip(jnp.floor(jax.lax.stop_gradient(t)), 0.0, np.asarray(self.shape, dtype=np.float64) - 2.0)
         frac = t - cell
         cell = cell.astype(jnp.int32)
+        if self.cells is not None:
+            flat = jnp.ravel_multi_index(tuple(cell), tuple(k - 1 for k in self.shape), mode="clip")
+            slot = self.cell_slots[flat]
+            out = self.cells[jnp.maximum(slot, 0)]
+            for i in reversed(range(n)):
+                out = out @ _chebyshev_vector(2.0 * frac[i] - 1.0, out.shape[-1] - 1)
+            cut = self.cell_truncation[jnp.maximum(slot, 0)]
+            lower, upper = jnp.where(slot >= 0, out + jnp.stack([-cut, cut]), self.cell_known[flat])
+            return _finish(self, s, L, lower, upper, result, throw)
         near = jnp.stack([1.0 - _smootherstep(frac), _smootherstep(frac)])  # (2, n)
         corners = np.array(list(itertools.product((0, 1), repeat=n)), dtype=np.int32)  # (2^n, n)
         weights = jnp.prod(near[corners, np.arange(n)], axis=1)
@@ -248,7 +291,7 @@ class TiledModel(_Bounded):
         else:
             def one(slot):
                 tile = jax.tree_util.tree_map(lambda x: x[jnp.maximum(slot, 0)], self.tiles)
-                return jnp.clip(jnp.stack(tile._raw_bounds(shifts, loadings)), 0.0, 1.0)
+                return jnp.stack(tile._raw_bounds(shifts, loadings))
 
             pairs = jnp.where((slots >= 0)[:, None], jax.vmap(one)(slots), known)
         lower, upper = weights @ pairs
@@ -266,3 +309,82 @@ def _with_orders(model: RiskModel, built, orders: tuple[int, ...]) -> RiskModel:
         pad = [(0, 0)] * (e.tensor.ndim - len(orders)) + [(0, o - k) for o, k in zip(orders, e.orders)]
         return eqx.tree_at(lambda m: m.expectation.tensor, model, jnp.pad(e.tensor, pad))
     return RiskModel(plan(built.scaling, built.atlases, built.degree, orders=orders, local_support=False))
+
+
+def _cell_series(tiles: RiskModel, slots, known, shape, names, origin, width):
+    r"""The blend over every grid cell as one Chebyshev series in the cell's coordinates.
+
+    In cell $c$ (nodes $c + \{0, 1\}^n$) with $t = c + (u + 1)/2$, $u \in [-1, 1]^n$,
+    the blend is $\sum_b \prod_i S_{b_i}(t_i - c_i)\,B_{c+b}(s)$: each tile's bound
+    $B$ a Chebyshev series in the state (its orders $e_a$ per axis), each weight a
+    polynomial of degree 5 per axis. So the blend is a polynomial of degree $e_i + 5$
+    in $u_i$: its values on that Lobatto grid determine its coefficients exactly,
+    which are then cut as every expansion (`_truncated_coefficients`).
+
+    **Returns:** `(cells, cell_slots, cell_known, truncation)`: the series
+    `(C, 2, *orders)` of the cells that hold one, padded to common orders; per cell
+    (flattened, C order) its index there or $-1$; per cell the constant
+    `(lower, upper)` where all its corners are the same known tile; per series the
+    bound on its cut and rounding.
+    """
+    e = tiles.expectation
+    series = e.series
+    n = len(shape)
+    axes = [names.index(v) for v in series.names]
+    degrees = [5] * n
+    for a, i in enumerate(axes):
+        degrees[i] += e.orders[a]
+    fracs = [0.5 * (lobatto_compression(g)[0] + 1.0) for g in degrees]
+    smooth = [np.asarray(_smootherstep(f)) for f in fracs]
+    tensor = np.asarray(e.tensor)
+    # The tile's bounds are (1 - outside - cut - margin, inside + cut + margin).
+    cut = np.asarray(e.truncation)
+    offsets = np.stack([1.0 - cut - np.asarray(tiles.margin_lower), cut + np.asarray(tiles.margin_upper)], axis=1)
+    centers = [np.asarray(c) for c in series.centers]
+    halfwidths = [np.asarray(h) for h in series.halfwidths]
+    corners = list(itertools.product((0, 1), repeat=n))
+    grid = (2, *(g + 1 for g in degrees))
+    # The largest 1-norm of a value's row in each axis's values-to-coefficients map.
+    spread = math.prod(float(np.abs(lobatto_compression(g)[1]).sum(axis=1).max()) for g in degrees)
+    cell_slots, cell_known, kept, cuts = [], [], [], []
+    for cell in itertools.product(*(range(k - 1) for k in shape)):
+        nodes = [int(np.ravel_multi_index(tuple(np.add(cell, b)), shape)) for b in corners]
+        if all(slots[k] < 0 for k in nodes) and all(np.array_equal(known[k], known[nodes[0]]) for k in nodes):
+            cell_slots.append(-1)
+            cell_known.append(known[nodes[0]])
+            continue
+        values = np.zeros(grid)
+        for b, k in zip(corners, nodes):
+            weight = np.ones(())
+            for i in range(n):
+                weight = np.multiply.outer(weight, smooth[i] if b[i] else 1.0 - smooth[i])
+            if slots[k] < 0:
+                values += weight * known[k].reshape((2,) + (1,) * n)
+                continue
+            j = slots[k]
+            v = tensor[j]
+            for a, i in enumerate(axes):
+                x = origin[i] + (cell[i] + fracs[i]) * width[i]
+                v = np.tensordot(v, np.polynomial.chebyshev.chebvander((x - centers[a][j]) / halfwidths[a][j], e.orders[a]), axes=([1], [1]))
+            # Axes now (row, *series axes in `axes` order): to state order, size 1 where a tile is constant.
+            v = np.moveaxis(v, list(range(1, len(axes) + 1)), [1 + i for i in axes]) if axes else v
+            v = v.reshape((2,) + tuple(grid[1 + i] if i in axes else 1 for i in range(n)))
+            v = np.stack([-v[0], v[1]]) + offsets[j].reshape((2,) + (1,) * n)
+            values += weight * v
+        coefficients, dropped = _truncated_coefficients(np.moveaxis(values, 0, -1), degrees)
+        # Rounding: each value is off by at most `error` (the tiles' sums, generously);
+        # the values-to-coefficients maps take a sum of errors to at most `spread` times
+        # it, and their own sums add a few ulps of the values each.
+        size = max(float(np.abs(tensor[slots[k]]).sum()) + float(np.abs(offsets[slots[k]]).max())
+                   for k in nodes if slots[k] >= 0) if any(slots[k] >= 0 for k in nodes) else 1.0
+        error = (2 * sum(o + 1 for o in e.orders) + 8 * 2**n) * EPS * size
+        rounding = math.prod(grid[1:]) * (spread * error + 4 * n * EPS * float(np.abs(values).max()) * spread)
+        cell_slots.append(len(kept))
+        cell_known.append(np.zeros(2))
+        kept.append(coefficients)
+        cuts.append(dropped + rounding)
+    if not kept:
+        kept, cuts = [np.zeros((2,) + (1,) * n)], [0.0]
+    orders = [max(c.shape[1 + i] for c in kept) for i in range(n)]
+    cells = np.stack([np.pad(c, [(0, 0)] + [(0, o - k) for o, k in zip(orders, c.shape[1:])]) for c in kept])
+    return cells, np.asarray(cell_slots, dtype=np.int32), np.asarray(cell_known, dtype=np.float64), np.asarray(cuts)

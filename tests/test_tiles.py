@@ -88,10 +88,13 @@ def test_bounds_bracket_the_quadrature_truth(kind, tiled, belief, bounds_fn):
 
 
 def test_the_workspace_size_does_not_change_the_bounds(uniform, tiled, tiled_large, bounds_fn):
-    # The grid is anchored at the origin: a state sees the same tiles in both workspaces.
+    # The grid is anchored at the origin: a state sees the same tiles in both workspaces
+    # (each cell's series is cut from a grid sized by the tiles' common orders, which
+    # may differ: so equal to the bound on the cut and its rounding).
     f = bounds_fn[0]
+    cut = 2 * max(float(np.max(m.cell_truncation)) for m in (tiled, tiled_large))
     for s in STATES:
-        np.testing.assert_allclose(pair(f(tiled_large, s)), pair(f(tiled, s)), rtol=0, atol=1e-13)
+        np.testing.assert_allclose(pair(f(tiled_large, s)), pair(f(tiled, s)), rtol=0, atol=cut + 1e-13)
     # ... where one scaling for the whole workspace loosens as the workspace grows.
     s = jnp.asarray([0.42, 0.0])
     plain = [float(mr.RiskModel(within(uniform, h), D).upper(s)) for h in (1.0, 2.0)]
@@ -149,3 +152,28 @@ def test_bad_arguments_are_named(uniform):
         mr.TiledModel(dataclasses.replace(uniform, state=None), D)
     with pytest.raises(mr.MomriskError, match="state must have shape"):
         mr.TiledModel(within(uniform, 1.0), 4, width=0.5).bounds(jnp.zeros(3))
+
+
+def test_the_cell_series_is_the_blend_of_the_tiles(uniform, tiled, belief, bounds_fn):
+    # Additive noise: one polynomial per grid cell (`cells`), against the 2^n tiles
+    # blended at each state (`cells=False`): the same function, to the cut and rounding.
+    assert tiled.cells is not None and tiled.tiles is None
+    assert belief.cells is None and belief.tiles is not None
+    blended = mr.TiledModel(within(uniform, 1.0), D, cells=False)
+    rng = np.random.default_rng(11)
+    states = jnp.asarray(np.concatenate([STATES, rng.uniform(-0.6, 0.6, size=(64, 2))]))
+    both = jax.jit(jax.vmap(lambda m, s: jax.value_and_grad(m.upper)(s) + (m.lower(s),), in_axes=(None, 0)))
+    (up, grad, lo), (up0, grad0, lo0) = both(tiled, states), both(blended, states)
+    cut = float(np.max(tiled.cell_truncation))
+    assert cut < 1e-9
+    np.testing.assert_allclose(up, up0, rtol=0, atol=2 * cut + 1e-12)
+    np.testing.assert_allclose(lo, lo0, rtol=0, atol=2 * cut + 1e-12)
+    np.testing.assert_allclose(grad, grad0, rtol=0, atol=1e-7 * (1 + np.abs(grad0).max()))
+
+
+def test_the_cell_series_are_continuous_across_cell_edges(tiled, bounds_fn):
+    # Two states a hair either side of a cell edge (x1 = 0.3, a tile node) use two cells' series.
+    f = bounds_fn[0]
+    for y in (0.05, -0.12, 0.17):
+        a, b = (pair(f(tiled, jnp.asarray([0.3 + dx, y]))) for dx in (-1e-12, 1e-12))
+        np.testing.assert_allclose(a, b, rtol=0, atol=1e-9)
