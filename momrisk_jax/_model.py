@@ -107,6 +107,13 @@ _GRID = {1: 9, 2: 5, 3: 3}
 _BELIEF_FRACTIONS = (0.25, 0.5, 1.0)
 
 
+def bound_loadings(scaling: ProblemScaling, fraction: float = 1.0) -> dict[str, np.ndarray]:
+    """`{v: row}`: each mixed state variable's loadings at `fraction` of `sqrt_cov_bound` (a belief)."""
+    names = scaling.state_variables
+    index = {v: i for i, v in enumerate(names)}
+    return {v: fraction * scaling.sqrt_cov_bound[i, [index[b] for b in scaling.mixing[v]]] for i, v in enumerate(names)}
+
+
 def model_references(scaling: ProblemScaling, degree: int) -> np.ndarray:
     r"""The reference laws of an atlas for the one active constraint of this model.
 
@@ -133,13 +140,7 @@ def model_references(scaling: ProblemScaling, degree: int) -> np.ndarray:
     spread = plan_moments(poly, problem.variables, 2, scaling.box, scaling.mixing, moving)
     axes = [np.linspace(a, b, _GRID.get(len(names), 2)) for a, b in zip(lo, hi)]
     states = np.stack(np.meshgrid(*axes, indexing="ij"), axis=-1).reshape(-1, len(names))
-    loadings = [{}]
-    if scaling.sqrt_cov_bound is not None:
-        index = {v: i for i, v in enumerate(names)}
-        loadings = [
-            {v: f * scaling.sqrt_cov_bound[i, [index[b] for b in scaling.mixing[v]]] for i, v in enumerate(names)}
-            for f in _BELIEF_FRACTIONS
-        ]
+    loadings = [{}] if scaling.sqrt_cov_bound is None else [bound_loadings(scaling, f) for f in _BELIEF_FRACTIONS]
     f = jax.jit(lambda st, ld: spread.moments(s.center, s.halfwidth, dict(zip(names, st)), ld))
     moments = np.array([np.asarray(f(jnp.asarray(st), ld)) for st in states for ld in loadings])
     _, stds = moment_mean_std(moments)

@@ -36,11 +36,19 @@ local support and the Gaussian tail as for `RiskModel`.
 
 The tiles' bounds are blended as they are, not clipped into $[0, 1]$ first (which
 would make the blend no polynomial): still a convex combination of valid bounds.
+
+Certificates (`method="fitted"`, the default): besides the paper's, each tile has
+one fitted to the laws of $z$ at the states it covers (`_tile_reference`), the
+sharp certificate for their mixture, with each state weighted by its blend weight
+relative to the paper's bound there, so states of risk $10^{-5}$ count as much as
+states of risk $10^{-1}$. The bound is the least of the two blends (both valid),
+computed cell by cell as above: twice the series, no selection.
 """
 
 from __future__ import annotations
 
 import dataclasses
+import functools
 import itertools
 import math
 
@@ -52,12 +60,14 @@ from jaxtyping import Array, ArrayLike, Float, Int
 
 from ._cache import CertificateCache, Solver
 from ._errors import MomriskError
+from ._certificate import Certificate
 from ._model import (
     Bounds,
     RiskModel,
     _Bounded,
     _finish,
     _inputs,
+    bound_loadings,
     certify,
     plan,
     stack_models,
@@ -65,8 +75,9 @@ from ._model import (
     support_intervals,
 )
 from ._chebyshev import lobatto_compression
-from ._moments import _chebyshev_vector, _truncated_coefficients, check_x64
+from ._moments import MomentPlan, _chebyshev_vector, _truncated_coefficients, check_x64, plan_moments
 from ._problem import Problem, StateSpec
+from ._reduce import greatest, least
 from ._scaling import ProblemScaling, scale
 from ._support import LocalSupport, _smootherstep
 from ._validation import EPS, check_degree
@@ -74,6 +85,13 @@ from ._validation import EPS, check_degree
 # Past this many tiles the grid is coarsened (by whole factors): scaling each tile
 # costs about a millisecond, and each non-trivial one a certificate and a plan.
 MAX_TILES = 1 << 16
+# Sample states per axis of a tile (by state dimension) for its fitted certificate's law,
+# and the fractions of sqrt_cov_bound a belief's laws are taken at.
+_SAMPLES = {1: 9, 2: 5, 3: 3}
+_BELIEF_FRACTIONS = (0.5, 1.0)
+# Below this the paper's bound at a sample state no longer raises that state's weight.
+_FLOOR = 1e-8
+METHODS = ("fitted", "paper")
 
 
 def tile_width(problem: Problem, *, sqrt_cov_bound: ArrayLike | None = None, gaussian_tail: bool = False) -> np.ndarray:
@@ -150,6 +168,7 @@ class TiledModel(_Bounded):
         sqrt_cov_bound: ArrayLike | None = None,
         gaussian_tail: bool = False,
         local_support: bool = True,
+        method: str = "fitted",
         cells: bool = True,
     ):
         r"""**Arguments:**
@@ -160,7 +179,11 @@ class TiledModel(_Bounded):
           `tile_width(problem, ...)`, the half-width of the state's own box. Smaller
           is tighter and costs more tiles; past `MAX_TILES` it is doubled until they fit.
         - `cache`, `solve`, `sqrt_cov_bound`, `gaussian_tail`, `local_support`: as for
-          `RiskModel` (the tiles use the paper's certificates).
+          `RiskModel`.
+        - `method`: `"fitted"` (default): each tile's bound is the least of the paper's
+          certificate's and of one fitted to the laws of $z$ over the tile (see the
+          module docs; one more certificate per tile to solve, then cached);
+          `"paper"`: the paper's certificate alone.
         - `cells`: for additive noise, expand the blend over each grid cell as one
           polynomial (see the module docs; the default). `False` blends the $2^n$
           tiles at every state instead: the same bounds to rounding, several times
@@ -175,6 +198,8 @@ class TiledModel(_Bounded):
         if degree is None:
             raise MomriskError("degree: not given; set `degree` in the problem file or pass degree=")
         d = check_degree(degree)
+        if method not in METHODS:
+            raise MomriskError(f"method must be one of {', '.join(map(repr, METHODS))}, got {method!r}")
         names = tuple(problem.state.variables)
         n = len(names)
         kwargs = {"sqrt_cov_bound": sqrt_cov_bound, "gaussian_tail": gaussian_tail}
@@ -208,6 +233,9 @@ class TiledModel(_Bounded):
                 known.append((0.0, 0.0) if sc.zero else (1.0, 1.0))
                 continue
             atlases = certify(sc, d, cache=cache, solve=solve)
+            if method == "fitted" and len(sc.active) == 1:
+                reference = _tile_reference(sc, d, atlases[sc.active[0]].paper)
+                atlases = certify(sc, d, method="atlas", references=reference[None], cache=cache, solve=solve)
             slots.append(len(models))
             known.append((0.0, 1.0))
             models.append(plan(sc, atlases, d, local_support=False))
@@ -242,7 +270,7 @@ class TiledModel(_Bounded):
         self.nontrivial = len(models)
         self.tiles, self.cells, self.cell_slots, self.cell_known, self.cell_truncation = tiles, None, None, None, None
         e = None if tiles is None else tiles.expectation
-        if cells and e is not None and e.series is not None and tiles.members == 1:
+        if cells and e is not None and e.series is not None:
             self.tiles = None
             self.cells, self.cell_slots, self.cell_known, self.cell_truncation = map(
                 jnp.asarray, _cell_series(tiles, np.asarray(slots), np.asarray(known), shape, names, origin, w)
@@ -277,8 +305,10 @@ class TiledModel(_Bounded):
             out = self.cells[jnp.maximum(slot, 0)]
             for i in reversed(range(n)):
                 out = out @ _chebyshev_vector(2.0 * frac[i] - 1.0, out.shape[-1] - 1)
-            cut = self.cell_truncation[jnp.maximum(slot, 0)]
-            lower, upper = jnp.where(slot >= 0, out + jnp.stack([-cut, cut]), self.cell_known[flat])
+            # The members' blends (lower ones, then upper ones): each valid, so the best is.
+            m, cut = out.shape[0] // 2, self.cell_truncation[jnp.maximum(slot, 0)]
+            pair = jnp.stack([greatest(out[:m]) - cut, least(out[m:]) + cut])
+            lower, upper = jnp.where(slot >= 0, pair, self.cell_known[flat])
             return _finish(self, s, L, lower, upper, result, throw)
         near = jnp.stack([1.0 - _smootherstep(frac), _smootherstep(frac)])  # (2, n)
         corners = np.array(list(itertools.product((0, 1), repeat=n)), dtype=np.int32)  # (2^n, n)
@@ -321,8 +351,11 @@ def _cell_series(tiles: RiskModel, slots, known, shape, names, origin, width):
     in $u_i$: its values on that Lobatto grid determine its coefficients exactly,
     which are then cut as every expansion (`_truncated_coefficients`).
 
+    With several members per tile (`method="fitted"`), each member's blend gets its
+    own series: rows `(lower_1 .. lower_M, upper_1 .. upper_M)`.
+
     **Returns:** `(cells, cell_slots, cell_known, truncation)`: the series
-    `(C, 2, *orders)` of the cells that hold one, padded to common orders; per cell
+    `(C, 2M, *orders)` of the cells that hold one, padded to common orders; per cell
     (flattened, C order) its index there or $-1$; per cell the constant
     `(lower, upper)` where all its corners are the same known tile; per series the
     bound on its cut and rounding.
@@ -336,14 +369,22 @@ def _cell_series(tiles: RiskModel, slots, known, shape, names, origin, width):
         degrees[i] += e.orders[a]
     fracs = [0.5 * (lobatto_compression(g)[0] + 1.0) for g in degrees]
     smooth = [np.asarray(_smootherstep(f)) for f in fracs]
-    tensor = np.asarray(e.tensor)
-    # The tile's bounds are (1 - outside - cut - margin, inside + cut + margin).
-    cut = np.asarray(e.truncation)
-    offsets = np.stack([1.0 - cut - np.asarray(tiles.margin_lower), cut + np.asarray(tiles.margin_upper)], axis=1)
+    # A tile's rows: (T_1, T_2 when an atlas,) each member's outside, each member's inside;
+    # its bounds 1 - outside - cut - margin and inside + cut + margin, member by member.
+    members = tiles.members
+    first = 2 if members > 1 else 0
+    tensor = np.asarray(e.tensor)[:, first:]
+    cut = np.asarray(e.truncation)[:, None]
+    if members == 1:
+        margins = np.stack([np.asarray(tiles.margin_lower), np.asarray(tiles.margin_upper)], axis=1)[..., None]
+    else:
+        margins = np.asarray(tiles.row_margins)
+    offsets = np.concatenate([1.0 - cut - margins[:, 0], cut + margins[:, 1]], axis=1)  # (T, 2M)
+    sign = np.repeat([-1.0, 1.0], members)
     centers = [np.asarray(c) for c in series.centers]
     halfwidths = [np.asarray(h) for h in series.halfwidths]
     corners = list(itertools.product((0, 1), repeat=n))
-    grid = (2, *(g + 1 for g in degrees))
+    grid = (2 * members, *(g + 1 for g in degrees))
     # The largest 1-norm of a value's row in each axis's values-to-coefficients map.
     spread = math.prod(float(np.abs(lobatto_compression(g)[1]).sum(axis=1).max()) for g in degrees)
     cell_slots, cell_known, kept, cuts = [], [], [], []
@@ -359,7 +400,7 @@ def _cell_series(tiles: RiskModel, slots, known, shape, names, origin, width):
             for i in range(n):
                 weight = np.multiply.outer(weight, smooth[i] if b[i] else 1.0 - smooth[i])
             if slots[k] < 0:
-                values += weight * known[k].reshape((2,) + (1,) * n)
+                values += weight * np.repeat(known[k], members).reshape((-1,) + (1,) * n)
                 continue
             j = slots[k]
             v = tensor[j]
@@ -368,8 +409,8 @@ def _cell_series(tiles: RiskModel, slots, known, shape, names, origin, width):
                 v = np.tensordot(v, np.polynomial.chebyshev.chebvander((x - centers[a][j]) / halfwidths[a][j], e.orders[a]), axes=([1], [1]))
             # Axes now (row, *series axes in `axes` order): to state order, size 1 where a tile is constant.
             v = np.moveaxis(v, list(range(1, len(axes) + 1)), [1 + i for i in axes]) if axes else v
-            v = v.reshape((2,) + tuple(grid[1 + i] if i in axes else 1 for i in range(n)))
-            v = np.stack([-v[0], v[1]]) + offsets[j].reshape((2,) + (1,) * n)
+            v = v.reshape((-1,) + tuple(grid[1 + i] if i in axes else 1 for i in range(n)))
+            v = sign.reshape((-1,) + (1,) * n) * v + offsets[j].reshape((-1,) + (1,) * n)
             values += weight * v
         coefficients, dropped = _truncated_coefficients(np.moveaxis(values, 0, -1), degrees)
         # Rounding: each value is off by at most `error` (the tiles' sums, generously);
@@ -384,7 +425,47 @@ def _cell_series(tiles: RiskModel, slots, known, shape, names, origin, width):
         kept.append(coefficients)
         cuts.append(dropped + rounding)
     if not kept:
-        kept, cuts = [np.zeros((2,) + (1,) * n)], [0.0]
+        kept, cuts = [np.zeros((2 * members,) + (1,) * n)], [0.0]
     orders = [max(c.shape[1 + i] for c in kept) for i in range(n)]
     cells = np.stack([np.pad(c, [(0, 0)] + [(0, o - k) for o, k in zip(orders, c.shape[1:])]) for c in kept])
     return cells, np.asarray(cell_slots, dtype=np.int32), np.asarray(cell_known, dtype=np.float64), np.asarray(cuts)
+
+
+@functools.partial(jax.jit, static_argnames=("names",))
+def _laws(moments: MomentPlan, center, halfwidth, states, loadings, names: tuple[str, ...]):
+    # One compilation for every tile of a model: their plans share a structure.
+    return jax.vmap(lambda st: moments.moments(center, halfwidth, dict(zip(names, st)), loadings))(states)
+
+
+def _tile_reference(sc: ProblemScaling, degree: int, paper: Certificate) -> np.ndarray:
+    r"""The law of $z$ a tile's fitted certificate is sharp for: a mixture of its states' laws.
+
+    Over a grid of sample states $s$ of the tile $x_k + [-w, w]$ (for a belief, with
+    $L$ at `_BELIEF_FRACTIONS` of its bound), the law of $z$ at $s$ gets the weight
+    $\phi_k(s) / \max(U(s), 10^{-8})$: its blend weight over the paper's bound $U$
+    there. Minimising $E[p]$ under the mixture then minimises
+    $\sum_s \phi_k(s)\,U_p(s) / U(s)$, the tile's bounds relative to the paper's, so
+    low-risk states are not drowned out by high-risk ones.
+
+    **Returns:** the mixture's Chebyshev moments, shape `(d + 1,)`.
+    """
+    (j,) = sc.active
+    s = sc.scalings[j]
+    names = sc.state_variables
+    n = len(names)
+    lo, hi = sc.workspace
+    node, w = 0.5 * (lo + hi), 0.5 * (hi - lo)
+    # Moving by name only: shift ranges would be static fields, one compilation per tile.
+    plan_ = plan_moments(sc.problem.constraints[j].polynomial, sc.problem.variables, degree, sc.box, sc.mixing, names)
+    axis = np.linspace(-1.0, 1.0, _SAMPLES.get(n, 2))
+    grid = np.stack(np.meshgrid(*([axis] * n), indexing="ij"), axis=-1).reshape(-1, n)
+    weights = np.prod(np.asarray(_smootherstep(1.0 - np.abs(grid))), axis=1)
+    grid, weights = grid[weights > 0], weights[weights > 0]
+    fractions = (None,) if sc.sqrt_cov_bound is None else _BELIEF_FRACTIONS
+    laws = []
+    for f in fractions:
+        loadings = {} if f is None else {v: jnp.asarray(x) for v, x in bound_loadings(sc, f).items()}
+        laws.append(np.asarray(_laws(plan_, s.center, s.halfwidth, jnp.asarray(node + w * grid), loadings, names)))
+    laws = np.concatenate(laws)
+    weights = np.tile(weights, len(fractions)) / np.maximum(laws @ paper.inside, _FLOOR)
+    return weights @ laws / weights.sum()

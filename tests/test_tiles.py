@@ -154,26 +154,56 @@ def test_bad_arguments_are_named(uniform):
         mr.TiledModel(within(uniform, 1.0), 4, width=0.5).bounds(jnp.zeros(3))
 
 
-def test_the_cell_series_is_the_blend_of_the_tiles(uniform, tiled, belief, bounds_fn):
-    # Additive noise: one polynomial per grid cell (`cells`), against the 2^n tiles
-    # blended at each state (`cells=False`): the same function, to the cut and rounding.
+@pytest.mark.parametrize("method", ["paper", "fitted"])
+def test_the_cell_series_is_the_blend_of_the_tiles(uniform, tiled, belief, method):
+    # Additive noise: one polynomial per grid cell and member (`cells`), against the
+    # 2^n tiles blended at each state (`cells=False`). With the paper's certificate
+    # alone: the same function, to the cut and rounding. With a fitted member too, the
+    # cells take the least of the members' blends, the tiles blend each tile's least,
+    # which is never larger (and is no polynomial).
     assert tiled.cells is not None and tiled.tiles is None
     assert belief.cells is None and belief.tiles is not None
-    blended = mr.TiledModel(within(uniform, 1.0), D, cells=False)
+    p = within(uniform, 1.0)
+    cells = tiled if method == "fitted" else mr.TiledModel(p, D, method=method)
+    blended = mr.TiledModel(p, D, method=method, cells=False)
     rng = np.random.default_rng(11)
     states = jnp.asarray(np.concatenate([STATES, rng.uniform(-0.6, 0.6, size=(64, 2))]))
     both = jax.jit(jax.vmap(lambda m, s: jax.value_and_grad(m.upper)(s) + (m.lower(s),), in_axes=(None, 0)))
-    (up, grad, lo), (up0, grad0, lo0) = both(tiled, states), both(blended, states)
-    cut = float(np.max(tiled.cell_truncation))
-    assert cut < 1e-9
-    np.testing.assert_allclose(up, up0, rtol=0, atol=2 * cut + 1e-12)
-    np.testing.assert_allclose(lo, lo0, rtol=0, atol=2 * cut + 1e-12)
-    np.testing.assert_allclose(grad, grad0, rtol=0, atol=1e-7 * (1 + np.abs(grad0).max()))
+    (up, grad, lo), (up0, grad0, lo0) = both(cells, states), both(blended, states)
+    cut = float(np.max(cells.cell_truncation))
+    assert cut < 1e-8
+    if method == "paper":
+        np.testing.assert_allclose(up, up0, rtol=0, atol=2 * cut + 1e-12)
+        np.testing.assert_allclose(lo, lo0, rtol=0, atol=2 * cut + 1e-12)
+        np.testing.assert_allclose(grad, grad0, rtol=0, atol=1e-7 * (1 + np.abs(grad0).max()))
+    else:
+        assert np.all(up >= up0 - 2 * cut - 1e-12) and np.all(lo <= lo0 + 2 * cut + 1e-12)
 
 
 def test_the_cell_series_are_continuous_across_cell_edges(tiled, bounds_fn):
-    # Two states a hair either side of a cell edge (x1 = 0.3, a tile node) use two cells' series.
+    # Two states a hair either side of a cell edge (x1 = 0.3, a tile node) use two cells'
+    # series: equal up to their bounds on cut and rounding, which each side adds.
     f = bounds_fn[0]
+    cut = 2 * float(np.max(tiled.cell_truncation))
     for y in (0.05, -0.12, 0.17):
         a, b = (pair(f(tiled, jnp.asarray([0.3 + dx, y]))) for dx in (-1e-12, 1e-12))
-        np.testing.assert_allclose(a, b, rtol=0, atol=1e-9)
+        np.testing.assert_allclose(a, b, rtol=0, atol=cut + 1e-12)
+
+
+def test_fitted_certificates_are_tighter_at_low_risk_and_never_looser(uniform, tiled, bounds_fn):
+    # `tiled` is method="fitted" (the default): the least of the paper's blend and the
+    # fitted one's, so never above the paper's model (up to the two models' cut bounds),
+    # and much tighter where the risk is small.
+    paper = mr.TiledModel(within(uniform, 1.0), D, method="paper")
+    f = bounds_fn[0]
+    cut = float(np.max(tiled.cell_truncation)) + float(np.max(paper.cell_truncation))
+    rng = np.random.default_rng(5)
+    for s in np.concatenate([STATES, rng.uniform(-0.6, 0.6, size=(16, 2))]):
+        assert float(f(tiled, s).upper) <= float(f(paper, s).upper) + cut
+    for s in ([0.44, 0.0], [0.445, 0.0]):
+        t = truth("uniform", np.asarray(s))
+        assert 1e-6 < t < 1e-2
+        fitted, plain = float(f(tiled, jnp.asarray(s)).upper), float(f(paper, jnp.asarray(s)).upper)
+        assert t <= fitted <= plain / 3, (s, t, fitted, plain)
+    with pytest.raises(mr.MomriskError, match="method must be one of 'fitted', 'paper'"):
+        mr.TiledModel(within(uniform, 1.0), D, method="atlas")
