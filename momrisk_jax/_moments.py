@@ -37,8 +37,12 @@ polynomial coupling several state variables, such as Example 2), $E[p(z)]$ is a
 polynomial in all of them; its coefficients are found without any expectation on
 a grid of shifts: the values of $p(z)$ on a Lobatto grid of the box the variables
 range over, turned into coefficients and averaged over the (independent) noise by
-one matrix per axis (`MomentPlan._coupled_series`). The bound on everything cut
-is reported (`Expectation.truncation`) for the caller to add.
+one matrix per axis (`MomentPlan._coupled_series`). Otherwise (a Gaussian
+belief, whose loadings change with every state) the groups' rules are evaluated
+per state; where each group is one part, $E[p(z)]$ is summed at the nodes of one
+group by Clenshaw's recurrence, with the other group's moments contracted into
+$C$, and differentiated the same way (`_nodal_expectation`). The bound on
+everything cut is reported (`Expectation.truncation`) for the caller to add.
 """
 
 from __future__ import annotations
@@ -67,8 +71,8 @@ _CHUNK = 1 << 16
 # Below ~1e-14 the tail of the computed tensor is its own rounding noise, so a
 # smaller target buys nothing; the bound is reported and added by the caller.
 _TAIL = 1e-13
-# Up to this degree the moment recurrence is unrolled (see `_weighted_moments`);
-# compile time grows with it, to ~10 s at degree 400.
+# Up to this degree the moment and Clenshaw recurrences are unrolled (see
+# `_weighted_moments`, `_clenshaw`); compile time grows with it, to ~10 s at degree 400.
 _UNROLL = 128
 # ... and only for measures up to this many points: on large arrays the unrolled
 # sums re-read every T_k once more, and one matrix product (`chebyshev_moments`)
@@ -111,6 +115,107 @@ def _weighted_moments(z: Float[Array, " n"], w: Float[Array, " n"], degree: int)
         out.append(jnp.sum(w * t))
         t_prev, t = t, 2.0 * z * t - t_prev
     return jnp.stack(out)
+
+
+def _clenshaw(x: Float[Array, "*n"], coeffs: Float[Array, "*r e+1"], second_kind: bool = False) -> Float[Array, "*r *n"]:
+    r"""$\sum_j c_{\cdot j} T_j(x)$ (with `second_kind`, $\sum_j c_{\cdot j} U_j(x)$) at every point of `x`.
+
+    Clenshaw's recurrence $b_j = c_j + 2 x b_{j+1} - b_{j+2}$ is backward stable for
+    $|x| \le 1$; the sum is $b_0 - x b_1$ for $T$, and $b_0$ for $U$ (as $U_1 = 2x$).
+    It is elementwise in `x`, so XLA fuses it into one loop over the points that
+    keeps $b_{j+1}, b_{j+2}$ in registers: no $T_j(x)$ is ever stored. Unrolled up
+    to `_UNROLL` terms (compile time), a `scan` above.
+
+    **Returns:** shape `coeffs.shape[:-1] + x.shape`.
+    """
+    x, coeffs = jnp.asarray(x), jnp.asarray(coeffs)
+    lead = coeffs.shape[:-1]
+    y = 2.0 * x
+    expand = lambda c: c.reshape(lead + (1,) * x.ndim)
+    step = lambda b, c: (y * b[0] - b[1] + expand(c), b[0])
+    b = (jnp.zeros(lead + x.shape, x.dtype),) * 2
+    tail = jnp.moveaxis(coeffs[..., :0:-1], -1, 0)  # c_e .. c_1
+    if len(tail) <= _UNROLL:
+        for c in tail:
+            b = step(b, c)
+    else:
+        b, _ = jax.lax.scan(lambda b, c: (step(b, c), None), b, tail)
+    return (y if second_kind else x) * b[0] - b[1] + expand(coeffs[..., 0])
+
+
+def _partner(tensor: Array, moments: Sequence[Array | None], g: int) -> Array:
+    """`tensor` (shape `(r, e_1 + 1, ...)`) contracted with every group's moments but group g's: `(r, e_g + 1)`."""
+    out = jnp.moveaxis(tensor, 1 + g, 1)
+    for mu in [m for h, m in enumerate(moments) if h != g][::-1]:
+        out = out @ mu
+    return out
+
+
+def _series_sum(xs: Sequence[Array], ws: Sequence[Array], tensor: Array) -> Float[Array, " r"]:
+    r"""$E_i = \sum_{jk} C_{ijk} \mu^A_j \mu^B_k$ from each group's scaled values $x_g$ at its nodes and weights.
+
+    With the moments of every group but one ($a$, the one whose moments cost most:
+    nodes times order) contracted into $C$, this is
+    $E_i = \sum_n w^a_n q_i(x^a_n)$ with $q_i = \sum_j P_{ij} T_j$: Clenshaw's
+    recurrence at every node of $a$ (`_clenshaw`) and one product with the weights,
+    in place of $e_a$ reductions over the nodes (the moments: on CPU, XLA runs each
+    as a pass of its own over memory). With one group $P = C$: no moments at all.
+    """
+    moments = [None] * len(xs)
+    a = max(range(len(xs)), key=lambda g: xs[g].size * (tensor.shape[1 + g] - 1))
+    for g, (x, w) in enumerate(zip(xs, ws)):
+        if g != a:
+            moments[g] = _weighted_moments(x, w, tensor.shape[1 + g] - 1)
+    return _clenshaw(xs[a], _partner(tensor, moments, a)) @ ws[a]
+
+
+@jax.custom_jvp
+def _nodal_expectation(xs: tuple[Array, ...], ws: tuple[Array, ...], tensor: Array) -> Float[Array, " r"]:
+    r"""`_series_sum`, with its derivative in the scaled values written out (`_nodal_jvp`).
+
+    $\partial E_i / \partial x^g_n = w^g_n q_i^{g\prime}(x^g_n)$, with $q^g$ the series
+    in $x^g$ with the other groups' moments contracted in ($P$ of `_series_sum`), and
+    $q' = \sum_{j \ge 1} j P_{ij} U_{j-1}$: one more recurrence per group. Reverse
+    mode then keeps these $r$ numbers per node, where autodiff of the recurrence
+    would keep every $b_j$ (or $T_j$) at every node. $E$ is linear in the tensor and
+    in the weights, so their tangents are $E$ itself at the tangent.
+    """
+    return _series_sum(xs, ws, tensor)
+
+
+def _is_zero(t) -> bool:
+    return isinstance(t, jax.custom_derivatives.SymbolicZero)
+
+
+@functools.partial(_nodal_expectation.defjvp, symbolic_zeros=True)
+def _nodal_jvp(primals, tangents):
+    xs, ws, tensor = primals
+    dxs, dws, dtensor = tangents
+    orders = [n - 1 for n in tensor.shape[1:]]
+    if len(xs) == 1:
+        moments = [None]
+        value = _series_sum(xs, ws, tensor)
+    else:
+        moments = [_weighted_moments(x, w, k) for x, w, k in zip(xs, ws, orders)]
+        # A multiply-and-sum: a product of two batched operands is slow on CPU.
+        value = jnp.sum(_partner(tensor, moments, 0) * moments[0], axis=-1)
+    tangent = jnp.zeros_like(value)
+    for g, (x, w, dx, k) in enumerate(zip(xs, ws, dxs, orders)):
+        if _is_zero(dx) or k == 0:
+            continue
+        partner = _partner(tensor, moments, g)
+        slope = _clenshaw(x, partner[:, 1:] * np.arange(1.0, k + 1.0), second_kind=True)
+        # A product, not a multiply-and-sum: XLA on CPU then forms `slope` in one
+        # loop and keeps it, where it would otherwise fuse the whole recurrence into
+        # the reverse pass's sums over the nodes, which run it several times slower.
+        tangent = tangent + slope @ (w * dx)
+    # E is linear in the tensor and in each group's weights (rarely differentiated).
+    if not _is_zero(dtensor):
+        tangent = tangent + _nodal_expectation(xs, ws, dtensor)
+    for g, dw in enumerate(dws):
+        if not _is_zero(dw):
+            tangent = tangent + _nodal_expectation(xs, ws[:g] + (dw,) + ws[g + 1 :], tensor)
+    return value, tangent
 
 
 class Part(eqx.Module):
@@ -537,16 +642,7 @@ def _coupled_slabs(polys, names, grids, maps, coeffs, center, halfwidth, batch: 
         for i in range(1, k):
             values[names[i]] = grids[i].reshape((1,) * (i - 1) + (-1,) + (1,) * (k - 1 - i))
         x = sum(jnp.broadcast_to(p(values), shape) for p in polys)
-        z = ((x - center) / halfwidth)[None]
-        tail = coeffs[:, :0:-1].T.reshape(-1, coeffs.shape[0], *(1,) * len(shape))  # c_e .. c_1
-
-        def step(carry, c):
-            b1, b2 = carry
-            return (2.0 * z * b1 - b2 + c, b1), None
-
-        zero = jnp.zeros((coeffs.shape[0], *shape))
-        (b1, b2), _ = jax.lax.scan(step, (zero, zero), tail)
-        vals = z * b1 - b2 + coeffs[:, 0].reshape(-1, *(1,) * len(shape))
+        vals = _clenshaw((x - center) / halfwidth, coeffs)
         if k == 3:
             return maps[0].T @ vals @ maps[1]
         for a in maps:
@@ -671,6 +767,11 @@ class Expectation(eqx.Module):
     same holds for one group moving with several shifts (no mixing): `tensor` then
     has one axis per shift (`MomentPlan._coupled_series`).
 
+    Without `series`, when every group is one part (`nodal`), the same sum is
+    formed at the nodes instead, without the moments of the costliest group
+    (`_nodal_expectation`); the moments path (`vectors`, `contract`) stays for the
+    rest and for callers that contract selected rows.
+
     `truncation` bounds the error of every cut: the sum of the dropped $|C|$, since
     every $|\mu_j| \le 1$ and every $|T_j| \le 1$ on the ranges. With one group the
     tensor is a matrix, with none a vector (no moving parts). A pytree whose
@@ -720,7 +821,35 @@ class Expectation(eqx.Module):
         **Returns:** $E[p_i(z)]$, shape `(r,)` (a scalar for one series), within
         `truncation` (plus rounding) of the exact value.
         """
-        return self.contract(self.vectors(shifts, loadings))
+        if not self.nodal:
+            return self.contract(self.vectors(shifts, loadings))
+        check_x64()
+        shifts = {} if shifts is None else dict(shifts)
+        loadings = {} if loadings is None else dict(loadings)
+        xs, ws = self.points(shifts, loadings)
+        out = _nodal_expectation(tuple(xs), tuple(ws), self.rows)
+        return out[0] if self.tensor.ndim == len(self.groups) else out
+
+    @property
+    def nodal(self) -> bool:
+        """Whether every group is one part (a belief's usual case): then `__call__` is `_nodal_expectation`."""
+        return self.series is None and bool(self.groups) and all(
+            len(g.parts) == 1 and g.fixed is None for g in self.groups
+        )
+
+    @property
+    def rows(self) -> Array:
+        """`tensor` with its row axis (one series: a leading axis of 1)."""
+        return self.tensor[None] if self.tensor.ndim == len(self.groups) else self.tensor
+
+    def points(self, shifts, loadings) -> tuple[list[Array], list[Array]]:
+        """Each group's scaled value at its part's nodes (as `MomentPlan.moments` scales it) and the weights."""
+        xs, ws = [], []
+        for g, (c, h) in zip(self.groups, self.scalings):
+            vals, w = g.parts[0].points(shifts, loadings)
+            xs.append((vals - (c - g.constant)) / h)
+            ws.append(w)
+        return xs, ws
 
 
 def rule_for(dist: Distribution, degree: int, name: str) -> tuple[np.ndarray, np.ndarray]:

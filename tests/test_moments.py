@@ -1,5 +1,6 @@
 """z-moments against closed forms and independent high-order quadrature, up to d = 200."""
 
+import equinox as eqx
 import jax
 import jax.numpy as jnp
 import numpy as np
@@ -149,3 +150,67 @@ def test_jit_vmap_and_grad_of_shifted_moments():
     g = jax.grad(lambda s: f(s)[k])(0.1)
     fd = (f(0.1 + step)[k] - f(0.1 - step)[k]) / (2 * step)
     assert abs(g - fd) < 1e-6 * max(1.0, abs(g))
+
+
+@pytest.mark.parametrize("mixing", ["full", "diag"])
+def test_nodal_expectation_of_a_belief(mixing):
+    # x = s + L xi: a full L makes one mixed part in (xi1, xi2), a diagonal one two
+    # parts, so `Expectation` runs its nodal path with one group or with two.
+    # Truth: the moments at the groups' own Gauss nodes by numpy's chebvander,
+    # contracted with the tensor; and the plain moments of the whole plan.
+    d = 24
+    poly = mr.parse_polynomial("-x1^4 + 0.5*x1^2 - 0.5*x2^2 + 0.1*q")
+    xi = mr.truncated_normal(0.0, 1.0, -4.0, 4.0)
+    variables = {"xi1": xi, "xi2": xi, "q": mr.beta(4.0, 4.0)}
+    mix = {"x1": ("xi1",), "x2": ("xi1", "xi2")} if mixing == "full" else {"x1": ("xi1",), "x2": ("xi2",)}
+    box = {"x1": (-0.6, 0.6), "x2": (-0.9, -0.1), "q": (0.0, 1.0)}
+    plan = mr.plan_moments(poly, variables, d, box, mixing=mix, moving=("x1", "x2"))
+    c, h = 0.5 * (plan.low + plan.high), 0.5 * (plan.high - plan.low)
+    rng = np.random.default_rng(5)
+    coeffs = rng.normal(size=(2, d + 1)) / (1 + np.arange(d + 1)) ** 2
+    e = plan.expectation(coeffs, c, h)
+    assert e.nodal and len(e.groups) == (1 if mixing == "full" else 2)
+
+    def inputs(s, L):
+        loadings = {"x1": L[0, :1], "x2": L[1] if mixing == "full" else L[1, 1:]}
+        return {"x1": s[0], "x2": s[1]}, loadings
+
+    def numpy_truth(s, L):
+        shifts, loadings = inputs(s, L)
+        out = np.asarray(e.tensor)
+        for g, (cg, hg) in reversed(list(zip(e.groups, e.scalings))):
+            vals, w = (np.asarray(a) for a in g.parts[0].points(shifts, loadings))
+            out = out @ (w @ C.chebvander((vals - cg) / hg, g.degree))
+        return out
+
+    f = lambda s, L: e(*inputs(s, L))
+    L0 = np.array([[0.04, 0.0], [0.02, 0.03]]) if mixing == "full" else np.diag([0.04, 0.03])
+    states = jnp.asarray(rng.uniform([-0.5, -0.8], [0.5, -0.2], size=(5, 2)))
+    values = jax.jit(jax.vmap(f, in_axes=(0, None)))(states, jnp.asarray(L0))
+    for s, v in zip(states, values):
+        np.testing.assert_allclose(v, numpy_truth(s, L0), rtol=0, atol=50 * EPS)
+        exact = coeffs @ np.asarray(plan.moments(c, h, *inputs(s, L0)))
+        assert np.abs(v - exact).max() <= e.truncation + 1e-13
+    # Derivatives in the state and in L: grad (reverse), jacfwd and central differences.
+    s0, L0 = states[1], jnp.asarray(L0)
+    for i in range(2):
+        gs, gL = jax.jit(jax.grad(lambda s, L: f(s, L)[i], argnums=(0, 1)))(s0, L0)
+        fs, fL = jax.jacfwd(lambda s, L: f(s, L)[i], argnums=(0, 1))(s0, L0)
+        np.testing.assert_allclose(fs, gs, rtol=0, atol=1e-13)
+        np.testing.assert_allclose(fL, gL, rtol=0, atol=1e-13)
+        for k in range(2):
+            step = np.sqrt(EPS) * 0.5
+            ds = jnp.zeros(2).at[k].set(step)
+            fd = (f(s0 + ds, L0)[i] - f(s0 - ds, L0)[i]) / (2 * step)
+            assert abs(gs[k] - fd) < 1e-7 * max(1.0, abs(gs[k]))
+        step = np.sqrt(EPS) * 0.02
+        dL = jnp.zeros((2, 2)).at[1, 1].set(step)
+        fd = (f(s0, L0 + dL)[i] - f(s0, L0 - dL)[i]) / (2 * step)
+        assert abs(gL[1, 1] - fd) < 1e-6 * max(1.0, abs(gL[1, 1]))
+    # The model's own arrays (the tensor, a rule's weights): as autodiff of the moments path.
+    shifts, loadings = inputs(s0, L0)
+    plain = lambda m: m.contract(m.vectors(shifts, loadings))[0]
+    for where in (lambda m: m.tensor, lambda m: m.groups[0].parts[0].weights[0]):
+        g_new = jax.grad(lambda a: eqx.tree_at(where, e, a)(shifts, loadings)[0])(where(e))
+        g_old = jax.grad(lambda a: plain(eqx.tree_at(where, e, a)))(where(e))
+        np.testing.assert_allclose(g_new, g_old, rtol=0, atol=1e-13)
