@@ -124,7 +124,9 @@ def _clenshaw(x: Float[Array, "*n"], coeffs: Float[Array, "*r e+1"], second_kind
     $|x| \le 1$; the sum is $b_0 - x b_1$ for $T$, and $b_0$ for $U$ (as $U_1 = 2x$).
     It is elementwise in `x`, so XLA fuses it into one loop over the points that
     keeps $b_{j+1}, b_{j+2}$ in registers: no $T_j(x)$ is ever stored. Unrolled up
-    to `_UNROLL` terms (compile time), a `scan` above.
+    to `_UNROLL` terms (compile time); above, a `scan` of 16 steps per iteration,
+    each iteration one fused loop (one step per iteration would be one pass over
+    memory per term: several times slower for a belief at d = 200).
 
     **Returns:** shape `coeffs.shape[:-1] + x.shape`.
     """
@@ -139,7 +141,7 @@ def _clenshaw(x: Float[Array, "*n"], coeffs: Float[Array, "*r e+1"], second_kind
         for c in tail:
             b = step(b, c)
     else:
-        b, _ = jax.lax.scan(lambda b, c: (step(b, c), None), b, tail)
+        b, _ = jax.lax.scan(lambda b, c: (step(b, c), None), b, tail, unroll=16)
     return (y if second_kind else x) * b[0] - b[1] + expand(coeffs[..., 0])
 
 

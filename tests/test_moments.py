@@ -9,6 +9,7 @@ import scipy.special
 from numpy.polynomial import chebyshev as C
 
 import momrisk_jax as mr
+from momrisk_jax._moments import _clenshaw
 
 EPS = np.finfo(np.float64).eps
 
@@ -214,3 +215,25 @@ def test_nodal_expectation_of_a_belief(mixing):
         g_new = jax.grad(lambda a: eqx.tree_at(where, e, a)(shifts, loadings)[0])(where(e))
         g_old = jax.grad(lambda a: plain(eqx.tree_at(where, e, a)))(where(e))
         np.testing.assert_allclose(g_new, g_old, rtol=0, atol=1e-13)
+
+
+@pytest.mark.parametrize("e", [20, 200])  # unrolled, and the scan above _UNROLL
+def test_clenshaw_against_numpy(e):
+    rng = np.random.default_rng(e)
+    coeffs = rng.normal(size=(3, e + 1))
+    theta = rng.uniform(0.01, np.pi - 0.01, size=(4, 50))
+    x = np.cos(theta)
+    t = jax.jit(_clenshaw)(x, coeffs)
+    u = jax.jit(lambda x, c: _clenshaw(x, c, second_kind=True))(x, coeffs)
+    assert t.shape == u.shape == (3, 4, 50)
+    j = np.arange(e + 1)
+    u_ref = np.einsum("rj,abj->rab", coeffs, np.sin((j + 1) * theta[..., None]) / np.sin(theta[..., None]))
+    # Rounding of Clenshaw's recurrence: O(e) times sum |c| for T (every |T_j| <= 1),
+    # O(e^2) times it for U (|U_j| <= j + 1).
+    for i in range(3):
+        size = np.abs(coeffs[i]).sum()
+        np.testing.assert_allclose(t[i], C.chebval(x, coeffs[i]), rtol=0, atol=e * EPS * size)
+        np.testing.assert_allclose(u[i], u_ref[i], rtol=0, atol=e**2 * EPS * size)
+    # Under vmap over the points, the same.
+    vmapped = jax.jit(jax.vmap(lambda y: _clenshaw(y, coeffs), out_axes=1))(x)
+    np.testing.assert_allclose(vmapped, t, rtol=0, atol=e * EPS * np.abs(coeffs).sum())
