@@ -86,10 +86,10 @@ ALIASES = {"gaussian": "truncnorm"}
 BELIEF_L = {"belief": np.array([[0.02, 0.0], [0.01, 0.02]]), "belief-diag": np.diag([0.02, 0.02])}
 BELIEF_K = 5.0
 # The largest batch run per (noise, degree), where more would take more than a few
-# minutes on 2 cores (measured: the correlated belief's value+grad costs about 0.4 ms
-# per state at d = 40 and 23 ms at d = 88, where 1,000 states under one vmap held 13 GB
-# after 4 minutes and did not finish; the diagonal one about 76 us at d = 88).
-LIMITS = {("belief", 40): 10_000, ("belief", 88): 1, ("belief", 200): 1, ("belief-diag", 200): 1_000}
+# minutes on 2 cores (measured, loaded: value+grad of the correlated belief about 1.5 ms
+# per state at d = 88 and 20-30 ms at d = 200, where one vmap of 1,000 states would hold
+# about 6 GB; of the diagonal one about 0.4 ms at d = 200).
+LIMITS = {("belief", 88): 1_000, ("belief", 200): 1, ("belief-diag", 200): 10_000}
 
 
 def problems() -> dict[str, mr.Problem]:
