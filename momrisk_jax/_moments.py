@@ -198,8 +198,10 @@ def _nodal_jvp(primals, tangents):
         moments = [None]
         value = _series_sum(xs, ws, tensor)
     else:
+        # Each group's slope needs the other's moments, so here every group's are
+        # formed, and the value is their contraction (a multiply-and-sum: a product
+        # of two batched operands is slow on CPU).
         moments = [_weighted_moments(x, w, k) for x, w, k in zip(xs, ws, orders)]
-        # A multiply-and-sum: a product of two batched operands is slow on CPU.
         value = jnp.sum(_partner(tensor, moments, 0) * moments[0], axis=-1)
     tangent = jnp.zeros_like(value)
     for g, (x, w, dx, k) in enumerate(zip(xs, ws, dxs, orders)):
