@@ -106,14 +106,34 @@ def truth(noise: str, s: np.ndarray) -> float:
 
 def sharp_upper(built: mr.ModelPlan, s: np.ndarray, sqrt_cov) -> float:
     """min E[p(z)] over all degree-d certificates for this state's moments (an LP), with the tail mass."""
+    return _sharp(built.scaling, built.moments, s, sqrt_cov)
+
+
+def sharp_at(problem: mr.Problem, s: np.ndarray, sqrt_cov, degree: int, **kwargs) -> float:
+    """The same LP with z scaled over this state's own box (the noise around s), not the workspace.
+
+    The yardstick for any localisation: no degree-d certificate on the enclosure of z
+    at this state does better for its moments.
+    """
+    names = problem.state.variables
+    s = np.asarray(s, dtype=np.float64)
+    here = dataclasses.replace(problem, state=mr.StateSpec(names, s - 1e-9, s + 1e-9))
+    sc = mr.scale(here, **kwargs)
+    if sc.zero or not sc.active:
+        return sc.tail_mass if sc.zero else 1.0
+    (j,) = sc.active
+    moments = mr.plan_moments(here.constraints[j].polynomial, here.variables, degree, sc.box, sc.mixing, names)
+    return _sharp(sc, moments, s, sqrt_cov)
+
+
+def _sharp(sc: mr.ProblemScaling, moments: mr.MomentPlan, s: np.ndarray, sqrt_cov) -> float:
     from momrisk_jax.offline import sharp_bounds
 
-    sc = built.scaling
     (j,) = sc.active
     scal = sc.scalings[j]
     shifts = dict(zip(sc.state_variables, s))
     loadings = {} if sqrt_cov is None else {v: sqrt_cov[i, [i]] for i, v in enumerate(sc.state_variables)}
-    m = np.asarray(built.moments.moments(scal.center, scal.halfwidth, shifts, loadings))
+    m = np.asarray(moments.moments(scal.center, scal.halfwidth, shifts, loadings))
     _, up = sharp_bounds(m / m[0], *scal.interval)
     return (1 - sc.tail_mass) * up + sc.tail_mass
 

@@ -6,8 +6,12 @@ The disk obstacle of `bench_tightness.py` (x1^2 + x2^2 <= r^2, r ~ U(0.25, 0.35)
 with uniform, truncated-normal or Gaussian-belief position noise, in a 2 m x 2 m
 and in a 10 m x 10 m workspace. For states on two rays moving away from the
 obstacle (along x1, and at 30 degrees, which crosses the tiles off their grid),
-each model's upper bound is compared with the independent quadrature truth of
-`bench_tightness.truth`: the worst upper / truth per risk band. Far from the
+each model's upper bound (RiskModel; TiledModel with the paper's certificate per
+tile, 2 m only; TiledModel with its default fitted certificates) is compared with
+the independent quadrature truth of
+`bench_tightness.truth`: the worst upper / truth per risk band, beside the sharp
+degree-d bound with z scaled over each state's own box (an LP per state, the best
+any certificate on that enclosure can do with these moments). Far from the
 obstacle (states where the truth is 0, or below 1e-12 for the belief) the worst
 upper bound is shown, minus the Gaussian tail mass for the belief. Also the
 build time (certificates solved into a fresh cache) and the online cost: value
@@ -35,9 +39,15 @@ import momrisk_jax as mr  # noqa: E402
 sys.path.insert(0, str(Path(__file__).parent))
 from _common import load, machine  # noqa: E402
 from bench_model import time_per_state  # noqa: E402
-from bench_tightness import BANDS, SIGMA, arguments, disk_problem, truth  # noqa: E402
+from bench_tightness import BANDS, SIGMA, arguments, disk_problem, sharp_at, truth  # noqa: E402
 
 WORKSPACES = {"2 m": 1.0, "10 m": 5.0}
+# The models compared; the paper's tiles in the 2 m workspace only (they too are the same in both).
+KINDS = (
+    ("RiskModel", mr.RiskModel),
+    ("TiledModel (paper)", lambda *a, **k: mr.TiledModel(*a, method="paper", **k)),
+    ("TiledModel", mr.TiledModel),
+)
 FAR = [np.array([0.9, -0.8]), np.array([-0.7, 0.9]), np.array([4.5, -3.0]), np.array([-4.0, 4.8])]
 BATCH, CHUNK = 10_000, 1000
 
@@ -63,7 +73,9 @@ def main(argv=None) -> None:
         ups = {}
         for name, half in WORKSPACES.items():
             p = within(problem, half)
-            for kind, build in (("RiskModel", mr.RiskModel), ("TiledModel", mr.TiledModel)):
+            for kind, build in KINDS:
+                if kind == "TiledModel (paper)" and name != "2 m":
+                    continue
                 t = time.perf_counter()
                 model = build(p, d, cache=cache, **kwargs)
                 built = time.perf_counter() - t
@@ -75,7 +87,7 @@ def main(argv=None) -> None:
                 tail = float(model.tail_mass)
                 far = [s for s in FAR if np.all(np.abs(s) <= half)]
                 far_up = max(float(f(model, jnp.asarray(s)).upper) - tail for s in far)
-                tiles = f"{model.size[0]} ({model.size[1]} non-trivial)" if kind == "TiledModel" else "—"
+                tiles = f"{model.size[0]} ({model.size[1]} non-trivial)" if kind != "RiskModel" else "—"
                 far_rows.append((noise, name, kind, tiles, f"{built:.1f}", f"{far_up:.1e}"))
                 if not args.quick:
                     rng = np.random.default_rng(0)
@@ -84,12 +96,18 @@ def main(argv=None) -> None:
                     g = jax.jit(lambda m, s: jax.lax.map(lambda x: vg(x, m), s, batch_size=CHUNK))
                     cost_rows.append((noise, name, kind, time_per_state(g, (model, states), BATCH).format(1e6)))
                 print(f"  {noise} {name} {kind}: built in {built:.1f} s", flush=True)
+        # The yardstick (not in --quick): the sharp degree-d bound with z scaled over the
+        # state's own box, an LP per state in a band.
+        banded = (truths >= BANDS[-2][0]) & (truths < BANDS[0][1])
+        ups["sharp", "state's own box"] = np.array(
+            [sharp_at(problem, s, L, d, **kwargs) if b and not args.quick else np.nan for s, b in zip(ray, banded)]
+        )
         for lo, hi in BANDS[:-1]:
             sel = (truths >= lo) & (truths < hi)
             if sel.any():
                 worst = [f"{np.max(ups[k][sel] / truths[sel]):.3g}" for k in ups]
                 bands.append((noise, f"[{lo:.0e}, {hi:.0e})", int(sel.sum()), *worst))
-    keys = [f"{kind}, {name}" for name in WORKSPACES for kind in ("RiskModel", "TiledModel")]
+    keys = [f"{kind}, {name}" for name, kind in ups]
     print(f"\nload average at end: {load()}\n")
     print(f"## Worst upper / truth per risk band (d = {d}; two rays of states)\n")
     print("| noise | true risk | states | " + " | ".join(keys) + " |")

@@ -91,6 +91,10 @@ _SAMPLES = {1: 9, 2: 5, 3: 3}
 _BELIEF_FRACTIONS = (0.5, 1.0)
 # Below this the paper's bound at a sample state no longer raises that state's weight.
 _FLOOR = 1e-8
+# A floor on the blend weight of the tile's edge states in that law: at weight 0 the
+# fitted certificate may grow large there, and the cells' series of its blend then need
+# 2-3x the orders (at d = 40, 78 x 80 against 35 x 35) with a 1e3x larger rounding bound.
+_EDGE = 0.03
 METHODS = ("fitted", "paper")
 
 
@@ -442,8 +446,8 @@ def _tile_reference(sc: ProblemScaling, degree: int, paper: Certificate) -> np.n
 
     Over a grid of sample states $s$ of the tile $x_k + [-w, w]$ (for a belief, with
     $L$ at `_BELIEF_FRACTIONS` of its bound), the law of $z$ at $s$ gets the weight
-    $\phi_k(s) / \max(U(s), 10^{-8})$: its blend weight over the paper's bound $U$
-    there. Minimising $E[p]$ under the mixture then minimises
+    $\max(\phi_k(s), 0.03) / \max(U(s), 10^{-8})$: its blend weight (kept off 0 at
+    the tile's edge) over the paper's bound $U$ there. Minimising $E[p]$ under the mixture then minimises
     $\sum_s \phi_k(s)\,U_p(s) / U(s)$, the tile's bounds relative to the paper's, so
     low-risk states are not drowned out by high-risk ones.
 
@@ -459,8 +463,7 @@ def _tile_reference(sc: ProblemScaling, degree: int, paper: Certificate) -> np.n
     plan_ = plan_moments(sc.problem.constraints[j].polynomial, sc.problem.variables, degree, sc.box, sc.mixing, names)
     axis = np.linspace(-1.0, 1.0, _SAMPLES.get(n, 2))
     grid = np.stack(np.meshgrid(*([axis] * n), indexing="ij"), axis=-1).reshape(-1, n)
-    weights = np.prod(np.asarray(_smootherstep(1.0 - np.abs(grid))), axis=1)
-    grid, weights = grid[weights > 0], weights[weights > 0]
+    weights = np.maximum(np.prod(np.asarray(_smootherstep(1.0 - np.abs(grid))), axis=1), _EDGE)
     fractions = (None,) if sc.sqrt_cov_bound is None else _BELIEF_FRACTIONS
     laws = []
     for f in fractions:

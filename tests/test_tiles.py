@@ -204,6 +204,6 @@ def test_fitted_certificates_are_tighter_at_low_risk_and_never_looser(uniform, t
         t = truth("uniform", np.asarray(s))
         assert 1e-6 < t < 1e-2
         fitted, plain = float(f(tiled, jnp.asarray(s)).upper), float(f(paper, jnp.asarray(s)).upper)
-        assert t <= fitted <= plain / 3, (s, t, fitted, plain)
+        assert t <= fitted <= plain / 2, (s, t, fitted, plain)
     with pytest.raises(mr.MomriskError, match="method must be one of 'fitted', 'paper'"):
         mr.TiledModel(within(uniform, 1.0), D, method="atlas")
