@@ -14,6 +14,8 @@ import jax
 import jax.numpy as jnp
 import numpy as np
 import pytest
+from hypothesis import HealthCheck, given, settings
+from hypothesis import strategies as st
 
 import momrisk_jax as mr
 
@@ -207,3 +209,13 @@ def test_fitted_certificates_are_tighter_at_low_risk_and_never_looser(uniform, t
         assert t <= fitted <= plain / 2, (s, t, fitted, plain)
     with pytest.raises(mr.MomriskError, match="method must be one of 'fitted', 'paper'"):
         mr.TiledModel(within(uniform, 1.0), D, method="atlas")
+
+
+@settings(max_examples=12, deadline=None, derandomize=True, suppress_health_check=[HealthCheck.function_scoped_fixture])
+@given(x=st.floats(0.15, 0.5), angle=st.floats(0.0, 2 * np.pi))
+def test_the_fitted_cells_bracket_the_truth_anywhere_near_the_obstacle(tiled, bounds_fn, x, angle):
+    # The promise lower <= truth <= upper at any state where the risk is not trivially 0 or 1.
+    s = x * np.array([np.cos(angle), np.sin(angle)])
+    t = truth("uniform", s)
+    lo, up = pair(bounds_fn[0](tiled, jnp.asarray(s)))
+    assert lo - TOL <= t <= up + TOL, (s, lo, t, up)
