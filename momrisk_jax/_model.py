@@ -387,6 +387,11 @@ class _Bounded(eqx.Module):
     # What every model offers on top of its `bounds`: one copy for RiskModel and TiledModel.
 
     def bounds(self, state=None, sqrt_cov=None, *, throw: bool = False) -> Bounds:
+        return self._bounds(state, sqrt_cov, throw, None)
+
+    def _bounds(self, state, sqrt_cov, throw: bool, side: str | None) -> Bounds:
+        # `side`: "upper" or "lower" computes that bound only (the other is the trivial
+        # 1 or 0): a chance constraint's `upper` then contracts one series, not two.
         raise NotImplementedError
 
     # `jax.jit(model.bounds)` hashes the bound method, and with it the model: by
@@ -399,12 +404,16 @@ class _Bounded(eqx.Module):
         return self is other
 
     def upper(self, state: ArrayLike | None = None, sqrt_cov: ArrayLike | None = None) -> Float[Array, ""]:
-        """The certified upper bound alone (what a chance constraint needs); 1 out of range."""
-        return self.bounds(state, sqrt_cov).upper
+        """The certified upper bound alone (what a chance constraint needs); 1 out of range.
+
+        The same number as `bounds(state, sqrt_cov).upper`, at about half the cost where
+        the bounds come from an expansion (only its upper series is evaluated).
+        """
+        return self._bounds(state, sqrt_cov, False, "upper").upper
 
     def lower(self, state: ArrayLike | None = None, sqrt_cov: ArrayLike | None = None) -> Float[Array, ""]:
-        """The certified lower bound alone; 0 out of range."""
-        return self.bounds(state, sqrt_cov).lower
+        """The certified lower bound alone; 0 out of range (as `bounds(...).lower`, see `upper`)."""
+        return self._bounds(state, sqrt_cov, False, "lower").lower
 
     def batch_bounds(
         self, states: ArrayLike, sqrt_covs: ArrayLike | None = None, *, chunk_size: int = 4096
@@ -567,7 +576,7 @@ class RiskModel(_Bounded):
         return None if self.expectation is None else self.expectation.orders
 
     # -- the pure functions -------------------------------------------------------
-    def _raw_bounds(self, shifts, loadings) -> tuple[Array, Array]:
+    def _raw_bounds(self, shifts, loadings, side: str | None = None) -> tuple[Array, Array]:
         if self.constant is not None:
             v = jnp.asarray(self.constant, dtype=jnp.float64)
             return v, v
@@ -575,6 +584,12 @@ class RiskModel(_Bounded):
             e = self.expectation
             # Adding the bound on the expansion's dropped tail keeps both bounds certified.
             if self.members == 1:
+                if side is not None:
+                    # One series: (outside, inside) are rows 0 and 1; the other bound is trivial.
+                    (v,) = e(shifts, loadings, rows=(int(side == "upper"),)) + e.truncation
+                    if side == "upper":
+                        return jnp.zeros(()), v + self.margin_upper
+                    return 1.0 - v - self.margin_lower, jnp.ones(())
                 outside, inside = e(shifts, loadings) + e.truncation
                 return 1.0 - outside - self.margin_lower, inside + self.margin_upper
             vectors = e.vectors(shifts, loadings)
@@ -624,9 +639,12 @@ class RiskModel(_Bounded):
         Both are differentiable almost everywhere in `state` and `sqrt_cov`; at the
         workspace boundary the derivative is the one-sided one from inside.
         """
+        return self._bounds(state, sqrt_cov, throw, None)
+
+    def _bounds(self, state, sqrt_cov, throw: bool, side: str | None) -> Bounds:
         check_x64()
         s, L, shifts, loadings, result = _inputs(self, state, sqrt_cov)
-        lower, upper = self._raw_bounds(shifts, loadings)
+        lower, upper = self._raw_bounds(shifts, loadings, side)
         return _finish(self, s, L, lower, upper, result, throw)
 
 

@@ -818,20 +818,28 @@ class Expectation(eqx.Module):
         return jnp.sum(out * vectors[0], axis=-1) if vectors else out
 
     def __call__(
-        self, shifts: Mapping[str, Array] | None = None, loadings: Mapping[str, Array] | None = None
+        self,
+        shifts: Mapping[str, Array] | None = None,
+        loadings: Mapping[str, Array] | None = None,
+        rows: Sequence[int] | None = None,
     ) -> Float[Array, " r"]:
-        """**Arguments:** `shifts`, `loadings` as for `MomentPlan.moments`.
+        """**Arguments:** `shifts`, `loadings` as for `MomentPlan.moments`; `rows`: the
+        series to evaluate (static indices; `None`: all). Fewer rows cost less: XLA does
+        not drop the rows a caller ignores.
 
         **Returns:** $E[p_i(z)]$, shape `(r,)` (a scalar for one series), within
         `truncation` (plus rounding) of the exact value.
         """
+        picked = None if rows is None else np.asarray(rows, dtype=int)
+        if picked is not None and self.tensor.ndim == len(self.orders):
+            raise MomriskError("rows: this expectation holds a single series (no row axis); pass rows=None")
         if not self.nodal:
-            return self.contract(self.vectors(shifts, loadings))
+            return self.contract(self.vectors(shifts, loadings), picked)
         check_x64()
         shifts = {} if shifts is None else dict(shifts)
         loadings = {} if loadings is None else dict(loadings)
         xs, ws = self.points(shifts, loadings)
-        out = _nodal_expectation(tuple(xs), tuple(ws), self.rows)
+        out = _nodal_expectation(tuple(xs), tuple(ws), self.rows if picked is None else self.rows[picked])
         return out[0] if self.tensor.ndim == len(self.groups) else out
 
     @property

@@ -296,6 +296,9 @@ class TiledModel(_Bounded):
         **Returns:** a `Bounds`. Differentiable almost everywhere: the tiles' weights
         are $C^2$ in the state.
         """
+        return self._bounds(state, sqrt_cov, throw, None)
+
+    def _bounds(self, state, sqrt_cov, throw: bool, side: str | None) -> Bounds:
         check_x64()
         s, L, shifts, loadings, result = _inputs(self, state, sqrt_cov)
         n = len(self.shape)
@@ -306,12 +309,15 @@ class TiledModel(_Bounded):
         if self.cells is not None:
             flat = jnp.ravel_multi_index(tuple(cell), tuple(k - 1 for k in self.shape), mode="clip")
             slot = self.cell_slots[flat]
-            out = self.cells[jnp.maximum(slot, 0)]
+            # The members' blends (lower ones, then upper ones): each valid, so the best is.
+            m, cut = self.cells.shape[1] // 2, self.cell_truncation[jnp.maximum(slot, 0)]
+            rows = {None: slice(None), "lower": slice(0, m), "upper": slice(m, None)}[side]
+            out = self.cells[jnp.maximum(slot, 0), rows]
             for i in reversed(range(n)):
                 out = out @ _chebyshev_vector(2.0 * frac[i] - 1.0, out.shape[-1] - 1)
-            # The members' blends (lower ones, then upper ones): each valid, so the best is.
-            m, cut = out.shape[0] // 2, self.cell_truncation[jnp.maximum(slot, 0)]
-            pair = jnp.stack([greatest(out[:m]) - cut, least(out[m:]) + cut])
+            lower = jnp.zeros(()) if side == "upper" else greatest(out[:m]) - cut
+            upper = jnp.ones(()) if side == "lower" else least(out[-m:]) + cut
+            pair = jnp.stack([lower, upper])
             lower, upper = jnp.where(slot >= 0, pair, self.cell_known[flat])
             return _finish(self, s, L, lower, upper, result, throw)
         near = jnp.stack([1.0 - _smootherstep(frac), _smootherstep(frac)])  # (2, n)
@@ -325,7 +331,7 @@ class TiledModel(_Bounded):
         else:
             def one(slot):
                 tile = jax.tree_util.tree_map(lambda x: x[jnp.maximum(slot, 0)], self.tiles)
-                return jnp.stack(tile._raw_bounds(shifts, loadings))
+                return jnp.stack(tile._raw_bounds(shifts, loadings, side))
 
             pairs = jnp.where((slots >= 0)[:, None], jax.vmap(one)(slots), known)
         lower, upper = weights @ pairs

@@ -179,6 +179,23 @@ def test_jit_equals_eager(model, jitted, belief):
     np.testing.assert_allclose(f(PATH[3], L0), pair(belief.bounds(PATH[3], L0)), rtol=0, atol=1e-14)
 
 
+def test_upper_and_lower_alone_equal_the_bounds(problem, model, belief):
+    # `upper`/`lower` evaluate one series of the expansion: the same numbers and
+    # gradients as the fields of `bounds` (series path, with the local support too,
+    # and a correlated belief's nodal path).
+    supported = build(problem, D, local_support=True)[1]
+    cases = [(m, (s,)) for m in (model, supported) for s in PATH[::3]]
+    cases += [(belief, (s, L0)) for s in PATH[::3]]
+    for m, args in cases:
+        both = jax.jit(lambda m, *a: pair(m.bounds(*a)))(m, *args)
+        alone = jax.jit(lambda m, *a: jnp.stack([m.lower(*a), m.upper(*a)]))(m, *args)
+        np.testing.assert_allclose(alone, both, rtol=0, atol=16 * EPS)
+        for side in ("lower", "upper"):
+            g = jax.jit(jax.grad(lambda s, m, *a: getattr(m.bounds(s, *a), side)))(args[0], m, *args[1:])
+            g1 = jax.jit(jax.grad(lambda s, m, *a: getattr(m, side)(s, *a)))(args[0], m, *args[1:])
+            np.testing.assert_allclose(g1, g, rtol=1e-12, atol=1e-12)
+
+
 def test_vmap_and_batch_bounds_equal_loop(problem, model, jitted):
     states = np.random.default_rng(0).uniform(problem.state.low, problem.state.high, size=(1000, 2))
     b = jax.jit(jax.vmap(model.bounds))(states)

@@ -182,6 +182,16 @@ def test_the_cell_series_is_the_blend_of_the_tiles(uniform, tiled, belief, metho
         assert np.all(up >= up0 - 2 * cut - 1e-12) and np.all(lo <= lo0 + 2 * cut + 1e-12)
 
 
+def test_upper_and_lower_alone_equal_the_bounds(tiled, belief, bounds_fn):
+    # One half of the cells' rows (or of each tile's) for `upper`/`lower` alone: equal up
+    # to the rounding of a product with fewer rows (cell coefficients sum to ~100).
+    for m, extra in ((tiled, ()), (belief, (L0,))):
+        for s in STATES[:5]:
+            both = pair(bounds_fn[len(extra)](m, jnp.asarray(s), *extra))
+            alone = np.array([float(m.lower(jnp.asarray(s), *extra)), float(m.upper(jnp.asarray(s), *extra))])
+            np.testing.assert_allclose(alone, both, rtol=0, atol=1e4 * EPS)
+
+
 def test_the_cell_series_are_continuous_across_cell_edges(tiled, bounds_fn):
     # Two states a hair either side of a cell edge (x1 = 0.3, a tile node) use two cells'
     # series: equal up to their bounds on cut and rounding, which each side adds.
