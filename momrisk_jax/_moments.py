@@ -839,7 +839,13 @@ class Expectation(eqx.Module):
         shifts = {} if shifts is None else dict(shifts)
         loadings = {} if loadings is None else dict(loadings)
         xs, ws = self.points(shifts, loadings)
-        out = _nodal_expectation(tuple(xs), tuple(ws), self.rows if picked is None else self.rows[picked])
+        if picked is None or len(self.groups) > 1:
+            # With two groups, one row is slower on CPU than all (measured: belief-diag at
+            # d = 20, 2.3 against 1.7 µs per state with its gradient): pick after.
+            out = _nodal_expectation(tuple(xs), tuple(ws), self.rows)
+            out = out if picked is None else out[picked]
+        else:
+            out = _nodal_expectation(tuple(xs), tuple(ws), self.rows[picked])
         return out[0] if self.tensor.ndim == len(self.groups) else out
 
     @property
