@@ -47,7 +47,7 @@ from ._cache import CertificateCache, Solver
 from ._certificate import Certificate
 from ._chebyshev import chebvander
 from ._errors import MomriskError
-from ._moments import Expectation, MomentPlan, Part, check_x64, plan_moments, rule_for
+from ._moments import Expectation, MomentPlan, Part, check_x64, moments_at, plan_moments, rule_for
 from ._problem import Problem, load_problem
 from ._reduce import greatest, least
 from ._scaling import ProblemScaling, scale
@@ -141,8 +141,9 @@ def model_references(scaling: ProblemScaling, degree: int) -> np.ndarray:
     axes = [np.linspace(a, b, _GRID.get(len(names), 2)) for a, b in zip(lo, hi)]
     states = np.stack(np.meshgrid(*axes, indexing="ij"), axis=-1).reshape(-1, len(names))
     loadings = [{}] if scaling.sqrt_cov_bound is None else [bound_loadings(scaling, f) for f in _BELIEF_FRACTIONS]
-    f = jax.jit(lambda st, ld: spread.moments(s.center, s.halfwidth, dict(zip(names, st)), ld))
-    moments = np.array([np.asarray(f(jnp.asarray(st), ld)) for st in states for ld in loadings])
+    moments = np.concatenate(
+        [np.asarray(moments_at(spread, s.center, s.halfwidth, states, ld, names)) for ld in loadings]
+    )
     _, stds = moment_mean_std(moments)
     stds = stds[stds > 0]
     refs = default_references(*s.interval, degree)

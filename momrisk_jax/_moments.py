@@ -661,6 +661,16 @@ def _degree_in(v: str, parts: Sequence[Part]) -> int:
     return max(max((e for m in p.poly.monomials for u, e in m if u == v), default=0) for p in parts)
 
 
+@functools.partial(jax.jit, static_argnames=("names",))
+def moments_at(plan: "MomentPlan", center, halfwidth, states: Array, loadings, names: tuple[str, ...]) -> Array:
+    """`plan.moments(center, halfwidth, shifts, loadings)` at each of `states` (shifts of `names`), `(S, d + 1)`.
+
+    Jitted with the plan as an argument: plans of one structure (every tile of a
+    `TiledModel`) share one compilation.
+    """
+    return jax.vmap(lambda st: plan.moments(center, halfwidth, dict(zip(names, st)), loadings))(states)
+
+
 # One compiled program per structure of `nodal`, not per plan: plans of one shape
 # (the tiles of a `TiledModel`, models rebuilt with new parameters) share it.
 @functools.partial(jax.jit, static_argnames=("names", "batch"))

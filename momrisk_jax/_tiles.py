@@ -48,7 +48,6 @@ computed cell by cell as above: twice the series, no selection.
 from __future__ import annotations
 
 import dataclasses
-import functools
 import itertools
 import math
 
@@ -75,7 +74,7 @@ from ._model import (
     support_intervals,
 )
 from ._chebyshev import lobatto_compression
-from ._moments import MomentPlan, _chebyshev_vector, _truncated_coefficients, check_x64, plan_moments
+from ._moments import _chebyshev_vector, _truncated_coefficients, check_x64, moments_at, plan_moments
 from ._problem import Problem, StateSpec
 from ._reduce import greatest, least
 from ._scaling import ProblemScaling, scale
@@ -416,7 +415,8 @@ def _cell_series(tiles: RiskModel, slots, known, shape, names, origin, width):
             v = tensor[j]
             for a, i in enumerate(axes):
                 x = origin[i] + (cell[i] + fracs[i]) * width[i]
-                v = np.tensordot(v, np.polynomial.chebyshev.chebvander((x - centers[a][j]) / halfwidths[a][j], e.orders[a]), axes=([1], [1]))
+                vander = np.polynomial.chebyshev.chebvander((x - centers[a][j]) / halfwidths[a][j], e.orders[a])
+                v = np.tensordot(v, vander, axes=([1], [1]))
             # Axes now (row, *series axes in `axes` order): to state order, size 1 where a tile is constant.
             v = np.moveaxis(v, list(range(1, len(axes) + 1)), [1 + i for i in axes]) if axes else v
             v = v.reshape((-1,) + tuple(grid[1 + i] if i in axes else 1 for i in range(n)))
@@ -426,8 +426,10 @@ def _cell_series(tiles: RiskModel, slots, known, shape, names, origin, width):
         # Rounding: each value is off by at most `error` (the tiles' sums, generously);
         # the values-to-coefficients maps take a sum of errors to at most `spread` times
         # it, and their own sums add a few ulps of the values each.
-        size = max(float(np.abs(tensor[slots[k]]).sum()) + float(np.abs(offsets[slots[k]]).max())
-                   for k in nodes if slots[k] >= 0) if any(slots[k] >= 0 for k in nodes) else 1.0
+        size = max(
+            (float(np.abs(tensor[slots[k]]).sum() + np.abs(offsets[slots[k]]).max()) for k in nodes if slots[k] >= 0),
+            default=1.0,
+        )
         error = (2 * sum(o + 1 for o in e.orders) + 8 * 2**n) * EPS * size
         rounding = math.prod(grid[1:]) * (spread * error + 4 * n * EPS * float(np.abs(values).max()) * spread)
         cell_slots.append(len(kept))
@@ -441,12 +443,6 @@ def _cell_series(tiles: RiskModel, slots, known, shape, names, origin, width):
     return cells, np.asarray(cell_slots, dtype=np.int32), np.asarray(cell_known, dtype=np.float64), np.asarray(cuts)
 
 
-@functools.partial(jax.jit, static_argnames=("names",))
-def _laws(moments: MomentPlan, center, halfwidth, states, loadings, names: tuple[str, ...]):
-    # One compilation for every tile of a model: their plans share a structure.
-    return jax.vmap(lambda st: moments.moments(center, halfwidth, dict(zip(names, st)), loadings))(states)
-
-
 def _tile_reference(sc: ProblemScaling, degree: int, paper: Certificate) -> np.ndarray:
     r"""The law of $z$ a tile's fitted certificate is sharp for: a mixture of its states' laws.
 
@@ -454,8 +450,8 @@ def _tile_reference(sc: ProblemScaling, degree: int, paper: Certificate) -> np.n
     $L$ at `_BELIEF_FRACTIONS` of its bound), the law of $z$ at $s$ gets the weight
     $\max(\phi_k(s), 0.03) / \max(U(s), 10^{-8})$: its blend weight (kept off 0 at
     the tile's edge) over the paper's bound $U$ there. Minimising $E[p]$ under the mixture then minimises
-    $\sum_s \phi_k(s)\,U_p(s) / U(s)$, the tile's bounds relative to the paper's, so
-    low-risk states are not drowned out by high-risk ones.
+    $\sum_s \max(\phi_k(s), 0.03)\,U_p(s) / U(s)$, the tile's bounds relative to the
+    paper's, so low-risk states are not drowned out by high-risk ones.
 
     **Returns:** the mixture's Chebyshev moments, shape `(d + 1,)`.
     """
@@ -471,10 +467,8 @@ def _tile_reference(sc: ProblemScaling, degree: int, paper: Certificate) -> np.n
     grid = np.stack(np.meshgrid(*([axis] * n), indexing="ij"), axis=-1).reshape(-1, n)
     weights = np.maximum(np.prod(np.asarray(_smootherstep(1.0 - np.abs(grid))), axis=1), _EDGE)
     fractions = (None,) if sc.sqrt_cov_bound is None else _BELIEF_FRACTIONS
-    laws = []
-    for f in fractions:
-        loadings = {} if f is None else {v: jnp.asarray(x) for v, x in bound_loadings(sc, f).items()}
-        laws.append(np.asarray(_laws(plan_, s.center, s.halfwidth, jnp.asarray(node + w * grid), loadings, names)))
-    laws = np.concatenate(laws)
+    states = node + w * grid
+    loadings = [{} if f is None else bound_loadings(sc, f) for f in fractions]
+    laws = np.concatenate([np.asarray(moments_at(plan_, s.center, s.halfwidth, states, ld, names)) for ld in loadings])
     weights = np.tile(weights, len(fractions)) / np.maximum(laws @ paper.inside, _FLOOR)
     return weights @ laws / weights.sum()
