@@ -15,13 +15,23 @@ from .experiment import Config, run  # noqa: E402
 def main(argv=None) -> None:
     parser = argparse.ArgumentParser(prog="python -m examples.trajopt", description=__doc__)
     parser.add_argument("--out", default="trajopt_out", help="output directory (default: trajopt_out)")
-    parser.add_argument("--quick", action="store_true", help="a small instance (20 steps, one window, the paper's certificates)")
+    parser.add_argument("--quick", action="store_true", help="a small instance (20 steps, one window)")
     parser.add_argument("--mc-samples", type=int, help="Monte Carlo runs per trajectory (default 100000)")
     parser.add_argument("--degree", type=int, help="certificate degree (default 20)")
-    parser.add_argument("--method", choices=("atlas", "paper"), help="momrisk's certificates (default paper)")
+    parser.add_argument("--method", choices=("paper",), help="momrisk's certificates (TiledModel: paper only)")
+    parser.add_argument("--delta", type=float, help="total risk budget Delta (default 0.05; per step 0.4 Delta)")
+    parser.add_argument("--local-support", action="store_true", help="momrisk's TiledModels with local support")
+    parser.add_argument("--momrisk-start", choices=("warm", "cantelli"), help="momrisk's SLSQP start (default warm)")
     args = parser.parse_args(argv)
     config = Config.quick() if args.quick else Config.full()
-    overrides = {"mc_samples": args.mc_samples, "degree": args.degree, "method": args.method}
+    overrides = {
+        "mc_samples": args.mc_samples,
+        "degree": args.degree,
+        "method": args.method,
+        "delta": args.delta,
+        "local_support": args.local_support or None,
+        "momrisk_start": args.momrisk_start,
+    }
     config = dataclasses.replace(config, **{k: v for k, v in overrides.items() if v is not None})
     run(config, args.out)
 

@@ -33,17 +33,25 @@ class Config:
     - `sampled_draws`: draws of the sampled baseline.
     - `maxiter`: SLSQP's iteration limit.
     - `seed`: the Monte Carlo seed.
-    - `method`: the momrisk models' certificates, `"atlas"` or `"paper"`.
+    - `method`: the momrisk models' certificates; `TiledModel` has `"paper"` only.
+    - `local_support`: the momrisk `TiledModel`s' local support (see the README: with
+        it the Jacobians have NaNs under `jit(vmap(jacfwd))` in the library as of d8bc453).
+    - `momrisk_start`: momrisk's SLSQP start, `"warm"` (the risk-unaware warm start,
+        as the baselines) or `"cantelli"` (Cantelli's plan, a feasible point).
+    - `delta`: the total risk budget $\Delta$ (the per-step budget is 0.4 $\Delta$).
     """
 
     steps: int = 40
     degree: int = 20
-    windows: int = 3
+    windows: int = 1
     mc_samples: int = 100_000
     sampled_draws: int = 1000
     maxiter: int = 200
     seed: int = 0
     method: str = "paper"
+    local_support: bool = False
+    momrisk_start: str = "warm"
+    delta: float = 0.05
 
     @classmethod
     def full(cls) -> "Config":
@@ -51,12 +59,14 @@ class Config:
 
     @classmethod
     def quick(cls) -> "Config":
-        return cls(steps=20, degree=20, windows=1)
+        return cls(steps=20, degree=20)
 
 
 def _method(name: str, scenario: Scenario, config: Config) -> RiskMethod:
     if name == "momrisk":
-        return momrisk_method(scenario, n_windows=config.windows, method=config.method)
+        return momrisk_method(
+            scenario, n_windows=config.windows, local_support=config.local_support, method=config.method
+        )
     if name == "cantelli":
         return cantelli_method(scenario)
     return sampled_method(scenario, n=config.sampled_draws)
@@ -91,13 +101,16 @@ def run(config: Config, out_dir: str | os.PathLike, *, verbose: bool = True) -> 
     """
     os.makedirs(out_dir, exist_ok=True)
     started = time.perf_counter()
-    scenario = make_scenario(steps=config.steps, degree=config.degree)
+    scenario = make_scenario(steps=config.steps, degree=config.degree, delta=config.delta)
     initial = warm_start(scenario)
     plans, planners = {}, {}
-    for name in METHODS:
+    # momrisk last when it starts from Cantelli's plan; the table keeps METHODS' order.
+    order = sorted(METHODS, key=lambda n: n == "momrisk") if config.momrisk_start == "cantelli" else METHODS
+    for name in order:
         t0 = time.perf_counter()
         planners[name] = Planner(scenario, _method(name, scenario, config))
-        plan = planners[name].optimise(initial, maxiter=config.maxiter)
+        start = plans["cantelli"][0].controls if name == "momrisk" and config.momrisk_start == "cantelli" else initial
+        plan = planners[name].optimise(start, maxiter=config.maxiter)
         plans[name] = (plan, time.perf_counter() - t0)
         if verbose:
             print(f"[{name}] {plan.message} after {plan.iterations} iterations ({plans[name][1]:.1f} s)", flush=True)
@@ -107,6 +120,7 @@ def run(config: Config, out_dir: str | os.PathLike, *, verbose: bool = True) -> 
     def verified(plan):
         return monte_carlo(scenario, plan.positions, config.mc_samples, config.seed)
 
+    plans = {name: plans[name] for name in METHODS}
     rows, checks = {}, {}
     for name, (plan, wall) in plans.items():
         mc = checks[name] = verified(plan)

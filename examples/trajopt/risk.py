@@ -4,23 +4,26 @@ Each method gives, for the mean position $s_t$, the square-root covariance $L_t$
 the position error and the obstacles' reference points $c_j(t)$, one number per
 obstacle for the chance constraints:
 
-- `momrisk`: the certified upper bound of `momrisk_jax.RiskModel` (moment-SOS
-  indicator certificates; the noise is $N(0, I)$ truncated at $\pm k$ per
-  standardised component, and the Gaussian mass beyond is added).
+- `momrisk`: the certified upper bound of `momrisk_jax.TiledModel` (moment-SOS
+  indicator certificates over tiles of the whole map; the noise is $N(0, I)$
+  truncated at $\pm k$ per standardised component, and the Gaussian mass beyond is
+  added). The library localises it itself: tiles the obstacle cannot reach are
+  exactly 0 (plus the tail mass).
 - `cantelli`: the two-moment bound $P(f \ge l) \le \sigma^2 / (\sigma^2 + (l - \mu)^2)$,
   $\mu < l$, with the exact mean and variance of each constraint polynomial $f$
   (Gauss–Hermite times the parameters' Gauss rules), as in risk-contour planners.
 - `sampled`: a sigmoid-smoothed sample average of the indicator over fixed draws
   (a scenario approach; not a bound).
 
-All three share one *localisation*. If the planned position is so far from an
+The two baselines share one *localisation* (momrisk does not use it). If the planned position is so far from an
 obstacle's hull that the $k\sigma$ box $s + L[-k, k]^2$ misses it, the robot can only
 hit it when the noise leaves that box, so $P(\text{hit}) \le P(\xi \notin [-k, k]^2)$,
 the tail mass. Near the obstacle the method's own number is used, and in between a
 smooth weight $w \in [0, 1]$ blends the two: $w\,b + (1 - w)\,\text{tail}$ is a valid
 upper bound wherever both $b$ and the tail are, and it is one everywhere $w < 1$. This
 is what keeps a sum over 40 steps and three obstacles meaningful: a polynomial
-certificate never reaches zero far from its set, and neither does Cantelli.
+certificate on one scaling of a big workspace never reaches zero far from its
+set, and neither does Cantelli.
 """
 
 from __future__ import annotations
@@ -75,10 +78,6 @@ class Localisation:
         w = self.weight(position, sqrt_cov)
         return w * lower, w * upper + (1.0 - w) * self.tail
 
-    def workspace(self, radius: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
-        """The box of local positions where the weight can be > 0, for noise radii up to `radius`."""
-        return self.hull[0] - radius - self.width, self.hull[1] + radius + self.width
-
 
 @dataclasses.dataclass(frozen=True, eq=False)
 class RiskMethod:
@@ -94,22 +93,25 @@ class RiskMethod:
     - `windows`: `(start, stop)` step ranges, in order, covering `0..T`.
     - `obstacles`: for each window, one `(position, sqrt_cov) -> (lower, upper)` per
         obstacle, in the obstacle's local coordinates.
-    - `localisations`: one per obstacle.
+    - `localisations`: one per obstacle, blended into the functions' values, or
+        `None` where the functions localise themselves (momrisk's `TiledModel`s).
     - `certified`: whether `upper` is a guaranteed bound.
     """
 
     name: str
     windows: tuple[tuple[int, int], ...]
     obstacles: tuple[tuple[ObstacleRisk, ...], ...]
-    localisations: tuple[Localisation, ...]
+    localisations: tuple[Localisation, ...] | None
     certified: bool
 
     def _step(self, window: int) -> Callable[[Array, Array, Array], tuple[Array, Array]]:
         def step(position, sqrt_cov, references):
             pairs = []
-            for f, loc, ref in zip(self.obstacles[window], self.localisations, references):
+            locs = self.localisations or (None,) * len(self.obstacles[window])
+            for f, loc, ref in zip(self.obstacles[window], locs, references):
                 local = position - ref
-                pairs.append(loc.blend(local, sqrt_cov, *f(local, sqrt_cov)))
+                pair = f(local, sqrt_cov)
+                pairs.append(pair if loc is None else loc.blend(local, sqrt_cov, *pair))
             lower, upper = zip(*pairs)
             return jnp.stack(lower), jnp.stack(upper)
 
@@ -156,51 +158,59 @@ def localisations(scenario: Scenario, width: float) -> tuple[Localisation, ...]:
     return tuple(Localisation(o.hull, scenario.sigmas, width, tail) for o in scenario.obstacles)
 
 
-def _noise_radius(sigmas: float, lmax: np.ndarray) -> np.ndarray:
-    return sigmas * lmax.sum(axis=1)
-
-
 # ---------------------------------------------------------------------------------
 # momrisk: certified moment-SOS bounds.
 # ---------------------------------------------------------------------------------
 
 
 def momrisk_models(
-    scenario: Scenario, window: tuple[int, int], width: float = 0.3, method: str = "paper"
-) -> tuple[mr.RiskModel, ...]:
-    """One `RiskModel` per obstacle for the steps of `window`.
+    scenario: Scenario, window: tuple[int, int], *, local_support: bool = True, width=None
+) -> tuple[mr.TiledModel, ...]:
+    """One `TiledModel` per obstacle for the steps of `window`, over the whole map.
 
-    Its square-root-covariance bound is the largest $|L_t|$ of the window, and its
-    workspace the region where the obstacle's weight can be > 0. Both keep the box
-    small over which the polynomial is scaled into $[-1, 1]$, and that is what makes
-    the certificate tight: a quartic grows fast.
+    Its state box is the map (`Scenario.extent`) in the obstacle's local coordinates,
+    for the reference points of the window's steps, and its square-root-covariance
+    bound the largest $|L_t|$ of the window. The tiles (by default as wide as that
+    noise box) each have their own scaling, so the bound at a position does not
+    depend on how big the map is, and the tiles the obstacle cannot reach are exactly
+    0: the library does the localisation.
     """
-    lmax = sqrt_cov_bound(scenario.sqrt_covs()[window[0] : window[1]])
+    a, b = window
+    lmax = sqrt_cov_bound(scenario.sqrt_covs()[a:b])
     noise = mr.truncated_normal(0.0, 1.0, -scenario.sigmas, scenario.sigmas)
     models = []
-    for o, loc in zip(scenario.obstacles, localisations(scenario, width)):
-        problem = o.problem(noise, *loc.workspace(_noise_radius(scenario.sigmas, lmax)))
-        # The example blends in its own localisation (above), the same for every method;
-        # the model's local support would be a second blend of the same kind.
+    for j, o in enumerate(scenario.obstacles):
+        refs = scenario.references()[a:b, j]
+        low, high = scenario.extent[0] - refs.max(axis=0), scenario.extent[1] - refs.min(axis=0)
         models.append(
-            mr.RiskModel(
-                problem, scenario.degree, sqrt_cov_bound=lmax, gaussian_tail=True, local_support=False, method=method
+            mr.TiledModel(
+                o.problem(noise, low, high),
+                scenario.degree,
+                width=width,
+                sqrt_cov_bound=lmax,
+                gaussian_tail=True,
+                local_support=local_support,
             )
         )
     return tuple(models)
 
 
-def momrisk_method(scenario: Scenario, n_windows: int = 3, width: float = 0.3, method: str = "paper") -> RiskMethod:
-    """The certified chance constraint: `RiskModel.bounds(s, sqrt_cov=L)` per obstacle and window.
+def momrisk_method(
+    scenario: Scenario, n_windows: int = 3, *, local_support: bool = True, width=None, method: str = "paper"
+) -> RiskMethod:
+    """The certified chance constraint: `TiledModel.bounds(s - c(t), sqrt_cov=L_t)` per obstacle and window.
 
-    `method`: the models' certificates, `"paper"` (the library's default) or `"atlas"`.
+    `n_windows`: time windows, each with its own models (the noise grows 7-fold over
+    the horizon, and the tiles' width and certificates follow the window's largest
+    noise). `local_support`, `width`: passed to `TiledModel`. `method`: the
+    certificates; `TiledModel`'s tiles have the paper's only.
     """
+    if method != "paper":
+        raise ValueError(f"momrisk_method: TiledModel's tiles use the paper's certificates only, got method={method!r}")
     spans = windows(scenario.steps, n_windows)
-    models = [momrisk_models(scenario, span, width, method) for span in spans]
+    models = [momrisk_models(scenario, span, local_support=local_support, width=width) for span in spans]
     pair = lambda m: lambda p, L: (lambda b: (b.lower, b.upper))(m.bounds(p, L))
-    return RiskMethod(
-        "momrisk", spans, tuple(tuple(pair(m) for m in ms) for ms in models), localisations(scenario, width), True
-    )
+    return RiskMethod("momrisk", spans, tuple(tuple(pair(m) for m in ms) for ms in models), None, True)
 
 
 # ---------------------------------------------------------------------------------

@@ -198,6 +198,8 @@ class Scenario:
         certificates, and the Gaussian mass beyond is added to the bound.
     - `degree`: the certificates' degree.
     - `via`: waypoints of the risk-unaware warm start (start and goal excluded).
+    - `extent`: `(2, 2)` box `[lo, hi]` of the map (positions), the state box of the
+        certified models.
     """
 
     obstacles: tuple[Obstacle, ...]
@@ -213,6 +215,7 @@ class Scenario:
     sigmas: float
     degree: int
     via: np.ndarray
+    extent: np.ndarray
 
     @property
     def times(self) -> np.ndarray:
@@ -321,4 +324,5 @@ def make_scenario(steps: int = 40, degree: int = 20, *, delta: float = 0.05, sig
         sigmas=sigmas,
         degree=degree,
         via=np.array([[1.3, 1.8], [3.9, 2.0], [6.0, 1.5]]),
+        extent=np.array([[-1.0, -3.0], [11.0, 4.0]]),
     )
