@@ -15,8 +15,8 @@ obstacle for the chance constraints:
 - `sampled`: a sigmoid-smoothed sample average of the indicator over fixed draws
   (a scenario approach; not a bound).
 
-The two baselines share one *localisation* (momrisk does not use it). If the planned position is so far from an
-obstacle's hull that the $k\sigma$ box $s + L[-k, k]^2$ misses it, the robot can only
+The two baselines share one *localisation* (momrisk does not use it). If the
+planned position is so far from an obstacle's hull that the $k\sigma$ box $s + L[-k, k]^2$ misses it, the robot can only
 hit it when the noise leaves that box, so $P(\text{hit}) \le P(\xi \notin [-k, k]^2)$,
 the tail mass. Near the obstacle the method's own number is used, and in between a
 smooth weight $w \in [0, 1]$ blends the two: $w\,b + (1 - w)\,\text{tail}$ is a valid
@@ -164,7 +164,7 @@ def localisations(scenario: Scenario, width: float) -> tuple[Localisation, ...]:
 
 
 def momrisk_models(
-    scenario: Scenario, window: tuple[int, int], *, local_support: bool = True, width=None
+    scenario: Scenario, window: tuple[int, int], *, local_support: bool = False, width=None
 ) -> tuple[mr.TiledModel, ...]:
     """One `TiledModel` per obstacle for the steps of `window`, over the whole map.
 
@@ -173,7 +173,11 @@ def momrisk_models(
     bound the largest $|L_t|$ of the window. The tiles (by default as wide as that
     noise box) each have their own scaling, so the bound at a position does not
     depend on how big the map is, and the tiles the obstacle cannot reach are exactly
-    0: the library does the localisation.
+    0: the library does the localisation. Off the map the bounds are `(0, 1)` (the
+    model's `state_outside_workspace`).
+
+    `local_support` is off by default: with it, the Jacobians the planner compiles
+    (`jit(vmap(jacfwd))`) have NaNs in the library as of d8bc453 (see the README).
     """
     a, b = window
     lmax = sqrt_cov_bound(scenario.sqrt_covs()[a:b])
@@ -196,7 +200,7 @@ def momrisk_models(
 
 
 def momrisk_method(
-    scenario: Scenario, n_windows: int = 3, *, local_support: bool = True, width=None, method: str = "paper"
+    scenario: Scenario, n_windows: int = 1, *, local_support: bool = False, width=None, method: str = "paper"
 ) -> RiskMethod:
     """The certified chance constraint: `TiledModel.bounds(s - c(t), sqrt_cov=L_t)` per obstacle and window.
 
