@@ -38,7 +38,7 @@ class Config:
         it the Jacobians have NaNs under `jit(vmap(jacfwd))` in the library as of d8bc453).
     - `momrisk_start`: momrisk's SLSQP start, `"warm"` (the risk-unaware warm start,
         as the baselines) or `"cantelli"` (Cantelli's plan, a feasible point).
-    - `delta`: the total risk budget $\Delta$ (the per-step budget is 0.4 $\Delta$).
+    - `delta`: the total risk budget Δ (the per-step budget is 0.4 Δ).
     """
 
     steps: int = 40
