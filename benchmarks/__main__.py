@@ -40,11 +40,19 @@ MODES: dict[str, dict[str, list[str]]] = {
         "smoke": ["--degrees", "20", "--sos-degrees", "10"],
     },
     "bench_model": {
-        "quick": ["--degrees", "20,40", "--batches", "1,100", "--noise", "uniform,gaussian"],
+        "quick": ["--degrees", "20,40", "--batches", "1,1000"],
         "smoke": ["--degrees", "20", "--batches", "1", "--noise", "uniform", "--method", "paper"],
     },
     "bench_tightness": {
         "quick": ["--degree", "20", "--quick"],
+    },
+    "bench_workspace": {
+        "quick": ["--degree", "20", "--quick", "--noise", "uniform,belief"],
+        "smoke": ["--degree", "6", "--quick", "--noise", "belief"],
+    },
+    "bench_coupled": {
+        "quick": ["--degrees", "48", "--batches", "1,100"],
+        "smoke": ["--degrees", "6", "--batches", "1", "--mc-samples", "10000", "--check-samples", "10000", "--old-max-degree", "0"],
     },
     "bench_multivariate": {
         "quick": ["--example1", "4,6,8", "--example2", "6"],
