@@ -72,6 +72,7 @@ from ._support import (
     local_support as local_support,
     support_weights as support_weights,
 )
+from ._local import LocalModel as LocalModel
 from ._tiles import MAX_TILES as MAX_TILES, TiledModel as TiledModel, tile_width as tile_width
 from ._trajectory import per_step_bounds as per_step_bounds
 

@@ -326,25 +326,38 @@ def _center_halfwidth(low, high):
     return c, jnp.maximum(0.5 * (high - low), 1e-12 * (1.0 + jnp.abs(c)))
 
 
-def _convolve(parts: Sequence[Part], degree: int, shifts, loadings, acc=None, compress_last: bool = False):
+def _convolve(
+    parts: Sequence[Part], degree: int, shifts, loadings, acc=None, compress_last: bool = False, own: bool = False
+):
     """The measure of `acc` plus the sum of the parts' values, as `(values, weights, low, high)`.
 
     Convolved one part at a time; a part, and the running sum before the next part
     (and after the last with `compress_last`), is compressed onto d + 1 Lobatto
     points whenever it has more, which keeps the moments up to order d exact.
+    With `own`, each part's range is that of its own points at these shifts (no
+    gradient: the compressed moments do not depend on it), not the one planned
+    for the whole workspace: then every Lobatto point lies within the range of
+    the values, which keeps the moments stable in a scaling as narrow as that range.
     """
     d = degree
     for i, p in enumerate(parts):
-        if p.size > d + 1:
+        if own:
+            vals, w = p.points(shifts, loadings)
+            low, high = jax.lax.stop_gradient(jnp.min(vals)), jax.lax.stop_gradient(jnp.max(vals))
+            if vals.size > d + 1:
+                vals, w = _lobatto(lambda c, h, v=vals, u=w: _weighted_moments((v - c) / h, u, d), low, high, d)
+        elif p.size > d + 1:
             vals, w = _lobatto(lambda c, h, p=p: p.moments(shifts, loadings, c, h, d), p.low, p.high, d)
+            low, high = p.low, p.high
         else:
             vals, w = p.points(shifts, loadings)
+            low, high = p.low, p.high
         if acc is None:
-            acc = (vals, w, p.low, p.high)
+            acc = (vals, w, low, high)
         else:
             vals = (acc[0][:, None] + vals[None, :]).ravel()
             w = (acc[1][:, None] * w[None, :]).ravel()
-            acc = (vals, w, acc[2] + p.low, acc[3] + p.high)
+            acc = (vals, w, acc[2] + low, acc[3] + high)
         if (i < len(parts) - 1 or compress_last) and acc[0].size > d + 1:
             vals, w, low, high = acc
             acc = (*_lobatto(lambda c, h: _weighted_moments((vals - c) / h, w, d), low, high, d), low, high)
@@ -427,6 +440,40 @@ class MomentPlan(eqx.Module):
         acc = None if self.fixed is None else (*self.fixed, *self.fixed_range)
         vals, w, _, _ = _convolve(self.parts, d, shifts, loadings, acc)
         return _weighted_moments((vals + self.constant - center) / halfwidth, w, d)
+
+    def local_moments(
+        self,
+        low: Float[Array, ""],
+        high: Float[Array, ""],
+        shifts: Mapping[str, Array] | None = None,
+        loadings: Mapping[str, Array] | None = None,
+    ) -> tuple[Float[Array, " degree+1"], Float[Array, ""], Float[Array, ""]]:
+        r"""`(m, c, h)`: $m_k = E[T_k((P - c)/h)]$ with $z$ scaled over a state's own range.
+
+        $[c - h, c + h]$ is the least interval holding `[low, high]` (an enclosure
+        of $P$ at these shifts, e.g. `LocalSupport`) and every quadrature point, so
+        $|z| \le 1$ wherever $P$ can be. Unlike `moments` with a narrow scaling, no
+        Lobatto compression here has points outside the values' own range (see
+        `_convolve`): the moments stay exact and stable for any width of $[c - h, c + h]$.
+
+        **Arguments:** `low`, `high`: the enclosure; `shifts`, `loadings`: as for `moments`.
+
+        **Returns:** the moments `(d + 1,)`, and $c$, $h$.
+        """
+        check_x64()
+        shifts = {} if shifts is None else shifts
+        loadings = {} if loadings is None else loadings
+        self._check_moving(shifts, loadings)
+        d = self.degree
+        if self.fixed is None and not self.parts:
+            vals, w = jnp.zeros(1), jnp.ones(1)
+        else:
+            acc = None if self.fixed is None else (*self.fixed, *self.fixed_range)
+            vals, w, _, _ = _convolve(self.parts, d, shifts, loadings, acc, own=True)
+        vals = vals + self.constant
+        pts = jax.lax.stop_gradient(vals)
+        c, h = _center_halfwidth(jnp.minimum(low, jnp.min(pts)), jnp.maximum(high, jnp.max(pts)))
+        return _weighted_moments((vals - c) / h, w, d), c, h
 
     def _groups(self) -> list[tuple[Part, ...]]:
         # The bilinear form couples two groups; more moving parts are dealt out

@@ -1,0 +1,374 @@
+r"""A state-adaptive scaling: $z$ scaled over each state's own range of $P$, with certificates for a grid of intervals.
+
+At a state $s$ the polynomial only takes values in the enclosure
+$[\underline P(s), \overline P(s)]$ of `LocalSupport` (the state's own box: $s$ plus the
+noise's support, or $s + L[-k, k]^n$ for a belief). `LocalModel` scales $z$ over that
+interval, $z = (P - c(s))/h(s)$, instead of over the range $P$ takes on the whole
+workspace. So the law of $z$ at $s$ fills $[-1, 1]$ whatever the size of the
+workspace, and $K$ becomes $K(s) = [a(s), b(s)]$, $a = (l - c)/h$, $b = (u - c)/h$.
+
+**Validity.** A certificate $p$ ($p \ge 1$ on $J$, $p \ge 0$ on $[-1, 1]$) of any
+interval $J \supseteq K(s) \cap [-1, 1]$ gives $P(z \in K(s)) \le E[p(z)]$; the
+complement certificate $\bar p$ of any $J \subseteq K(s)$ gives
+$P(z \in K(s)) \ge 1 - E[\bar p(z)]$. The model keeps certificates for the intervals
+$J_{ij} = [g_i, g_j]$ of a fixed grid $g$ of $[-1, 1]$ (Chebyshev–Lobatto points: dense
+near $\pm 1$, where $K(s)$ ends when the risk is small). For the upper bound each end
+of $K(s)$ is rounded outward to the grid, for the lower bound inward, and the bound
+is a convex combination of those of the nearest and the next grid point, with $C^2$
+weights (`_pick_up`): every term is valid, so the bound is, and it is continuous in
+$s$. A grid interval no sample state reached keeps the trivial certificates (upper 1,
+lower 0): valid too.
+
+**Fitted certificates** (`method="fitted"`, the default). Each grid interval has the
+paper's certificate and one fitted (`get_certificate(reference=...)`) to the laws of
+$z$ at the model's sample states (a grid over the workspace; for a belief at
+`_BELIEF_FRACTIONS` of $\bar L$) whose bounds use it, each law weighted by one over
+the paper's bound there, so states at risk $10^{-5}$ count as much as states at
+$10^{-1}$. The bound is the least (for the lower bound, the greatest) of the two.
+
+**Moments.** $E[T_k(z)]$ in the local scaling are computed at the Gauss nodes
+(`MomentPlan.local_moments`): exact, and stable however narrow $[c - h, c + h]$ is.
+Where $K$ misses (or covers) the enclosure the bounds are exactly 0 (or 1), as for
+`RiskModel`'s local support.
+"""
+
+from __future__ import annotations
+
+import functools
+import math
+
+import equinox as eqx
+import jax
+import jax.numpy as jnp
+import numpy as np
+from jaxtyping import Array, ArrayLike, Float
+
+from ._cache import CertificateCache, Solver, get_certificate
+from ._errors import MomriskError
+from ._model import (
+    Bounds,
+    _Bounded,
+    _finish,
+    _inputs,
+    _rounding_margin,
+    bound_loadings,
+    state_supports,
+    support_intervals,
+)
+from ._moments import MomentPlan, check_x64, plan_moments
+from ._problem import Problem
+from ._reduce import least
+from ._scaling import scale
+from ._support import BLEND, LocalSupport, _smootherstep
+from ._validation import check_degree
+
+METHODS = ("fitted", "paper")
+# Intervals of the default grid (G + 1 Chebyshev-Lobatto points of [-1, 1]).
+GRID = 16
+# Sample states for the fitted laws: spaced this fraction of the state's own box's
+# half-width along each axis, at most this many (coarsened by whole factors).
+_SPACING = 0.25
+_MAX_SAMPLES = 1 << 18
+_BELIEF_FRACTIONS = (0.25, 0.5, 1.0)
+# Below this the paper's bound at a sample state no longer raises that state's weight.
+_FLOOR = 1e-8
+# Grid steps around each interval the samples reach whose certificates are solved too.
+_NEIGHBOURS = 3
+
+
+def _pick_up(x: Array, g: Array) -> tuple[Array, Array, Array]:
+    r"""Grid points $\ge x$: `(tight, loose, w)`, the least such index, the next one, and the weight of the least.
+
+    $w = S((g_j - x) / (g_j - g_{j-1}))$: 1 as $x$ falls to the grid point below
+    (where $g_j$ is the least point $\ge x$ and the next interval's weight takes
+    over), 0 at $x = g_j$, where all weight is on $g_{j+1}$; so a blend of valid
+    choices that is $C^2$ in $x$. Below $g_0$ the same with the spacing of $g_0, g_1$.
+    """
+    n = g.shape[0] - 1
+    j = jnp.clip(jnp.searchsorted(g, jax.lax.stop_gradient(x), side="left"), 0, n)
+    step = jnp.where(j > 0, g[j] - g[jnp.maximum(j - 1, 0)], g[1] - g[0])
+    return j, jnp.minimum(j + 1, n), _smootherstep((g[j] - x) / step)
+
+
+def _pick_down(x: Array, g: Array) -> tuple[Array, Array, Array]:
+    """Grid points $\\le x$: `_pick_up` mirrored."""
+    n = g.shape[0] - 1
+    j, loose, w = _pick_up(-x, -g[::-1])
+    return n - j, n - loose, w
+
+
+def _combinations(left, right) -> tuple[Array, Array, Array]:
+    # The 4 grid intervals (left end x right end) and their product weights.
+    (ti, li, wi), (tj, lj, wj) = left, right
+    rows = jnp.stack([ti, ti, li, li])
+    cols = jnp.stack([tj, lj, tj, lj])
+    weights = jnp.stack([wi * wj, wi * (1.0 - wj), (1.0 - wi) * wj, (1.0 - wi) * (1.0 - wj)])
+    return rows, cols, weights
+
+
+def _grid_intervals(a: Array, b: Array, g: Array):
+    """`(outer, inner)`: the grid intervals, and weights, around and inside $K(s) = [a, b]$."""
+    outer = _combinations(_pick_down(jnp.clip(a, -1.0, 1.0), g), _pick_up(jnp.clip(b, -1.0, 1.0), g))
+    inner = _combinations(_pick_up(a, g), _pick_down(b, g))
+    return outer, inner
+
+
+def _local_law(moments: MomentPlan, support: LocalSupport, interval, mixing, names, s, L):
+    # The local scaling at one state: moments of z, and K(s) = [a, b].
+    lo, hi = support(s, L)
+    shifts = dict(zip(names, s))
+    loadings = {} if mixing is None else {v: L[i, np.asarray(mixing[i], dtype=int)] for i, v in enumerate(names)}
+    m, c, h = moments.local_moments(lo, hi, shifts, loadings)
+    return m, (interval[0] - c) / h, (interval[1] - c) / h
+
+
+@functools.partial(jax.jit, static_argnames=("mixing", "names"))
+def _sample_laws(moments, support, interval, mixing, names, states, L, g):
+    def one(s):
+        m, a, b = _local_law(moments, support, interval, mixing, names, s, L)
+        return m, a, b, _grid_intervals(a, b, g)
+
+    # In slices: a belief's rule over several variables is large, times thousands of states.
+    return jax.lax.map(one, states, batch_size=64)
+
+
+@jax.jit
+def _sample_supports(support, states, L):
+    return jax.vmap(lambda s: support(s, L))(states)
+
+
+def _fill(inside: np.ndarray, outside: np.ndarray, solved: set, g: np.ndarray) -> None:
+    r"""Give each grid interval no sample reached the certificates of its nearest solved neighbour that stays valid.
+
+    For the upper bound any solved interval holding $[g_i, g_j]$ will do (the
+    shortest is taken; none: $[-1, 1]$, upper 1), for the lower bound any solved
+    one inside it (the longest; none: lower 0). In place.
+    """
+    n = len(g) - 1
+    length = lambda ik: g[ik[1]] - g[ik[0]]
+    sup = {}
+    for i in range(n + 1):
+        for k in range(n, i, -1):
+            if (i, k) in solved or (i, k) == (0, n):
+                sup[i, k] = (i, k)
+                continue
+            options = [sup[c] for c in ((i - 1, k), (i, k + 1)) if c in sup]
+            sup[i, k] = min(options, key=length) if options else (0, n)
+            inside[i, k] = inside[sup[i, k]]
+    sub = {}
+    for i in range(n, -1, -1):
+        for k in range(i + 1, n + 1):
+            if (i, k) in solved or (i, k) == (0, n):
+                sub[i, k] = (i, k)
+                continue
+            options = [sub[c] for c in ((i + 1, k), (i, k - 1)) if sub.get(c) is not None]
+            sub[i, k] = max(options, key=length) if options else None
+            if sub[i, k] is not None:
+                outside[i, k] = outside[sub[i, k]]
+
+
+class LocalModel(_Bounded):
+    r"""Certified bounds with $z$ scaled over each state's own range of $P$ (see the module docs).
+
+    The bounds at a state do not depend on the size of the workspace (only on the
+    state's own box), and they are exactly 0 where $K$ cannot be reached. Same
+    interface as `RiskModel`: `bounds`, `upper`, `lower`, `batch_bounds`, under
+    `jit`, `vmap` and `grad` (differentiable almost everywhere: the enclosure is a
+    min and a max of Bernstein coefficients, the certificates' choice a least over two).
+    """
+
+    degree: int = eqx.field(static=True)
+    state_variables: tuple[str, ...] = eqx.field(static=True)
+    mixing: tuple[tuple[int, ...], ...] | None = eqx.field(static=True)
+    constant: float | None = eqx.field(static=True)
+    workspace_low: Float[Array, " n"]
+    workspace_high: Float[Array, " n"]
+    sqrt_cov_bound: Float[Array, "n n"] | None
+    tail_mass: Float[Array, ""]
+    moments: MomentPlan | None
+    support: LocalSupport | None
+    interval: Float[Array, " 2"] | None
+    grid: Float[Array, " G+1"] | None
+    inside: Float[Array, "G+1 G+1 M d+1"] | None
+    outside: Float[Array, "G+1 G+1 M d+1"] | None
+    margin_inside: Float[Array, "G+1 G+1 M"] | None
+    margin_outside: Float[Array, "G+1 G+1 M"] | None
+    supports: tuple[LocalSupport, ...] | None
+    intervals: Float[Array, "1 2"] | None
+
+    def __init__(
+        self,
+        problem: Problem,
+        degree: int | None = None,
+        *,
+        grid: int = GRID,
+        method: str = "fitted",
+        cache: CertificateCache | None | bool = None,
+        solve: bool | Solver = True,
+        sqrt_cov_bound: ArrayLike | None = None,
+        gaussian_tail: bool = False,
+    ):
+        r"""**Arguments:**
+
+        - `problem`: a `Problem` with a `[state]` table and one constraint that the
+          workspace does not decide (for several, one model each and `union_bounds`,
+          or `RiskModel`).
+        - `degree`: the certificates' degree $d$; defaults to `problem.degree`.
+        - `grid`: $G$, the intervals of the grid of $[-1, 1]$ the certificates are
+          solved for; finer is tighter (by at most one grid step at each end of
+          $K(s)$) and solves more certificates, once, then cached.
+        - `method`: `"fitted"` (default) or `"paper"`, see the module docs.
+        - `cache`, `solve`, `sqrt_cov_bound`, `gaussian_tail`: as for `RiskModel`.
+        """
+        check_x64()
+        if not isinstance(problem, Problem):
+            raise MomriskError(f"problem must be a Problem, got {type(problem).__name__}")
+        if problem.state is None:
+            raise MomriskError("LocalModel: the problem has no [state] table; use RiskModel")
+        degree = problem.degree if degree is None else degree
+        if degree is None:
+            raise MomriskError("degree: not given; set `degree` in the problem file or pass degree=")
+        d = check_degree(degree)
+        if method not in METHODS:
+            raise MomriskError(f"method must be one of {', '.join(map(repr, METHODS))}, got {method!r}")
+        if isinstance(grid, bool) or not isinstance(grid, (int, np.integer)) or grid < 2:
+            raise MomriskError(f"grid must be an integer >= 2 (intervals of [-1, 1]), got {grid!r}")
+        sc = scale(problem, sqrt_cov_bound=sqrt_cov_bound, gaussian_tail=gaussian_tail)
+        if len(sc.active) > 1:
+            raise MomriskError(
+                f"LocalModel: {len(sc.active)} constraints need certificates here; it takes one. Build one "
+                "LocalModel per constraint (their least upper bound is one for all), or use RiskModel"
+            )
+        f64 = lambda x: jnp.asarray(x, dtype=jnp.float64)
+        names = sc.state_variables
+        lmax = sc.sqrt_cov_bound
+        self.degree = d
+        self.state_variables = names
+        self.mixing = None if lmax is None else tuple(tuple(np.flatnonzero(row > 0).tolist()) for row in lmax)
+        self.constant = 0.0 if sc.zero else (1.0 if not sc.active else None)
+        self.workspace_low, self.workspace_high = f64(sc.workspace[0]), f64(sc.workspace[1])
+        self.sqrt_cov_bound = None if lmax is None else f64(lmax)
+        self.tail_mass = f64(sc.tail_mass)
+        self.moments = self.support = self.interval = self.grid = None
+        self.inside = self.outside = self.margin_inside = self.margin_outside = None
+        self.supports = self.intervals = None
+        if self.constant is not None:
+            return
+        (j,) = sc.active
+        con = problem.constraints[j]
+        # Moving by name only: shift ranges would be static fields.
+        self.moments = plan_moments(con.polynomial, problem.variables, d, sc.box, sc.mixing, names)
+        self.supports = state_supports(sc)
+        self.intervals = support_intervals(sc)
+        self.support = self.supports[0]
+        self.interval = f64([con.lower, con.upper])
+        g = -np.cos(np.pi * np.arange(grid + 1) / grid)
+        g[0], g[-1] = -1.0, 1.0
+        self.grid = f64(g)
+
+        groups, pairs = self._samples(sc)
+        e0 = np.eye(d + 1)[0]
+        # The paper's, then (fitted) one per group of sample laws (a fraction of L's bound).
+        members = 1 + len(groups) if method == "fitted" else 1
+        inside = np.tile(e0, (grid + 1, grid + 1, members, 1))
+        outside = np.tile(e0, (grid + 1, grid + 1, members, 1))
+        # [-1, 1] itself: K covers everything z can be, upper = lower = 1.
+        outside[0, grid] = 0.0
+        solved = sorted({(i, k) for i, k in pairs if i < k and (i, k) != (0, grid)})
+        paper = {ik: get_certificate(g[ik[0]], g[ik[1]], d, cache=cache, solve=solve) for ik in solved}
+        for ik, cert in paper.items():
+            inside[ik][:] = cert.inside
+            outside[ik][:] = cert.outside
+        for member, (m, (ui, uj, uw), (li, lj, lw)) in enumerate(groups if members > 1 else (), start=1):
+            # The paper's bounds at the samples weigh their laws (relative fit).
+            upper = np.einsum("sk,sk->s", uw, np.einsum("skd,sd->sk", inside[ui, uj, 0], m))
+            weight = 1.0 / np.maximum(upper, _FLOOR)
+            mixture = {}
+            for rows, cols, ws in ((ui, uj, uw), (li, lj, lw)):
+                for c in range(4):
+                    for s in np.flatnonzero(ws[:, c] > 0):
+                        ik = (int(rows[s, c]), int(cols[s, c]))
+                        if ik in paper:
+                            acc = mixture.setdefault(ik, [np.zeros(d + 1), 0.0])
+                            acc[0] += weight[s] * m[s]
+                            acc[1] += weight[s]
+            for ik, (total, wsum) in mixture.items():
+                cert = get_certificate(g[ik[0]], g[ik[1]], d, cache=cache, solve=solve, reference=total / wsum)
+                inside[ik][member] = cert.inside
+                outside[ik][member] = cert.outside
+        _fill(inside, outside, set(paper), g)
+        margin = lambda c: _rounding_margin(float(np.abs(c).sum()), d)
+        self.inside, self.outside = f64(inside), f64(outside)
+        self.margin_inside = f64(np.apply_along_axis(margin, -1, inside))
+        self.margin_outside = f64(np.apply_along_axis(margin, -1, outside))
+
+    def _samples(self, sc):
+        """The laws of z at the sample states and the grid intervals their bounds use, in numpy."""
+        names = self.state_variables
+        n = len(names)
+        lo, hi = sc.workspace
+        from ._tiles import _noise_half_widths
+
+        step = _SPACING * np.where(_noise_half_widths(sc) > 0, _noise_half_widths(sc), 0.5 * (hi - lo))
+        fractions = (None,) if sc.sqrt_cov_bound is None else _BELIEF_FRACTIONS
+        while True:
+            counts = [max(2, int(math.ceil((h - l) / w)) + 1) for l, h, w in zip(lo, hi, step)]
+            if math.prod(counts) * len(fractions) <= _MAX_SAMPLES:
+                break
+            step = 2.0 * step
+        axes = [np.linspace(l, h, k) for l, h, k in zip(lo, hi, counts)]
+        states = np.stack(np.meshgrid(*axes, indexing="ij"), axis=-1).reshape(-1, n)
+        out, pairs = [], set()
+        edge = 1.0 + 2.0 * BLEND
+        for f in fractions:
+            L = None if f is None else jnp.asarray(f * np.asarray(sc.sqrt_cov_bound))
+            # Only states where K meets the range (or misses it by less than the blend
+            # to 0 takes, see `support_weights`) and does not cover it need certificates:
+            # found from the enclosure alone (cheap), before any moments.
+            lo_, hi_ = map(np.asarray, _sample_supports(self.support, jnp.asarray(states), L))
+            c, h = 0.5 * (lo_ + hi_), np.maximum(0.5 * (hi_ - lo_), 1e-300)
+            a, b = (float(self.interval[0]) - c) / h, (float(self.interval[1]) - c) / h
+            near = states[(a < edge) & (b > -edge) & ~((a <= -1.0) & (b >= 1.0))]
+            if not len(near):
+                continue
+            # Padded to a power of two: few sizes, few compilations.
+            size = 1 << int(math.ceil(math.log2(len(near))))
+            padded = np.concatenate([near, np.repeat(near[:1], size - len(near), axis=0)])
+            m, a, b, (outer, inner) = jax.tree_util.tree_map(
+                lambda x: np.asarray(x)[: len(near)],
+                _sample_laws(self.moments, self.support, self.interval, self.mixing, names, jnp.asarray(padded), L, self.grid),
+            )
+            keep = (a < edge) & (b > -edge) & ~((a <= -1.0) & (b >= 1.0))
+            out.append((m[keep], *(tuple(x[keep] for x in part) for part in (outer, inner))))
+            for rows, cols, ws in (outer, inner):
+                for c in range(4):
+                    use = keep & (ws[:, c] > 0)
+                    pairs |= set(zip(rows[use, c].tolist(), cols[use, c].tolist()))
+        # States between the samples move K(s)'s ends continuously: the reached
+        # intervals' neighbours, and the way out where K leaves the range (an end at
+        # -1 or 1 while the other crosses the whole grid), are solved too.
+        grid = len(self.grid) - 1
+        r = _NEIGHBOURS
+        near = {(i + di, k + dk) for i, k in pairs for di in range(-r, r + 1) for dk in range(-r, r + 1)}
+        near |= {(i, k2) for i, k in near if i <= r for k2 in range(i + 1, k)}
+        near |= {(i2, k) for i, k in near if k >= grid - r for i2 in range(i + 1, k)}
+        pairs = {(i, k) for i, k in near if 0 <= i < k <= grid}
+        return out, pairs
+
+    def _bounds(self, state, sqrt_cov, throw: bool, side: str | None) -> Bounds:
+        check_x64()
+        s, L, _, _, result = _inputs(self, state, sqrt_cov)
+        if self.constant is not None:
+            v = jnp.asarray(self.constant, dtype=jnp.float64)
+            return _finish(self, s, L, v, v, result, throw)
+        m, a, b = _local_law(self.moments, self.support, self.interval, self.mixing, self.state_variables, s, L)
+        (ui, uj, uw), (li, lj, lw) = _grid_intervals(a, b, self.grid)
+        upper = lower = None
+        if side != "lower":
+            # Every member of every grid interval around K(s) is valid: the least, blended.
+            upper = uw @ least(self.inside[ui, uj] @ m + self.margin_inside[ui, uj])
+        if side != "upper":
+            lower = lw @ (1.0 - least(self.outside[li, lj] @ m + self.margin_outside[li, lj]))
+        lower = jnp.zeros(()) if lower is None else lower
+        upper = jnp.ones(()) if upper is None else upper
+        return _finish(self, s, L, lower, upper, result, throw)

@@ -1,0 +1,206 @@
+"""LocalModel: z scaled over each state's own range of P, certificates for a grid of intervals.
+
+References: the disk obstacle's risk by 1-D quadratures of CDF differences (uniform
+noise) and the noncentral chi-square CDF (Gaussian belief), from
+`benchmarks/bench_tightness.py`, which does not use the library; the moments in the
+local scaling by numpy over the full tensor rule; central finite differences for
+gradients.
+"""
+
+import dataclasses
+import sys
+from pathlib import Path
+
+import jax
+import jax.numpy as jnp
+import numpy as np
+import pytest
+from hypothesis import HealthCheck, given, settings
+from hypothesis import strategies as st
+
+import momrisk_jax as mr
+
+sys.path.insert(0, str(Path(__file__).resolve().parents[1] / "benchmarks"))
+from bench_tightness import SIGMA, disk_problem, truth  # noqa: E402
+
+D, GRID = 12, 16
+EPS = np.finfo(np.float64).eps
+# Quadrature truths are good to about 1e-9; the bounds are compared with this slack.
+TOL = 1e-8
+L0 = np.diag([SIGMA, SIGMA])
+STATES = np.array([[0.0, 0.05], [0.2, 0.1], [0.3, 0.05], [0.33, -0.12], [0.42, 0.0], [0.45, 0.2], [0.7, -0.6]])
+
+
+def within(problem, half):
+    return dataclasses.replace(problem, state=mr.StateSpec(("x1", "x2"), -half * np.ones(2), half * np.ones(2)))
+
+
+@pytest.fixture(scope="module")
+def uniform():
+    return disk_problem("uniform")[0]
+
+
+@pytest.fixture(scope="module")
+def local(uniform):
+    return mr.LocalModel(within(uniform, 1.0), D, grid=GRID)
+
+
+@pytest.fixture(scope="module")
+def belief():
+    problem, kwargs = disk_problem("belief")
+    return mr.LocalModel(within(problem, 1.0), D, grid=GRID, **kwargs)
+
+
+@pytest.fixture(scope="module")
+def fns():
+    # One compilation per model structure: the model is an argument.
+    return jax.jit(lambda m, s: m.bounds(s)), jax.jit(lambda m, s, l: m.bounds(s, l))
+
+
+def pair(b):
+    return np.array([float(b.lower), float(b.upper)])
+
+
+@pytest.mark.parametrize("kind,scale", [("uniform", None), ("belief", 1.0), ("belief", 0.4)])
+def test_bounds_bracket_the_quadrature_truth(kind, scale, local, belief, fns):
+    # A belief with L below its bound: the model scales over that state's own, smaller box.
+    rng = np.random.default_rng(3)
+    states = np.concatenate([STATES, rng.uniform(-0.5, 0.5, size=(5, 2))])
+    for s in states:
+        if kind == "uniform":
+            t, b = truth("uniform", s), fns[0](local, jnp.asarray(s))
+        else:
+            L = scale * L0
+            d2, sig = float(s @ s), scale * SIGMA
+            import scipy.integrate
+            import scipy.stats
+
+            t = scipy.integrate.quad(lambda r: scipy.stats.ncx2.cdf(r * r / sig**2, 2, d2 / sig**2), 0.25, 0.35,
+                                     epsabs=0, epsrel=1e-10)[0] / 0.1
+            b = fns[1](belief, jnp.asarray(s), jnp.asarray(L))
+        assert int(b.result._value) == int(mr.RESULTS.successful._value)
+        lo, up = pair(b)
+        assert lo - TOL <= t <= up + TOL, (kind, s, lo, t, up)
+
+
+def test_local_moments_are_exact_in_a_narrow_scaling():
+    # The belief's moments in the scaling of one state's own range, against numpy over
+    # the full tensor rule (no compression), at a degree where a workspace-wide
+    # compression would be useless: the local range is ~1/8 of the workspace's.
+    problem, kwargs = disk_problem("belief")
+    sc = mr.scale(problem, **kwargs)
+    d = 30
+    plan = mr.plan_moments(problem.constraints[0].polynomial, problem.variables, d, sc.box, sc.mixing, ("x1", "x2"))
+    s, L = np.array([0.45, 0.1]), 0.7 * L0
+    shifts = {"x1": jnp.asarray(s[0]), "x2": jnp.asarray(s[1])}
+    loadings = {v: jnp.asarray(L[i, [i]]) for i, v in enumerate(("x1", "x2"))}
+    lo, hi = -0.03, 0.35  # an enclosure of |s + L xi|^2 - r^2 for xi in [-5, 5]^2 (checked below)
+    m, c, h = plan.local_moments(jnp.asarray(lo), jnp.asarray(hi), shifts, loadings)
+    # numpy: the tensor rule of (xi1, xi2, r), each exact for degree 2d, no compression.
+    xi = mr.truncated_normal(0.0, 1.0, -5.0, 5.0)
+    from momrisk_jax._moments import rule_for
+
+    (n1, w1), (nr, wr) = rule_for(xi, 2 * d, "xi"), rule_for(mr.uniform(0.25, 0.35), 2 * d, "r")
+    x1 = s[0] + L[0, 0] * n1[:, None, None]
+    x2 = s[1] + L[1, 1] * n1[None, :, None]
+    p = (x1**2 + x2**2 - nr[None, None, :] ** 2).ravel()
+    w = (w1[:, None, None] * w1[None, :, None] * wr[None, None, :]).ravel()
+    assert lo <= p.min() and p.max() <= hi
+    z = (p - float(c)) / float(h)
+    expected = np.polynomial.chebyshev.chebvander(z, d).T @ w
+    assert float(h) < 0.2 * float(sc.scalings[0].halfwidth)
+    np.testing.assert_allclose(np.asarray(m), expected, rtol=0, atol=1e3 * EPS)
+
+
+def test_far_from_the_obstacle_the_bound_is_exact(local, belief, fns):
+    s = jnp.asarray([0.8, -0.7])
+    assert pair(fns[0](local, s)).tolist() == [0.0, 0.0]
+    lo, up = pair(fns[1](belief, s, jnp.asarray(L0)))
+    assert lo == 0.0 and up == pytest.approx(float(belief.tail_mass), rel=1e-12)
+
+
+def test_the_workspace_size_does_not_change_the_bounds(uniform, fns):
+    # With the paper's certificates the bound at a state depends on that state's own
+    # box only; a RiskModel's loosens as the workspace grows.
+    small, large = (mr.LocalModel(within(uniform, h), D, grid=GRID, method="paper") for h in (1.0, 3.0))
+    for s in STATES[1:6]:
+        np.testing.assert_allclose(pair(fns[0](large, s)), pair(fns[0](small, s)), rtol=0, atol=1e-13)
+    s = jnp.asarray([0.42, 0.0])
+    plain = [float(mr.RiskModel(within(uniform, h), D).upper(s)) for h in (1.0, 3.0)]
+    assert float(fns[0](small, s).upper) < plain[0] < plain[1]
+
+
+def test_fitted_is_never_looser_than_paper_and_tighter_at_low_risk(uniform, local, fns):
+    paper = mr.LocalModel(within(uniform, 1.0), D, grid=GRID, method="paper")
+    rng = np.random.default_rng(5)
+    for s in np.concatenate([STATES, rng.uniform(-0.6, 0.6, size=(16, 2))]):
+        assert float(fns[0](local, s).upper) <= float(fns[0](paper, s).upper) + 1e-15
+        assert float(fns[0](local, s).lower) >= float(fns[0](paper, s).lower) - 1e-15
+    s = np.array([0.435, 0.0])
+    t = truth("uniform", s)
+    assert 1e-6 < t < 1e-2
+    plain = float(mr.RiskModel(within(uniform, 1.0), D).upper(jnp.asarray(s)))
+    assert t <= float(fns[0](local, s).upper) <= plain / 2
+
+
+def test_jit_vmap_and_batches_agree_with_eager(local):
+    states = jnp.asarray(STATES)
+    eager = np.array([pair(local.bounds(s)) for s in states])
+    mapped = jax.jit(jax.vmap(lambda m, s: m.bounds(s), in_axes=(None, 0)))(local, states)
+    batched = local.batch_bounds(states, chunk_size=3)
+    np.testing.assert_allclose(np.stack([mapped.lower, mapped.upper], 1), eager, rtol=0, atol=1e-14)
+    np.testing.assert_allclose(np.stack([batched.lower, batched.upper], 1), eager, rtol=0, atol=1e-14)
+    alone = np.array([[float(local.lower(s)), float(local.upper(s))] for s in states])
+    np.testing.assert_allclose(alone, eager, rtol=0, atol=1e-14)
+
+
+@pytest.mark.parametrize("s", [[0.42, 0.03], [0.29, 0.16], [0.36, -0.05]])
+def test_gradients_match_central_differences(local, belief, s):
+    s = np.asarray(s)
+    # A belief's moments are compressed over the range of their own nodes, which moves
+    # by whole nodes: rounding noise of ~1e-12 in the bound, so a step 100x larger.
+    f = jax.jit(lambda x: local.upper(x))
+    b = jax.jit(lambda x: belief.upper(x, jnp.asarray(0.8 * L0)))
+    for fn, h, tol in ((f, np.sqrt(EPS), 1e-6), (b, 100 * np.sqrt(EPS), 1e-4)):
+        grad = np.asarray(jax.grad(fn)(jnp.asarray(s)))
+        fd = [(float(fn(s + h * e)) - float(fn(s - h * e))) / (2 * h) for e in np.eye(2)]
+        np.testing.assert_allclose(grad, fd, rtol=tol, atol=tol)
+    # and in the square-root covariance
+    h = 100 * np.sqrt(EPS)
+    g = jax.jit(lambda L: belief.upper(jnp.asarray(s), L))
+    dL = np.asarray(jax.grad(g)(jnp.asarray(0.8 * L0)))
+    fd = (float(g(jnp.asarray(0.8 * L0 + h * np.diag([1.0, 0])))) - float(g(jnp.asarray(0.8 * L0 - h * np.diag([1.0, 0]))))) / (2 * h)
+    np.testing.assert_allclose(dL[0, 0], fd, rtol=1e-4, atol=1e-4)
+
+
+def test_bad_arguments_are_named(uniform):
+    p = within(uniform, 1.0)
+    with pytest.raises(mr.MomriskError, match=r"no \[state\] table"):
+        mr.LocalModel(dataclasses.replace(uniform, state=None), D)
+    with pytest.raises(mr.MomriskError, match="method must be one of 'fitted', 'paper'"):
+        mr.LocalModel(p, D, method="atlas")
+    with pytest.raises(mr.MomriskError, match="grid must be an integer >= 2"):
+        mr.LocalModel(p, D, grid=1)
+    two = dataclasses.replace(p, constraints=p.constraints * 2)
+    with pytest.raises(mr.MomriskError, match="it takes one"):
+        mr.LocalModel(two, D)
+    with pytest.raises(mr.MomriskError, match="state must have shape"):
+        mr.LocalModel(p, 4, grid=4, method="paper").bounds(jnp.zeros(3))
+
+
+def test_out_of_range_inputs_are_data(local, belief):
+    b = local.bounds(jnp.asarray([1.5, 0.0]))
+    assert pair(b).tolist() == [0.0, 1.0]
+    assert int(b.result._value) == int(mr.RESULTS.state_outside_workspace._value)
+    b = belief.bounds(jnp.zeros(2), 2 * L0)
+    assert pair(b).tolist() == [0.0, 1.0]
+    assert int(b.result._value) == int(mr.RESULTS.sqrt_cov_above_bound._value)
+
+
+@settings(max_examples=12, deadline=None, derandomize=True, suppress_health_check=[HealthCheck.function_scoped_fixture])
+@given(x=st.floats(0.15, 0.6), angle=st.floats(0.0, 2 * np.pi))
+def test_bounds_bracket_the_truth_anywhere_near_the_obstacle(local, fns, x, angle):
+    s = x * np.array([np.cos(angle), np.sin(angle)])
+    t = truth("uniform", s)
+    lo, up = pair(fns[0](local, jnp.asarray(s)))
+    assert lo - TOL <= t <= up + TOL, (s, lo, t, up)
