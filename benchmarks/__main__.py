@@ -48,7 +48,7 @@ MODES: dict[str, dict[str, list[str]]] = {
     },
     "bench_workspace": {
         "quick": ["--degree", "20", "--quick", "--noise", "uniform,belief"],
-        "smoke": ["--degree", "6", "--quick", "--noise", "belief"],
+        "smoke": ["--degree", "6", "--quick", "--noise", "belief", "--kinds", "RiskModel,TiledModel,LocalModel"],
     },
     "bench_coupled": {
         "quick": ["--degrees", "48", "--batches", "1,100"],

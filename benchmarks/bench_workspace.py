@@ -1,13 +1,14 @@
-"""Tight at any workspace size: RiskModel (one scaling) vs TiledModel (tiles), 2 m and 10 m workspaces.
+"""Tight at any workspace size: RiskModel (one scaling) vs TiledModel (tiles) vs LocalModel, 2 m and 10 m workspaces.
 
-Run: python benchmarks/bench_workspace.py [--degree 40] [--noise uniform,truncnorm,belief] [--quick]
+Run: python benchmarks/bench_workspace.py [--degree 40] [--noise uniform,truncnorm,belief] [--kinds K,...] [--quick]
 
 The disk obstacle of `bench_tightness.py` (x1^2 + x2^2 <= r^2, r ~ U(0.25, 0.35)),
 with uniform, truncated-normal or Gaussian-belief position noise, in a 2 m x 2 m
 and in a 10 m x 10 m workspace. For states on two rays moving away from the
 obstacle (along x1, and at 30 degrees, which crosses the tiles off their grid),
 each model's upper bound (RiskModel; TiledModel with the paper's certificate per
-tile, 2 m only; TiledModel with its default fitted certificates) is compared with
+tile, 2 m only; TiledModel with its default fitted certificates; LocalModel, z scaled
+over each state's own range, fitted grid certificates) is compared with
 the independent quadrature truth of
 `bench_tightness.truth`: the worst upper / truth per risk band, beside the sharp
 degree-d bound with z scaled over each state's own box (an LP per state, the best
@@ -47,6 +48,7 @@ KINDS = (
     ("RiskModel", mr.RiskModel),
     ("TiledModel (paper)", lambda *a, **k: mr.TiledModel(*a, method="paper", **k)),
     ("TiledModel", mr.TiledModel),
+    ("LocalModel", mr.LocalModel),
 )
 FAR = [np.array([0.9, -0.8]), np.array([-0.7, 0.9]), np.array([4.5, -3.0]), np.array([-4.0, 4.8])]
 BATCH, CHUNK = 10_000, 1000
@@ -57,7 +59,8 @@ def within(problem: mr.Problem, half: float) -> mr.Problem:
 
 
 def main(argv=None) -> None:
-    args = arguments(__doc__, "fewer states, no timing", argv)
+    args = arguments(__doc__, "fewer states, no timing", argv, kinds=tuple(k for k, _ in KINDS))
+    chosen = args.kinds.split(",")
     d = args.degree
     print(f"machine: {machine()}")
     print(f"load average at start: {load()}\n")
@@ -74,7 +77,7 @@ def main(argv=None) -> None:
         for name, half in WORKSPACES.items():
             p = within(problem, half)
             for kind, build in KINDS:
-                if kind == "TiledModel (paper)" and name != "2 m":
+                if kind not in chosen or (kind == "TiledModel (paper)" and name != "2 m"):
                     continue
                 t = time.perf_counter()
                 model = build(p, d, cache=cache, **kwargs)
@@ -87,7 +90,7 @@ def main(argv=None) -> None:
                 tail = float(model.tail_mass)
                 far = [s for s in FAR if np.all(np.abs(s) <= half)]
                 far_up = max(float(f(model, jnp.asarray(s)).upper) - tail for s in far)
-                tiles = f"{model.size[0]} ({model.size[1]} non-trivial)" if kind != "RiskModel" else "—"
+                tiles = f"{model.size[0]} ({model.size[1]} non-trivial)" if kind.startswith("TiledModel") else "—"
                 far_rows.append((noise, name, kind, tiles, f"{built:.1f}", f"{far_up:.1e}"))
                 if not args.quick:
                     rng = np.random.default_rng(0)

@@ -64,7 +64,7 @@ from ._validation import check_degree
 
 METHODS = ("fitted", "paper")
 # Intervals of the default grid (G + 1 Chebyshev-Lobatto points of [-1, 1]).
-GRID = 16
+GRID = 64
 # Sample states for the fitted laws: spaced this fraction of the state's own box's
 # half-width along each axis, at most this many (coarsened by whole factors).
 _SPACING = 0.25
