@@ -397,6 +397,13 @@ class MomentPlan(eqx.Module):
     def high(self) -> Array:
         return self.constant + self.fixed_range[1] + sum(p.high for p in self.parts)
 
+    def _inputs(self, shifts, loadings) -> tuple[Mapping[str, Array], Mapping[str, Array]]:
+        check_x64()
+        shifts = {} if shifts is None else shifts
+        loadings = {} if loadings is None else loadings
+        self._check_moving(shifts, loadings)
+        return shifts, loadings
+
     def _check_moving(self, shifts, loadings) -> None:
         if self.moving is None:
             return
@@ -428,10 +435,7 @@ class MomentPlan(eqx.Module):
 
         **Returns:** the Chebyshev moment vector, shape `(d + 1,)`.
         """
-        check_x64()
-        shifts = {} if shifts is None else shifts
-        loadings = {} if loadings is None else loadings
-        self._check_moving(shifts, loadings)
+        shifts, loadings = self._inputs(shifts, loadings)
         d = self.degree
         if self.fixed is None and not self.parts:
             return chebvander((self.constant - center) / halfwidth, d)
@@ -460,10 +464,7 @@ class MomentPlan(eqx.Module):
 
         **Returns:** the moments `(d + 1,)`, and $c$, $h$.
         """
-        check_x64()
-        shifts = {} if shifts is None else shifts
-        loadings = {} if loadings is None else loadings
-        self._check_moving(shifts, loadings)
+        shifts, loadings = self._inputs(shifts, loadings)
         d = self.degree
         if self.fixed is None and not self.parts:
             vals, w = jnp.zeros(1), jnp.ones(1)

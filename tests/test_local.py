@@ -8,8 +8,6 @@ gradients.
 """
 
 import dataclasses
-import sys
-from pathlib import Path
 
 import jax
 import jax.numpy as jnp
@@ -20,19 +18,9 @@ from hypothesis import strategies as st
 
 import momrisk_jax as mr
 
-sys.path.insert(0, str(Path(__file__).resolve().parents[1] / "benchmarks"))
-from bench_tightness import SIGMA, disk_problem, truth  # noqa: E402
+from tests.disk import EPS, L0, SIGMA, STATES, TOL, belief_truth, disk_problem, pair, truth, within
 
 D, GRID = 12, 16
-EPS = np.finfo(np.float64).eps
-# Quadrature truths are good to about 1e-9; the bounds are compared with this slack.
-TOL = 1e-8
-L0 = np.diag([SIGMA, SIGMA])
-STATES = np.array([[0.0, 0.05], [0.2, 0.1], [0.3, 0.05], [0.33, -0.12], [0.42, 0.0], [0.45, 0.2], [0.7, -0.6]])
-
-
-def within(problem, half):
-    return dataclasses.replace(problem, state=mr.StateSpec(("x1", "x2"), -half * np.ones(2), half * np.ones(2)))
 
 
 @pytest.fixture(scope="module")
@@ -57,9 +45,6 @@ def fns():
     return jax.jit(lambda m, s: m.bounds(s)), jax.jit(lambda m, s, l: m.bounds(s, l))
 
 
-def pair(b):
-    return np.array([float(b.lower), float(b.upper)])
-
 
 @pytest.mark.parametrize("kind,scale", [("uniform", None), ("belief", 1.0), ("belief", 0.4)])
 def test_bounds_bracket_the_quadrature_truth(kind, scale, local, belief, fns):
@@ -70,14 +55,8 @@ def test_bounds_bracket_the_quadrature_truth(kind, scale, local, belief, fns):
         if kind == "uniform":
             t, b = truth("uniform", s), fns[0](local, jnp.asarray(s))
         else:
-            L = scale * L0
-            d2, sig = float(s @ s), scale * SIGMA
-            import scipy.integrate
-            import scipy.stats
-
-            t = scipy.integrate.quad(lambda r: scipy.stats.ncx2.cdf(r * r / sig**2, 2, d2 / sig**2), 0.25, 0.35,
-                                     epsabs=0, epsrel=1e-10)[0] / 0.1
-            b = fns[1](belief, jnp.asarray(s), jnp.asarray(L))
+            t = belief_truth(s, scale * SIGMA)
+            b = fns[1](belief, jnp.asarray(s), jnp.asarray(scale * L0))
         assert int(b.result._value) == int(mr.RESULTS.successful._value)
         lo, up = pair(b)
         assert lo - TOL <= t <= up + TOL, (kind, s, lo, t, up)

@@ -7,8 +7,6 @@ differences for the gradient.
 """
 
 import dataclasses
-import sys
-from pathlib import Path
 
 import jax
 import jax.numpy as jnp
@@ -19,20 +17,9 @@ from hypothesis import strategies as st
 
 import momrisk_jax as mr
 
-sys.path.insert(0, str(Path(__file__).resolve().parents[1] / "benchmarks"))
-from bench_tightness import SIGMA, disk_problem, truth  # noqa: E402
+from tests.disk import EPS, L0, SIGMA, STATES, TOL, disk_problem, pair, truth, within  # noqa: F401
 
 D = 12
-EPS = np.finfo(np.float64).eps
-# Quadrature truths are good to about 1e-9; the bounds are compared with this slack.
-TOL = 1e-8
-L0 = np.diag([SIGMA, SIGMA])
-# States across the disk's edge (r in [0.25, 0.35]): inside, on it, outside, far away.
-STATES = np.array([[0.0, 0.05], [0.2, 0.1], [0.3, 0.05], [0.33, -0.12], [0.42, 0.0], [0.45, 0.2], [0.7, -0.6]])
-
-
-def within(problem, half):
-    return dataclasses.replace(problem, state=mr.StateSpec(("x1", "x2"), -half * np.ones(2), half * np.ones(2)))
 
 
 @pytest.fixture(scope="module")
@@ -62,9 +49,6 @@ def bounds_fn():
     # One compilation per model structure: the model is an argument.
     return jax.jit(lambda m, s: m.bounds(s)), jax.jit(lambda m, s, l: m.bounds(s, l))
 
-
-def pair(b):
-    return np.array([float(b.lower), float(b.upper)])
 
 
 def test_default_width_is_the_noise_half_width(tiled, belief):
