@@ -18,10 +18,11 @@ def main(argv=None) -> None:
     parser.add_argument("--quick", action="store_true", help="a small instance (20 steps, one window)")
     parser.add_argument("--mc-samples", type=int, help="Monte Carlo runs per trajectory (default 100000)")
     parser.add_argument("--degree", type=int, help="certificate degree (default 20)")
-    parser.add_argument("--method", choices=("paper",), help="momrisk's certificates (TiledModel: paper only)")
+    parser.add_argument("--method", choices=("fitted", "paper"), help="momrisk's TiledModel certificates (default fitted)")
     parser.add_argument("--delta", type=float, help="total risk budget Delta (default 0.05; per step 0.4 Delta)")
-    parser.add_argument("--local-support", action="store_true", help="momrisk's TiledModels with local support")
-    parser.add_argument("--momrisk-start", choices=("warm", "cantelli"), help="momrisk's SLSQP start (default warm)")
+    parser.add_argument("--model", choices=("tiled", "local"), help="momrisk's models: TiledModel (default) or LocalModel")
+    parser.add_argument("--no-local-support", action="store_true", help="momrisk's TiledModels without local support")
+    parser.add_argument("--momrisk-start", choices=("warm", "cantelli"), help="momrisk's SLSQP start (default cantelli)")
     args = parser.parse_args(argv)
     config = Config.quick() if args.quick else Config.full()
     overrides = {
@@ -29,8 +30,9 @@ def main(argv=None) -> None:
         "degree": args.degree,
         "method": args.method,
         "delta": args.delta,
-        "local_support": args.local_support or None,
+        "local_support": False if args.no_local_support else None,
         "momrisk_start": args.momrisk_start,
+        "model": args.model,
     }
     config = dataclasses.replace(config, **{k: v for k, v in overrides.items() if v is not None})
     run(config, args.out)

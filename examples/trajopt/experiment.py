@@ -33,11 +33,12 @@ class Config:
     - `sampled_draws`: draws of the sampled baseline.
     - `maxiter`: SLSQP's iteration limit.
     - `seed`: the Monte Carlo seed.
-    - `method`: the momrisk models' certificates; `TiledModel` has `"paper"` only.
-    - `local_support`: the momrisk `TiledModel`s' local support (see the README: with
-        it the Jacobians have NaNs under `jit(vmap(jacfwd))` in the library as of d8bc453).
-    - `momrisk_start`: momrisk's SLSQP start, `"warm"` (the risk-unaware warm start,
-        as the baselines) or `"cantelli"` (Cantelli's plan, a feasible point).
+    - `method`: the momrisk `TiledModel`s' certificates, `"fitted"` (default) or `"paper"`.
+    - `local_support`: the momrisk `TiledModel`s' local support (default on).
+    - `model`: momrisk's models, `"tiled"` (`TiledModel`, default) or `"local"` (`LocalModel`).
+    - `momrisk_start`: momrisk's SLSQP start, `"cantelli"` (default: Cantelli's plan,
+        a feasible point) or `"warm"` (the risk-unaware warm start, as the baselines;
+        infeasible, and SLSQP walks from it into the obstacles: see the README).
     - `delta`: the total risk budget Δ (the per-step budget is 0.4 Δ).
     """
 
@@ -48,9 +49,10 @@ class Config:
     sampled_draws: int = 1000
     maxiter: int = 200
     seed: int = 0
-    method: str = "paper"
-    local_support: bool = False
-    momrisk_start: str = "warm"
+    method: str = "fitted"
+    local_support: bool = True
+    model: str = "tiled"
+    momrisk_start: str = "cantelli"
     delta: float = 0.05
 
     @classmethod
@@ -65,7 +67,11 @@ class Config:
 def _method(name: str, scenario: Scenario, config: Config) -> RiskMethod:
     if name == "momrisk":
         return momrisk_method(
-            scenario, n_windows=config.windows, local_support=config.local_support, method=config.method
+            scenario,
+            n_windows=config.windows,
+            local_support=config.local_support,
+            method=config.method,
+            model=config.model,
         )
     if name == "cantelli":
         return cantelli_method(scenario)

@@ -29,6 +29,9 @@ from .scenario import Scenario
 
 # Within this much of its budget a chance constraint counts as active.
 ACTIVE_TOL = 1e-3
+# Retries after a failed SLSQP run: C scaled by these, first steps 1/CAUTION^2 of a
+# Newton step (see `Planner.optimise`).
+_CAUTION = (4.0, 16.0)
 # Keeps the path length differentiable where the robot stands still.
 _LENGTH_EPS = 1e-6
 
@@ -175,26 +178,47 @@ class Planner:
         """Solve the chance-constrained problem with SLSQP from `initial` controls.
 
         SLSQP starts its quasi-Newton Hessian at the identity, and has no trust
-        region. So it works in $z = C u$, with $C^T C$ the cost's Hessian at the warm
+        region. So it works in $z = C u$, with $C^T C$ the cost's Hessian at the
         start: there the identity is about right, and the first steps have the size
-        of the cost's own curvature (in $u$ they can jump across an obstacle, into
-        the region where the bound is flat at 1, and never come back).
+        of the cost's own curvature. A step that size can still jump across the thin
+        shell where a localised bound rises from its tail mass to 1 (flat on both
+        sides, so the linearised constraints see nothing of it), into an obstacle,
+        and never come back. If SLSQP fails, or ends infeasible, it is run again from
+        the same start with $C$ scaled by each of `_CAUTION` in turn: the identity
+        then overestimates the curvature, the first steps are short, and BFGS learns
+        the real curvature on the way.
 
         **Arguments:**
 
         - `initial`: warm-start controls, `(T, 2)`.
         - `maxiter`: SLSQP's iteration limit.
 
-        **Returns:** a `Plan`; `success` is SLSQP's own verdict, and the final point is
-        kept even when it is `False`, so that it can still be verified and reported.
+        **Returns:** a `Plan`; `success` is SLSQP's own verdict on the last run, and
+        the final point is kept even when it is `False`, so that it can still be
+        verified and reported.
         """
         start = time.perf_counter()
         u0 = np.asarray(initial, float).ravel()
         hessian = np.asarray(jax.hessian(self._cost_fn)(jnp.asarray(u0)))
-        c = np.linalg.cholesky(hessian).T
-        c_inv = scipy.linalg.solve_triangular(c, np.eye(u0.size))
+        chol = np.linalg.cholesky(hessian).T
         bound = self.scenario.max_accel
+        iterations = 0
+        for caution in (1.0, *_CAUTION):
+            c = caution * chol
+            c_inv = scipy.linalg.solve_triangular(c, np.eye(u0.size))
+            result = self._slsqp(c, c_inv, u0, bound, maxiter)
+            iterations += int(result.nit)
+            u = c_inv @ result.x
+            if result.success and self._feasible(u):
+                break
+        wall = time.perf_counter() - start
+        return self._plan(u, self.method.name, bool(result.success), str(result.message), iterations, wall)
 
+    def _feasible(self, u: np.ndarray, tol: float = 1e-6) -> bool:
+        r = self._risk_at(u)[0]
+        return bool(np.all(r.sum(axis=1) <= self.scenario.step_delta * (1 + tol)) and r.sum() <= self.scenario.delta * (1 + tol))
+
+    def _slsqp(self, c, c_inv, u0, bound, maxiter):
         def in_z(constraint):
             fun, jac = constraint["fun"], constraint["jac"]
             return {"type": constraint["type"], "fun": lambda z: fun(c_inv @ z), "jac": lambda z: jac(c_inv @ z) @ c_inv}
@@ -208,7 +232,7 @@ class Planner:
             "fun": lambda z: np.concatenate([bound - c_inv @ z, bound + c_inv @ z]),
             "jac": lambda z: np.vstack([-c_inv, c_inv]),
         }
-        result = scipy.optimize.minimize(
+        return scipy.optimize.minimize(
             cost,
             c @ u0,
             jac=True,
@@ -216,9 +240,6 @@ class Planner:
             constraints=[in_z(k) for k in self._constraints()] + [limits],
             options={"maxiter": maxiter, "ftol": 1e-9},
         )
-        wall = time.perf_counter() - start
-        u = c_inv @ result.x
-        return self._plan(u, self.method.name, bool(result.success), str(result.message), int(result.nit), wall)
 
 
 def active_constraints(scenario: Scenario, risk: np.ndarray, tol: float = ACTIVE_TOL) -> tuple[str, ...]:

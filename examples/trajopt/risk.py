@@ -164,20 +164,29 @@ def localisations(scenario: Scenario, width: float) -> tuple[Localisation, ...]:
 
 
 def momrisk_models(
-    scenario: Scenario, window: tuple[int, int], *, local_support: bool = False, width=None
-) -> tuple[mr.TiledModel, ...]:
-    """One `TiledModel` per obstacle for the steps of `window`, over the whole map.
+    scenario: Scenario,
+    window: tuple[int, int],
+    *,
+    local_support: bool = True,
+    width=None,
+    method: str = "fitted",
+    model: str = "tiled",
+) -> tuple[mr.TiledModel | mr.LocalModel, ...]:
+    """One model per obstacle for the steps of `window`, over the whole map.
 
     Its state box is the map (`Scenario.extent`) in the obstacle's local coordinates,
     for the reference points of the window's steps, and its square-root-covariance
-    bound the largest $|L_t|$ of the window. The tiles (by default as wide as that
-    noise box) each have their own scaling, so the bound at a position does not
-    depend on how big the map is, and the tiles the obstacle cannot reach are exactly
-    0: the library does the localisation. Off the map the bounds are `(0, 1)` (the
-    model's `state_outside_workspace`).
+    bound the largest $|L_t|$ of the window. Off the map the bounds are `(0, 1)` (the
+    model's `state_outside_workspace`). The library does the localisation:
 
-    `local_support` is off by default: with it, the Jacobians the planner compiles
-    (`jit(vmap(jacfwd))`) have NaNs in the library as of d8bc453 (see the README).
+    - `model="tiled"` (default): a `TiledModel`. The tiles (by default as wide as that
+      noise box) each have their own scaling and fitted certificates, so the bound at
+      a position does not depend on how big the map is; with the local support
+      (default) it is exactly 0 (plus the tail mass) wherever the step's own noise
+      box cannot reach the obstacle. `local_support`, `width`, `method`: passed on.
+    - `model="local"`: a `LocalModel`, which scales the obstacle polynomial over each
+      step's own box $s_t + L_t[-k, k]^2$: tighter still, and blind to the larger
+      noise of later steps (`method` passed on).
     """
     a, b = window
     lmax = sqrt_cov_bound(scenario.sqrt_covs()[a:b])
@@ -186,33 +195,35 @@ def momrisk_models(
     for j, o in enumerate(scenario.obstacles):
         refs = scenario.references()[a:b, j]
         low, high = scenario.extent[0] - refs.max(axis=0), scenario.extent[1] - refs.min(axis=0)
-        models.append(
-            mr.TiledModel(
-                o.problem(noise, low, high),
-                scenario.degree,
-                width=width,
-                sqrt_cov_bound=lmax,
-                gaussian_tail=True,
-                local_support=local_support,
-            )
-        )
+        problem = o.problem(noise, low, high)
+        kwargs = {"sqrt_cov_bound": lmax, "gaussian_tail": True, "method": method}
+        if model == "local":
+            models.append(mr.LocalModel(problem, scenario.degree, **kwargs))
+        else:
+            models.append(mr.TiledModel(problem, scenario.degree, width=width, local_support=local_support, **kwargs))
     return tuple(models)
 
 
 def momrisk_method(
-    scenario: Scenario, n_windows: int = 1, *, local_support: bool = False, width=None, method: str = "paper"
+    scenario: Scenario,
+    n_windows: int = 1,
+    *,
+    local_support: bool = True,
+    width=None,
+    method: str = "fitted",
+    model: str = "tiled",
 ) -> RiskMethod:
-    """The certified chance constraint: `TiledModel.bounds(s - c(t), sqrt_cov=L_t)` per obstacle and window.
+    """The certified chance constraint: `model.bounds(s - c(t), sqrt_cov=L_t)` per obstacle and window.
 
     `n_windows`: time windows, each with its own models (the noise grows 7-fold over
-    the horizon, and the tiles' width and certificates follow the window's largest
-    noise). `local_support`, `width`: passed to `TiledModel`. `method`: the
-    certificates; `TiledModel`'s tiles have the paper's only.
+    the horizon; a `TiledModel`'s tiles and certificates follow the window's largest
+    noise). The rest: see `momrisk_models`.
     """
-    if method != "paper":
-        raise ValueError(f"momrisk_method: TiledModel's tiles use the paper's certificates only, got method={method!r}")
+    if model not in ("tiled", "local"):
+        raise ValueError(f"momrisk_method: model must be 'tiled' or 'local', got {model!r}")
     spans = windows(scenario.steps, n_windows)
-    models = [momrisk_models(scenario, span, local_support=local_support, width=width) for span in spans]
+    kwargs = {"local_support": local_support, "width": width, "method": method, "model": model}
+    models = [momrisk_models(scenario, span, **kwargs) for span in spans]
     pair = lambda m: lambda p, L: (lambda b: (b.lower, b.upper))(m.bounds(p, L))
     return RiskMethod("momrisk", spans, tuple(tuple(pair(m) for m in ms) for ms in models), None, True)
 
