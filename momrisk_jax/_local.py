@@ -16,8 +16,9 @@ near $\pm 1$, where $K(s)$ ends when the risk is small). For the upper bound eac
 of $K(s)$ is rounded outward to the grid, for the lower bound inward, and the bound
 is a convex combination of those of the nearest and the next grid point, with $C^2$
 weights (`_pick_up`): every term is valid, so the bound is, and it is continuous in
-$s$. A grid interval no sample state reached keeps the trivial certificates (upper 1,
-lower 0): valid too.
+$s$. A grid interval no sample state reached takes the certificates of the nearest
+solved interval that holds it (upper bound) or that it holds (lower bound), or else
+the trivial ones (upper 1, lower 0): valid too (`_fill`).
 
 **Fitted certificates** (`method="fitted"`, the default). Each grid interval has the
 paper's certificate and one fitted (`get_certificate(reference=...)`) to the laws of
@@ -51,7 +52,8 @@ from ._model import (
     _finish,
     _inputs,
     _rounding_margin,
-    bound_loadings,
+    loadings_of,
+    mixing_of,
     state_supports,
     support_intervals,
 )
@@ -60,6 +62,7 @@ from ._problem import Problem
 from ._reduce import least
 from ._scaling import scale
 from ._support import BLEND, LocalSupport, _smootherstep
+from ._tiles import _noise_half_widths
 from ._validation import check_degree
 
 METHODS = ("fitted", "paper")
@@ -113,19 +116,23 @@ def _grid_intervals(a: Array, b: Array, g: Array):
     return outer, inner
 
 
-def _local_law(moments: MomentPlan, support: LocalSupport, interval, mixing, names, s, L):
+def _reaches(a, b, edge: float = 1.0 + 2.0 * BLEND):
+    # K(s) = [a, b] meets [-1, 1] (or misses it by less than the blend to 0 takes, see
+    # `support_weights`) and does not cover it: a state whose bounds need certificates.
+    return (a < edge) & (b > -edge) & ~((a <= -1.0) & (b >= 1.0))
+
+
+def _local_law(moments: MomentPlan, enclosure, interval, shifts, loadings):
     # The local scaling at one state: moments of z, and K(s) = [a, b].
-    lo, hi = support(s, L)
-    shifts = dict(zip(names, s))
-    loadings = {} if mixing is None else {v: L[i, np.asarray(mixing[i], dtype=int)] for i, v in enumerate(names)}
-    m, c, h = moments.local_moments(lo, hi, shifts, loadings)
+    m, c, h = moments.local_moments(*enclosure, shifts, loadings)
     return m, (interval[0] - c) / h, (interval[1] - c) / h
 
 
 @functools.partial(jax.jit, static_argnames=("mixing", "names"))
 def _sample_laws(moments, support, interval, mixing, names, states, L, g):
     def one(s):
-        m, a, b = _local_law(moments, support, interval, mixing, names, s, L)
+        law = (moments, support(s, L), interval, dict(zip(names, s)), loadings_of(names, mixing, L))
+        m, a, b = _local_law(*law)
         return m, a, b, _grid_intervals(a, b, g)
 
     # In slices: a belief's rule over several variables is large, times thousands of states.
@@ -186,8 +193,6 @@ class LocalModel(_Bounded):
     sqrt_cov_bound: Float[Array, "n n"] | None
     tail_mass: Float[Array, ""]
     moments: MomentPlan | None
-    support: LocalSupport | None
-    interval: Float[Array, " 2"] | None
     grid: Float[Array, " G+1"] | None
     inside: Float[Array, "G+1 G+1 M d+1"] | None
     outside: Float[Array, "G+1 G+1 M d+1"] | None
@@ -244,12 +249,12 @@ class LocalModel(_Bounded):
         lmax = sc.sqrt_cov_bound
         self.degree = d
         self.state_variables = names
-        self.mixing = None if lmax is None else tuple(tuple(np.flatnonzero(row > 0).tolist()) for row in lmax)
+        self.mixing = mixing_of(lmax)
         self.constant = 0.0 if sc.zero else (1.0 if not sc.active else None)
         self.workspace_low, self.workspace_high = f64(sc.workspace[0]), f64(sc.workspace[1])
         self.sqrt_cov_bound = None if lmax is None else f64(lmax)
         self.tail_mass = f64(sc.tail_mass)
-        self.moments = self.support = self.interval = self.grid = None
+        self.moments = self.grid = None
         self.inside = self.outside = self.margin_inside = self.margin_outside = None
         self.supports = self.intervals = None
         if self.constant is not None:
@@ -260,8 +265,6 @@ class LocalModel(_Bounded):
         self.moments = plan_moments(con.polynomial, problem.variables, d, sc.box, sc.mixing, names)
         self.supports = state_supports(sc)
         self.intervals = support_intervals(sc)
-        self.support = self.supports[0]
-        self.interval = f64([con.lower, con.upper])
         g = -np.cos(np.pi * np.arange(grid + 1) / grid)
         g[0], g[-1] = -1.0, 1.0
         self.grid = f64(g)
@@ -302,14 +305,23 @@ class LocalModel(_Bounded):
         self.margin_inside = f64(np.apply_along_axis(margin, -1, inside))
         self.margin_outside = f64(np.apply_along_axis(margin, -1, outside))
 
+    @property
+    def support(self) -> LocalSupport:
+        """The enclosure of $P$ over a state's own box (the one constraint's `LocalSupport`)."""
+        return self.supports[0]
+
+    @property
+    def interval(self) -> Float[Array, " 2"]:
+        """$[l, u]$ of the one constraint, in $P$'s own units."""
+        return self.intervals[0]
+
     def _samples(self, sc):
         """The laws of z at the sample states and the grid intervals their bounds use, in numpy."""
         names = self.state_variables
         n = len(names)
         lo, hi = sc.workspace
-        from ._tiles import _noise_half_widths
-
-        step = _SPACING * np.where(_noise_half_widths(sc) > 0, _noise_half_widths(sc), 0.5 * (hi - lo))
+        half = _noise_half_widths(sc)
+        step = _SPACING * np.where(half > 0, half, 0.5 * (hi - lo))
         fractions = (None,) if sc.sqrt_cov_bound is None else _BELIEF_FRACTIONS
         while True:
             counts = [max(2, int(math.ceil((h - l) / w)) + 1) for l, h, w in zip(lo, hi, step)]
@@ -319,16 +331,14 @@ class LocalModel(_Bounded):
         axes = [np.linspace(l, h, k) for l, h, k in zip(lo, hi, counts)]
         states = np.stack(np.meshgrid(*axes, indexing="ij"), axis=-1).reshape(-1, n)
         out, pairs = [], set()
-        edge = 1.0 + 2.0 * BLEND
         for f in fractions:
             L = None if f is None else jnp.asarray(f * np.asarray(sc.sqrt_cov_bound))
-            # Only states where K meets the range (or misses it by less than the blend
-            # to 0 takes, see `support_weights`) and does not cover it need certificates:
-            # found from the enclosure alone (cheap), before any moments.
+            # The states that need certificates (`_reaches`), found from the enclosure
+            # alone (cheap), before any moments.
             lo_, hi_ = map(np.asarray, _sample_supports(self.support, jnp.asarray(states), L))
             c, h = 0.5 * (lo_ + hi_), np.maximum(0.5 * (hi_ - lo_), 1e-300)
             a, b = (float(self.interval[0]) - c) / h, (float(self.interval[1]) - c) / h
-            near = states[(a < edge) & (b > -edge) & ~((a <= -1.0) & (b >= 1.0))]
+            near = states[_reaches(a, b)]
             if not len(near):
                 continue
             # Padded to a power of two: few sizes, few compilations.
@@ -338,7 +348,7 @@ class LocalModel(_Bounded):
                 lambda x: np.asarray(x)[: len(near)],
                 _sample_laws(self.moments, self.support, self.interval, self.mixing, names, jnp.asarray(padded), L, self.grid),
             )
-            keep = (a < edge) & (b > -edge) & ~((a <= -1.0) & (b >= 1.0))
+            keep = _reaches(a, b)
             out.append((m[keep], *(tuple(x[keep] for x in part) for part in (outer, inner))))
             for rows, cols, ws in (outer, inner):
                 for c in range(4):
@@ -357,18 +367,20 @@ class LocalModel(_Bounded):
 
     def _bounds(self, state, sqrt_cov, throw: bool, side: str | None) -> Bounds:
         check_x64()
-        s, L, _, _, result = _inputs(self, state, sqrt_cov)
+        s, L, shifts, loadings, result = _inputs(self, state, sqrt_cov)
         if self.constant is not None:
             v = jnp.asarray(self.constant, dtype=jnp.float64)
             return _finish(self, s, L, v, v, result, throw)
-        m, a, b = _local_law(self.moments, self.support, self.interval, self.mixing, self.state_variables, s, L)
+        enclosure = self.support(s, L)
+        m, a, b = _local_law(self.moments, enclosure, self.interval, shifts, loadings)
         (ui, uj, uw), (li, lj, lw) = _grid_intervals(a, b, self.grid)
-        upper = lower = None
-        if side != "lower":
-            # Every member of every grid interval around K(s) is valid: the least, blended.
+        # Every member of every grid interval around (inside) K(s) is valid: the least, blended.
+        if side == "lower":
+            upper = jnp.ones(())
+        else:
             upper = uw @ least(self.inside[ui, uj] @ m + self.margin_inside[ui, uj])
-        if side != "upper":
+        if side == "upper":
+            lower = jnp.zeros(())
+        else:
             lower = lw @ (1.0 - least(self.outside[li, lj] @ m + self.margin_outside[li, lj]))
-        lower = jnp.zeros(()) if lower is None else lower
-        upper = jnp.ones(()) if upper is None else upper
-        return _finish(self, s, L, lower, upper, result, throw)
+        return _finish(self, s, L, lower, upper, result, throw, enclosures=(enclosure,))

@@ -532,7 +532,7 @@ class RiskModel(_Bounded):
         self.degree = p.degree
         self.state_variables = sc.state_variables
         lmax = sc.sqrt_cov_bound
-        self.mixing = None if lmax is None else tuple(tuple(np.flatnonzero(row > 0).tolist()) for row in lmax)
+        self.mixing = mixing_of(lmax)
         self.constant = 0.0 if sc.zero else (1.0 if not sc.active else None)
         self.workspace_low = None if sc.workspace is None else f64(sc.workspace[0])
         self.workspace_high = None if sc.workspace is None else f64(sc.workspace[1])
@@ -649,6 +649,18 @@ class RiskModel(_Bounded):
         return _finish(self, s, L, lower, upper, result, throw)
 
 
+def mixing_of(sqrt_cov_bound: np.ndarray | None) -> tuple[tuple[int, ...], ...] | None:
+    """The sparsity of L from its bound: for each state variable, the inputs it mixes (None: additive noise)."""
+    if sqrt_cov_bound is None:
+        return None
+    return tuple(tuple(np.flatnonzero(row > 0).tolist()) for row in sqrt_cov_bound)
+
+
+def loadings_of(names, mixing, L) -> dict[str, Array]:
+    """`{state variable: its row of L over the inputs it mixes}`, what `MomentPlan.moments` takes."""
+    return {} if mixing is None else {v: L[i, np.asarray(mixing[i], dtype=int)] for i, v in enumerate(names)}
+
+
 def _inputs(self, state, sqrt_cov):
     # `self`: a RiskModel or TiledModel (state_variables, workspace_*, sqrt_cov_bound, mixing).
     """Shifts and mixing coefficients, clipped into range, and the `RESULTS` of the check.
@@ -687,23 +699,26 @@ def _inputs(self, state, sqrt_cov):
         b = self.sqrt_cov_bound
         below = jnp.all(jnp.abs(L) <= b)
         L = _clip(L, -b, b)
-        loadings = {v: L[i, np.asarray(self.mixing[i], dtype=int)] for i, v in enumerate(names)}
+        loadings = loadings_of(names, self.mixing, L)
         result = RESULTS.where(below, result, RESULTS.sqrt_cov_above_bound)
     result = RESULTS.where(inside, result, RESULTS.state_outside_workspace)
     return s, L, shifts, loadings, result
 
 
 
-def _finish(self, s, L, lower, upper, result, throw: bool) -> Bounds:
-    # The common end of `bounds` (a RiskModel or TiledModel): clip, the local support,
-    # the Gaussian tail and the validity of the inputs.
+def _finish(self, s, L, lower, upper, result, throw: bool, enclosures=None) -> Bounds:
+    # The common end of `bounds` (a RiskModel, TiledModel or LocalModel): clip, the
+    # local support, the Gaussian tail and the validity of the inputs. `enclosures`:
+    # the supports' `(low, high)` at this state where the caller has them already.
     lower, upper = jnp.clip(lower, 0.0, 1.0), jnp.clip(upper, 0.0, 1.0)
     if self.supports is not None:
         # Where K misses the range P can take at this state the (truncated) risk is
         # 0, where it covers it 1: blended in smoothly, both bounds stay valid.
+        if enclosures is None:
+            enclosures = [support(s, L) for support in self.supports]
         touch, cover = 1.0, 1.0
-        for support, (lo, hi) in zip(self.supports, self.intervals):
-            t, c = support_weights(*support(s, L), lo, hi)
+        for (low, high), (lo, hi) in zip(enclosures, self.intervals):
+            t, c = support_weights(low, high, lo, hi)
             touch, cover = touch * t, cover * c
         lower, upper = lower + cover * (1.0 - lower), touch * upper
     tail = self.tail_mass

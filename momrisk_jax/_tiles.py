@@ -68,6 +68,7 @@ from ._model import (
     _inputs,
     bound_loadings,
     certify,
+    mixing_of,
     plan,
     stack_models,
     state_supports,
@@ -262,7 +263,7 @@ class TiledModel(_Bounded):
         self.degree = d
         self.state_variables = names
         lmax = whole.sqrt_cov_bound
-        self.mixing = None if lmax is None else tuple(tuple(np.flatnonzero(row > 0).tolist()) for row in lmax)
+        self.mixing = mixing_of(lmax)
         self.shape = shape
         self.workspace_low, self.workspace_high = f64(lo), f64(hi)
         self.sqrt_cov_bound = None if lmax is None else f64(lmax)
