@@ -35,7 +35,11 @@ EXAMPLE1 = "-x1^4 + 0.5*(x1^2 - x2^2) + 0.1*q"
 def _frame(angle: float, scale: float) -> tuple[Polynomial, Polynomial]:
     """Shape coordinates $u = R(\\theta)^T x / a$ as polynomials in the local state `x1, x2`."""
     x1, x2 = Polynomial.variable("x1"), Polynomial.variable("x2")
-    c, s = math.cos(angle), math.sin(angle)
+    # Exact zeros at multiples of pi/2: cos(pi/2) = 6e-17 would otherwise couple x1
+    # and x2 (and a moving obstacle's offset) in every monomial, and the moment plan
+    # then needs one tensor rule over all of them (41^3 nodes for the dumbbell at
+    # d = 20, instead of a 41 x 41 rule and a 41-point one).
+    c, s = (0.0 if abs(v) < 1e-12 else v for v in (math.cos(angle), math.sin(angle)))
     return (c * x1 + s * x2) * (1.0 / scale), (-s * x1 + c * x2) * (1.0 / scale)
 
 
