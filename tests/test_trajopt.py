@@ -107,6 +107,14 @@ def test_momrisk_plan_meets_the_budget(quick):
     assert row["active_constraints"], "the optimum should sit on some chance constraint"
 
 
+def test_momrisk_plan_is_cheaper_than_cantelli(quick):
+    # Both are certified; tighter bounds must buy a cheaper plan (quick instance,
+    # 2026-12-12: 12.38 against 13.24), not just a valid one.
+    summary, _ = quick
+    costs = {name: row["cost"] for name, row in summary["methods"].items()}
+    assert costs["momrisk"] < costs["cantelli"] - 0.1, costs
+
+
 def test_momrisk_bound_covers_monte_carlo_at_every_step(quick):
     summary, _ = quick
     per_step = summary["momrisk_per_step"]

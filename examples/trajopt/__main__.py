@@ -20,7 +20,9 @@ def main(argv=None) -> None:
     parser.add_argument("--degree", type=int, help="certificate degree (default 20)")
     parser.add_argument("--method", choices=("fitted", "paper"), help="momrisk's TiledModel certificates (default fitted)")
     parser.add_argument("--delta", type=float, help="total risk budget Delta (default 0.05; per step 0.4 Delta)")
-    parser.add_argument("--model", choices=("tiled", "local"), help="momrisk's models: TiledModel (default) or LocalModel")
+    parser.add_argument("--model", choices=("local", "tiled"), help="momrisk's models: LocalModel (default) or TiledModel")
+    parser.add_argument("--trust", type=float, help="momrisk's initial trust radius in standard deviations (default 1)")
+    parser.add_argument("--no-trust", action="store_true", help="momrisk with plain SLSQP (and its retries), no trust region")
     parser.add_argument("--no-local-support", action="store_true", help="momrisk's TiledModels without local support")
     parser.add_argument("--momrisk-start", choices=("warm", "cantelli"), help="momrisk's SLSQP start (default cantelli)")
     args = parser.parse_args(argv)
@@ -33,8 +35,11 @@ def main(argv=None) -> None:
         "local_support": False if args.no_local_support else None,
         "momrisk_start": args.momrisk_start,
         "model": args.model,
+        "trust": args.trust,
     }
     config = dataclasses.replace(config, **{k: v for k, v in overrides.items() if v is not None})
+    if args.no_trust:
+        config = dataclasses.replace(config, trust=None)
     run(config, args.out)
 
 

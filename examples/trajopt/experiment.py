@@ -35,10 +35,12 @@ class Config:
     - `seed`: the Monte Carlo seed.
     - `method`: the momrisk `TiledModel`s' certificates, `"fitted"` (default) or `"paper"`.
     - `local_support`: the momrisk `TiledModel`s' local support (default on).
-    - `model`: momrisk's models, `"tiled"` (`TiledModel`, default) or `"local"` (`LocalModel`).
+    - `model`: momrisk's models, `"local"` (`LocalModel`, default) or `"tiled"` (`TiledModel`).
     - `momrisk_start`: momrisk's SLSQP start, `"cantelli"` (default: Cantelli's plan,
-        a feasible point) or `"warm"` (the risk-unaware warm start, as the baselines;
-        infeasible, and SLSQP walks from it into the obstacles: see the README).
+        a feasible point) or `"warm"` (the risk-unaware warm start, as the baselines).
+    - `trust`: momrisk's initial trust radius in standard deviations (default 1;
+        `Planner.optimise`), or `None` for plain SLSQP with its retries (which walks
+        through the local support's thin shells into the obstacles: see the README).
     - `delta`: the total risk budget Δ (the per-step budget is 0.4 Δ).
     """
 
@@ -51,8 +53,9 @@ class Config:
     seed: int = 0
     method: str = "fitted"
     local_support: bool = True
-    model: str = "tiled"
+    model: str = "local"
     momrisk_start: str = "cantelli"
+    trust: float | None = 1.0
     delta: float = 0.05
 
     @classmethod
@@ -116,7 +119,8 @@ def run(config: Config, out_dir: str | os.PathLike, *, verbose: bool = True) -> 
         t0 = time.perf_counter()
         planners[name] = Planner(scenario, _method(name, scenario, config))
         start = plans["cantelli"][0].controls if name == "momrisk" and config.momrisk_start == "cantelli" else initial
-        plan = planners[name].optimise(start, maxiter=config.maxiter)
+        trust = config.trust if name == "momrisk" else None
+        plan = planners[name].optimise(start, maxiter=config.maxiter, trust=trust)
         plans[name] = (plan, time.perf_counter() - t0)
         if verbose:
             print(f"[{name}] {plan.message} after {plan.iterations} iterations ({plans[name][1]:.1f} s)", flush=True)

@@ -32,6 +32,12 @@ ACTIVE_TOL = 1e-3
 # Retries after a failed SLSQP run: C scaled by these, first steps 1/CAUTION^2 of a
 # Newton step (see `Planner.optimise`).
 _CAUTION = (4.0, 16.0)
+# Trust-region rounds (see `Planner.optimise`): at most this many; stop when a round
+# inside its region gains less than this fraction of the cost, or the radius (in
+# standard deviations) falls below the last.
+_ROUNDS = 40
+_TRUST_FTOL = 1e-6
+_MIN_RADIUS = 1e-3
 # Keeps the path length differentiable where the robot stands still.
 _LENGTH_EPS = 1e-6
 
@@ -174,51 +180,104 @@ class Planner:
         """A `Plan` for given controls, without optimising: cost, risk values, active constraints."""
         return self._plan(np.asarray(controls, float).ravel(), name or self.method.name, True, "not optimised", 0, 0.0)
 
-    def optimise(self, initial: np.ndarray, maxiter: int = 200) -> Plan:
-        """Solve the chance-constrained problem with SLSQP from `initial` controls.
+    def optimise(self, initial: np.ndarray, maxiter: int = 200, trust: float | None = None) -> Plan:
+        r"""Solve the chance-constrained problem with SLSQP from `initial` controls.
 
         SLSQP starts its quasi-Newton Hessian at the identity, and has no trust
         region. So it works in $z = C u$, with $C^T C$ the cost's Hessian at the
         start: there the identity is about right, and the first steps have the size
-        of the cost's own curvature. A step that size can still jump across the thin
-        shell where a localised bound rises from its tail mass to 1 (flat on both
-        sides, so the linearised constraints see nothing of it), into an obstacle,
-        and never come back. If SLSQP fails, or ends infeasible, it is run again from
-        the same start with $C$ scaled by each of `_CAUTION` in turn: the identity
-        then overestimates the curvature, the first steps are short, and BFGS learns
-        the real curvature on the way.
+        of the cost's own curvature.
+
+        A localised bound is flat at its tail mass wherever a step's noise box misses
+        the obstacle, and rises through a thin shell: the linearised constraints see
+        nothing of a shell until a step is in it, and a step the cost's size can
+        jump across it into the obstacle. Two remedies:
+
+        - `trust=None`: if SLSQP fails, or ends infeasible, it is run again from the
+          same start with $C$ scaled by each of `_CAUTION` in turn (the identity then
+          overestimates the curvature, and the first steps are short).
+        - `trust=rho`: a trust region in the positions (`_trust_region`). Each round
+          is one SLSQP solve with every mean position within `rho` of its noise
+          box's half-width per standard deviation ($\rho \sum_j |L_{t,ij}|$) of the
+          round's start. It cannot step more than that into a shell it did not
+          see. A result that is feasible and cheaper (or, from an infeasible start,
+          less infeasible) is accepted, and the region doubled if it was binding;
+          anything else is rejected, and the region quartered.
 
         **Arguments:**
 
-        - `initial`: warm-start controls, `(T, 2)`.
-        - `maxiter`: SLSQP's iteration limit.
+        - `initial`: warm-start controls, `(T, 2)` (with `trust`, rounds from an
+          infeasible start are accepted while they reduce the violation).
+        - `maxiter`: SLSQP's iteration limit (per round with `trust`).
+        - `trust`: the initial trust radius in standard deviations, or `None`.
 
-        **Returns:** a `Plan`; `success` is SLSQP's own verdict on the last run, and
-        the final point is kept even when it is `False`, so that it can still be
-        verified and reported.
+        **Returns:** a `Plan`; `success` is SLSQP's own verdict on the last run (with
+        `trust`: whether the last round converged inside its region), and the final
+        point is kept even when it is `False`, so that it can still be verified and
+        reported.
         """
         start = time.perf_counter()
         u0 = np.asarray(initial, float).ravel()
         hessian = np.asarray(jax.hessian(self._cost_fn)(jnp.asarray(u0)))
         chol = np.linalg.cholesky(hessian).T
-        bound = self.scenario.max_accel
-        iterations = 0
-        for caution in (1.0, *_CAUTION):
-            c = caution * chol
-            c_inv = scipy.linalg.solve_triangular(c, np.eye(u0.size))
-            result = self._slsqp(c, c_inv, u0, bound, maxiter)
-            iterations += int(result.nit)
-            u = c_inv @ result.x
-            if result.success and self._feasible(u):
-                break
+        c_inv = scipy.linalg.solve_triangular(chol, np.eye(u0.size))
+        if trust is not None:
+            u, success, message, iterations = self._trust_region(chol, c_inv, u0, maxiter, trust)
+        else:
+            iterations = 0
+            for caution in (1.0, *_CAUTION):
+                result = self._slsqp(caution * chol, c_inv / caution, u0, maxiter)
+                iterations += int(result.nit)
+                u = c_inv @ result.x / caution
+                if result.success and self._feasible(u):
+                    break
+            success, message = bool(result.success), str(result.message)
         wall = time.perf_counter() - start
-        return self._plan(u, self.method.name, bool(result.success), str(result.message), iterations, wall)
+        return self._plan(u, self.method.name, success, message, iterations, wall)
 
-    def _feasible(self, u: np.ndarray, tol: float = 1e-6) -> bool:
+    def _trust_region(self, c, c_inv, u, maxiter, radius):
+        # Rounds of SLSQP, each within a box around the round's start positions. A
+        # round's result is accepted if it is better in (violation, cost), in that order.
+        sigma = np.abs(np.asarray(self._sqrt_covs)).sum(axis=2)  # (T + 1, 2)
+        merit = lambda v: (self._violation(v), float(self._cost(jnp.asarray(v))[0]))
+        best = merit(u)
+        iterations, message, success = 0, "no round", False
+        for _ in range(_ROUNDS):
+            result = self._slsqp(c, c_inv, u, maxiter, trust=(u, radius * sigma))
+            iterations += int(result.nit)
+            v = c_inv @ result.x
+            found = merit(v)
+            if found < best:
+                moved = np.abs(np.asarray(self._positions(v) - self._positions(u))) / (radius * sigma)
+                binding = moved.max() > 0.9
+                gain = best[1] - found[1]
+                u, best = v, found
+                success, message = bool(result.success) and not binding and found[0] == 0.0, str(result.message)
+                if binding:
+                    radius *= 2.0
+                elif found[0] == 0.0 and (result.success or gain < _TRUST_FTOL * found[1]):
+                    break
+            else:
+                radius /= 4.0
+                success, message = False, f"round rejected ({result.message}), radius now {radius:.3g} sigma"
+                if radius < _MIN_RADIUS:
+                    break
+        return u, success, message, iterations
+
+    def _violation(self, u: np.ndarray, tol: float = 1e-6) -> float:
+        # How far u is from feasible (0: feasible): the chance constraints in their log
+        # space, plus the terminal condition's residual and the control limits' excess.
         r = self._risk_at(u)[0]
-        return bool(np.all(r.sum(axis=1) <= self.scenario.step_delta * (1 + tol)) and r.sum() <= self.scenario.delta * (1 + tol))
+        excess = np.concatenate([np.log(r.sum(axis=1) / self.scenario.step_delta), [np.log(r.sum() / self.scenario.delta)]])
+        g_map, g = self._terminal
+        terminal = np.abs(g_map @ u + g - self._target).max()
+        limits = np.abs(u).max() - self.scenario.max_accel
+        return float(max(excess.max() - tol, 0.0) + max(terminal - tol, 0.0) + max(limits - tol, 0.0))
 
-    def _slsqp(self, c, c_inv, u0, bound, maxiter):
+    def _feasible(self, u: np.ndarray) -> bool:
+        return self._violation(u) == 0.0
+
+    def _slsqp(self, c, c_inv, u0, maxiter, trust=None):
         def in_z(constraint):
             fun, jac = constraint["fun"], constraint["jac"]
             return {"type": constraint["type"], "fun": lambda z: fun(c_inv @ z), "jac": lambda z: jac(c_inv @ z) @ c_inv}
@@ -227,11 +286,18 @@ class Planner:
             value, grad = self._cost(jnp.asarray(c_inv @ z))
             return float(value), np.asarray(grad) @ c_inv
 
-        limits = {  # |u_i| <= bound, now a general linear constraint
-            "type": "ineq",
-            "fun": lambda z: np.concatenate([bound - c_inv @ z, bound + c_inv @ z]),
-            "jac": lambda z: np.vstack([-c_inv, c_inv]),
-        }
+        bound = self.scenario.max_accel
+        linear = [  # |u_i| <= bound, now a general linear constraint
+            (np.vstack([-c_inv, c_inv]), np.full(2 * u0.size, bound))
+        ]
+        if trust is not None:  # |s_t(u) - s_t(centre)| <= radius_t, per coordinate
+            centre, radius = trust
+            m = np.asarray(self._map).reshape(-1, u0.size)
+            at = m @ centre
+            linear.append((np.vstack([-m @ c_inv, m @ c_inv]), np.concatenate([radius.ravel() + at, radius.ravel() - at])))
+        a = np.vstack([row for row, _ in linear])
+        b = np.concatenate([rhs for _, rhs in linear])
+        limits = {"type": "ineq", "fun": lambda z: b + a @ z, "jac": lambda z: a}
         return scipy.optimize.minimize(
             cost,
             c @ u0,
