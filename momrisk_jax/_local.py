@@ -14,8 +14,8 @@ $P(z \in K(s)) \ge 1 - E[\bar p(z)]$. The model keeps certificates for the inter
 $J_{ij} = [g_i, g_j]$ of a fixed grid $g$ of $[-1, 1]$ (Chebyshev–Lobatto points: dense
 near $\pm 1$, where $K(s)$ ends when the risk is small). For the upper bound each end
 of $K(s)$ is rounded outward to the grid, for the lower bound inward, and the bound
-is a convex combination of those of the nearest and the next grid point, with $C^2$
-weights (`_pick_up`): every term is valid, so the bound is, and it is continuous in
+is that of the nearest grid point, handed over to the next one with $C^2$ weights in
+the last quarter of each grid step (`_pick_up`): every term is valid, so the bound is, and it is continuous in
 $s$. A grid interval no sample state reached takes the certificates of the nearest
 solved interval that holds it (upper bound) or that it holds (lower bound), or else
 the trivial ones (upper 1, lower 0): valid too (`_fill`).
@@ -75,6 +75,9 @@ _MAX_SAMPLES = 1 << 18
 _BELIEF_FRACTIONS = (0.25, 0.5, 1.0)
 # Below this the paper's bound at a sample state no longer raises that state's weight.
 _FLOOR = 1e-8
+# The fraction of a grid step over which an end's weight passes to the next grid
+# point (`_pick_up`): smaller is tighter on average, and steeper in between.
+_HANDOVER = 0.25
 # Grid steps around each interval the samples reach whose certificates are solved too.
 _NEIGHBOURS = 3
 
@@ -82,15 +85,17 @@ _NEIGHBOURS = 3
 def _pick_up(x: Array, g: Array) -> tuple[Array, Array, Array]:
     r"""Grid points $\ge x$: `(tight, loose, w)`, the least such index, the next one, and the weight of the least.
 
-    $w = S((g_j - x) / (g_j - g_{j-1}))$: 1 as $x$ falls to the grid point below
-    (where $g_j$ is the least point $\ge x$ and the next interval's weight takes
-    over), 0 at $x = g_j$, where all weight is on $g_{j+1}$; so a blend of valid
-    choices that is $C^2$ in $x$. Below $g_0$ the same with the spacing of $g_0, g_1$.
+    $w = S(u / \tau)$ with $u = (g_j - x) / (g_j - g_{j-1})$, $\tau$ = `_HANDOVER`:
+    all weight is on the least point $g_j \ge x$ except within $\tau$ of a grid step
+    below it, where it passes to $g_{j+1}$, the only choice valid once $x$ passes
+    $g_j$. So a blend of valid choices, $C^2$ in $x$, that pays for one grid step of
+    rounding, not two, over most of each step. Below $g_0$ the same with the spacing
+    of $g_0, g_1$.
     """
     n = g.shape[0] - 1
     j = jnp.clip(jnp.searchsorted(g, jax.lax.stop_gradient(x), side="left"), 0, n)
     step = jnp.where(j > 0, g[j] - g[jnp.maximum(j - 1, 0)], g[1] - g[0])
-    return j, jnp.minimum(j + 1, n), _smootherstep((g[j] - x) / step)
+    return j, jnp.minimum(j + 1, n), _smootherstep((g[j] - x) / (_HANDOVER * step))
 
 
 def _pick_down(x: Array, g: Array) -> tuple[Array, Array, Array]:

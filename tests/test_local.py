@@ -133,7 +133,10 @@ def test_jit_vmap_and_batches_agree_with_eager(local):
     np.testing.assert_allclose(alone, eager, rtol=0, atol=1e-14)
 
 
-@pytest.mark.parametrize("s", [[0.42, 0.03], [0.29, 0.16], [0.36, -0.05]])
+# Not at x2 = 0.16, the belief's box half-width at 0.8 L0 (5 x 0.032): there the box's
+# lower x2 edge is 0, the enclosure's least Bernstein coefficient changes, and the
+# bound has a kink (one-sided slopes -11.6 and -22.4; differentiable almost everywhere).
+@pytest.mark.parametrize("s", [[0.42, 0.03], [0.29, 0.15], [0.36, -0.05]])
 def test_gradients_match_central_differences(local, belief, s):
     s = np.asarray(s)
     # A belief's moments are compressed over the range of their own nodes, which moves
