@@ -17,7 +17,7 @@ def main(argv=None) -> None:
     parser.add_argument("--out", default="trajopt_out", help="output directory (default: trajopt_out)")
     parser.add_argument("--quick", action="store_true", help="a small instance (20 steps, one window)")
     parser.add_argument("--mc-samples", type=int, help="Monte Carlo runs per trajectory (default 100000)")
-    parser.add_argument("--degree", type=int, help="certificate degree (default 20)")
+    parser.add_argument("--degree", type=int, help="certificate degree (default 30; 20 with --quick)")
     parser.add_argument("--method", choices=("fitted", "paper"), help="momrisk's TiledModel certificates (default fitted)")
     parser.add_argument("--delta", type=float, help="total risk budget Delta (default 0.05; per step 0.4 Delta)")
     parser.add_argument("--model", choices=("local", "tiled"), help="momrisk's models: LocalModel (default) or TiledModel")

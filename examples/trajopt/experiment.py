@@ -60,7 +60,9 @@ class Config:
 
     @classmethod
     def full(cls) -> "Config":
-        return cls()
+        # Degree 30: the bounds near the moving dumbbell are ~100x the truth at degree 20,
+        # and the plan's Monte Carlo risk is 0.036 Delta there; 0.06 Delta at 30.
+        return cls(degree=30)
 
     @classmethod
     def quick(cls) -> "Config":

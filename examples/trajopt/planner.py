@@ -247,9 +247,9 @@ class Planner:
             iterations += int(result.nit)
             v = c_inv @ result.x
             found = merit(v)
+            moved = np.abs(np.asarray(self._positions(v) - self._positions(u))) / (radius * sigma)
+            binding = moved.max() > 0.9
             if found < best:
-                moved = np.abs(np.asarray(self._positions(v) - self._positions(u))) / (radius * sigma)
-                binding = moved.max() > 0.9
                 gain = best[1] - found[1]
                 u, best = v, found
                 success, message = bool(result.success) and not binding and found[0] == 0.0, str(result.message)
@@ -257,6 +257,11 @@ class Planner:
                     radius *= 2.0
                 elif found[0] == 0.0 and (result.success or gain < _TRUST_FTOL * found[1]):
                     break
+            elif result.success and not binding and best[0] == 0.0:
+                # SLSQP converged inside the region, to no better point than this
+                # feasible one: a local optimum (the endgame's rounds return it again).
+                success, message = True, f"converged ({result.message})"
+                break
             else:
                 radius /= 4.0
                 success, message = False, f"round rejected ({result.message}), radius now {radius:.3g} sigma"

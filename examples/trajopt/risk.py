@@ -4,11 +4,12 @@ Each method gives, for the mean position $s_t$, the square-root covariance $L_t$
 the position error and the obstacles' reference points $c_j(t)$, one number per
 obstacle for the chance constraints:
 
-- `momrisk`: the certified upper bound of `momrisk_jax.TiledModel` (moment-SOS
-  indicator certificates over tiles of the whole map; the noise is $N(0, I)$
-  truncated at $\pm k$ per standardised component, and the Gaussian mass beyond is
-  added). The library localises it itself: tiles the obstacle cannot reach are
-  exactly 0 (plus the tail mass).
+- `momrisk`: the certified upper bound of `momrisk_jax.LocalModel` (moment-SOS
+  indicator certificates for a grid of intervals, $z$ scaled over each step's own
+  noise box; the noise is $N(0, I)$ truncated at $\pm k$ per standardised component,
+  and the Gaussian mass beyond is added), or of `momrisk_jax.TiledModel` (tiles of the
+  whole map). The library localises it itself: where a step's box cannot reach an
+  obstacle the bound is exactly the tail mass.
 - `cantelli`: the two-moment bound $P(f \ge l) \le \sigma^2 / (\sigma^2 + (l - \mu)^2)$,
   $\mu < l$, with the exact mean and variance of each constraint polynomial $f$
   (Gauss–Hermite times the parameters' Gauss rules), as in risk-contour planners.
@@ -94,7 +95,7 @@ class RiskMethod:
     - `obstacles`: for each window, one `(position, sqrt_cov) -> (lower, upper)` per
         obstacle, in the obstacle's local coordinates.
     - `localisations`: one per obstacle, blended into the functions' values, or
-        `None` where the functions localise themselves (momrisk's `TiledModel`s).
+        `None` where the functions localise themselves (momrisk's models).
     - `certified`: whether `upper` is a guaranteed bound.
     """
 
