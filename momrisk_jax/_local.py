@@ -21,11 +21,14 @@ solved interval that holds it (upper bound) or that it holds (lower bound), or e
 the trivial ones (upper 1, lower 0): valid too (`_fill`).
 
 **Fitted certificates** (`method="fitted"`, the default). Each grid interval has the
-paper's certificate and one fitted (`get_certificate(reference=...)`) to the laws of
-$z$ at the model's sample states (a grid over the workspace; for a belief at
-`_BELIEF_FRACTIONS` of $\bar L$) whose bounds use it, each law weighted by one over
-the paper's bound there, so states at risk $10^{-5}$ count as much as states at
-$10^{-1}$. The bound is the least (for the lower bound, the greatest) of the two.
+paper's certificate and, per group of sample states (a grid over the workspace; for a
+belief at each of `_BELIEF_FRACTIONS` of $\bar L$), two fitted ones
+(`get_certificate(reference=...)`): one to the mixture of the laws of $z$ at the
+states whose bounds use it, each law weighted by one over the paper's bound there (so
+states at risk $10^{-5}$ count as much as states at $10^{-1}$), and one to the law at
+the state where that bound is least, the farthest into the tail (a mixture fit is
+pulled towards the body: at the worst uniform state of `bench_workspace`, 55x the
+truth against 21x). The bound is the least (for the lower bound, the greatest) of them.
 
 **Moments.** $E[T_k(z)]$ in the local scaling are computed at the Gauss nodes
 (`MomentPlan.local_moments`): exact, and stable however narrow $[c - h, c + h]$ is.
@@ -276,8 +279,9 @@ class LocalModel(_Bounded):
 
         groups, pairs = self._samples(sc)
         e0 = np.eye(d + 1)[0]
-        # The paper's, then (fitted) one per group of sample laws (a fraction of L's bound).
-        members = 1 + len(groups) if method == "fitted" else 1
+        # The paper's, then (fitted) per group of sample laws (a fraction of L's bound)
+        # one for their mixture, and after all those one for the group's faintest law.
+        members = 1 + 2 * len(groups) if method == "fitted" else 1
         inside = np.tile(e0, (grid + 1, grid + 1, members, 1))
         outside = np.tile(e0, (grid + 1, grid + 1, members, 1))
         # [-1, 1] itself: K covers everything z can be, upper = lower = 1.
@@ -291,7 +295,7 @@ class LocalModel(_Bounded):
             # The paper's bounds at the samples weigh their laws (relative fit).
             upper = np.einsum("sk,sk->s", uw, np.einsum("skd,sd->sk", inside[ui, uj, 0], m))
             weight = 1.0 / np.maximum(upper, _FLOOR)
-            mixture = {}
+            mixture, faintest = {}, {}
             for rows, cols, ws in ((ui, uj, uw), (li, lj, lw)):
                 for c in range(4):
                     for s in np.flatnonzero(ws[:, c] > 0):
@@ -300,10 +304,16 @@ class LocalModel(_Bounded):
                             acc = mixture.setdefault(ik, [np.zeros(d + 1), 0.0])
                             acc[0] += weight[s] * m[s]
                             acc[1] += weight[s]
+                            if weight[s] > faintest.get(ik, (0.0, None))[0]:
+                                faintest[ik] = (weight[s], m[s])
             for ik, (total, wsum) in mixture.items():
                 cert = get_certificate(g[ik[0]], g[ik[1]], d, cache=cache, solve=solve, reference=total / wsum)
                 inside[ik][member] = cert.inside
                 outside[ik][member] = cert.outside
+            for ik, (_, law) in faintest.items():
+                cert = get_certificate(g[ik[0]], g[ik[1]], d, cache=cache, solve=solve, reference=law / law[0])
+                inside[ik][len(groups) + member] = cert.inside
+                outside[ik][len(groups) + member] = cert.outside
         _fill(inside, outside, set(paper), g)
         margin = lambda c: _rounding_margin(float(np.abs(c).sum()), d)
         self.inside, self.outside = f64(inside), f64(outside)
