@@ -306,14 +306,15 @@ class LocalModel(_Bounded):
                             acc[1] += weight[s]
                             if weight[s] > faintest.get(ik, (0.0, None))[0]:
                                 faintest[ik] = (weight[s], m[s])
-            for ik, (total, wsum) in mixture.items():
-                cert = get_certificate(g[ik[0]], g[ik[1]], d, cache=cache, solve=solve, reference=total / wsum)
-                inside[ik][member] = cert.inside
-                outside[ik][member] = cert.outside
-            for ik, (_, law) in faintest.items():
-                cert = get_certificate(g[ik[0]], g[ik[1]], d, cache=cache, solve=solve, reference=law / law[0])
-                inside[ik][len(groups) + member] = cert.inside
-                outside[ik][len(groups) + member] = cert.outside
+            references = (
+                (member, {ik: total / wsum for ik, (total, wsum) in mixture.items()}),
+                (len(groups) + member, {ik: law / law[0] for ik, (_, law) in faintest.items()}),
+            )
+            for slot, fits in references:
+                for ik, reference in fits.items():
+                    cert = get_certificate(g[ik[0]], g[ik[1]], d, cache=cache, solve=solve, reference=reference)
+                    inside[ik][slot] = cert.inside
+                    outside[ik][slot] = cert.outside
         _fill(inside, outside, set(paper), g)
         margin = lambda c: _rounding_margin(float(np.abs(c).sum()), d)
         self.inside, self.outside = f64(inside), f64(outside)

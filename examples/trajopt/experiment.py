@@ -61,7 +61,7 @@ class Config:
     @classmethod
     def full(cls) -> "Config":
         # Degree 30: the bounds near the moving dumbbell are ~100x the truth at degree 20,
-        # and the plan's Monte Carlo risk is 0.036 Delta there; 0.06 Delta at 30.
+        # and the plan's Monte Carlo risk is 0.036 Delta there; 0.10 Delta at 30.
         return cls(degree=30)
 
     @classmethod

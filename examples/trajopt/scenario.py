@@ -38,7 +38,7 @@ def _frame(angle: float, scale: float) -> tuple[Polynomial, Polynomial]:
     # Exact zeros at multiples of pi/2: cos(pi/2) = 6e-17 would otherwise couple x1
     # and x2 (and a moving obstacle's offset) in every monomial, and the moment plan
     # then needs one tensor rule over all of them (41^3 nodes for the dumbbell at
-    # d = 20, instead of a 41 x 41 rule and a 41-point one).
+    # d = 20, instead of a 41 x 41 rule and a 21-point one).
     c, s = (0.0 if abs(v) < 1e-12 else v for v in (math.cos(angle), math.sin(angle)))
     return (c * x1 + s * x2) * (1.0 / scale), (-s * x1 + c * x2) * (1.0 / scale)
 
