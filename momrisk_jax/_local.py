@@ -60,7 +60,7 @@ from ._model import (
     state_supports,
     support_intervals,
 )
-from ._moments import MomentPlan, check_x64, plan_moments
+from ._moments import MomentPlan, _weighted_moments, check_x64, local_scaling, plan_moments
 from ._problem import Problem
 from ._reduce import least
 from ._scaling import scale
@@ -131,17 +131,54 @@ def _reaches(a, b, edge: float = 1.0 + 2.0 * BLEND):
 
 
 def _local_law(moments: MomentPlan, enclosure, interval, shifts, loadings):
-    # The local scaling at one state: moments of z, and K(s) = [a, b].
-    m, c, h = moments.local_moments(*enclosure, shifts, loadings)
-    return m, (interval[0] - c) / h, (interval[1] - c) / h
+    # The local scaling at one state: the measure of z (values, weights), and K(s) = [a, b].
+    vals, w = moments.local_measure(shifts, loadings)
+    c, h = local_scaling(*enclosure, vals)
+    return (vals - c) / h, w, (interval[0] - c) / h, (interval[1] - c) / h
+
+
+def _squeezed(z: Array, a: Array, b: Array, rows: Array, cols: Array, g: Array) -> Array:
+    r"""The values of $z' = \psi(z)$ for each grid interval $[g_i, g_j] \supseteq K(s)$ of the upper bound, `(4, n)`.
+
+    Rounding an end of $K(s) \cap [-1, 1] = [a, b]$ out to the grid adds the law's
+    mass between them to the bound, and in the far tail that mass can be several
+    times the risk itself. Where the other end is the grid's own ($g_i = -1$, so
+    $[g_i, g_j]$ holds everything below $b$), an affine $\psi$ that fixes $1$ and
+    maps $b$ onto $g_j$ exactly, $\psi(z) = 1 - \rho (1 - z)$ with
+    $\rho = (1 - g_j)/(1 - b) \le 1$, keeps $z'$ in $[-1, 1]$ and puts $\psi(K(s))$
+    inside $[g_i, g_j]$, with nothing added: the certificate of $[g_i, g_j]$ applied
+    to $z'$ is a valid upper bound, for the price of squeezing the law by $\rho$
+    (by a fraction of a grid step over $1 - b$: little where $b$ is near $-1$,
+    where the risk is small). Mirrored where $g_j = 1$. Other intervals: $\psi$ = identity.
+    """
+    n = g.shape[0] - 1
+    a, b = jnp.clip(a, -1.0, 1.0), jnp.clip(b, -1.0, 1.0)
+    top = (rows == 0) & (cols < n)
+    bottom = (cols == n) & (rows > 0)
+    # Safe denominators: the branch not taken must not put 0 / 0 into the gradient.
+    rho_top = (1.0 - g[cols]) / jnp.where(top, 1.0 - b, 1.0)
+    rho_bottom = (1.0 + g[rows]) / jnp.where(bottom, 1.0 + a, 1.0)
+    return jnp.where(
+        top[:, None],
+        1.0 - rho_top[:, None] * (1.0 - z),
+        jnp.where(bottom[:, None], rho_bottom[:, None] * (1.0 + z) - 1.0, z),
+    )
+
+
+def _laws(moments, enclosure, interval, shifts, loadings, g):
+    """At one state: the moments (identity scaling), those of each upper grid interval's $\psi$, $a$, $b$, the grid intervals."""
+    z, w, a, b = _local_law(moments, enclosure, interval, shifts, loadings)
+    outer, inner = _grid_intervals(a, b, g)
+    d = moments.degree
+    m = _weighted_moments(z, w, d)
+    squeezed = jax.vmap(lambda x: _weighted_moments(x, w, d))(_squeezed(z, a, b, outer[0], outer[1], g))
+    return m, squeezed, a, b, outer, inner
 
 
 @functools.partial(jax.jit, static_argnames=("mixing", "names"))
 def _sample_laws(moments, support, interval, mixing, names, states, L, g):
     def one(s):
-        law = (moments, support(s, L), interval, dict(zip(names, s)), loadings_of(names, mixing, L))
-        m, a, b = _local_law(*law)
-        return m, a, b, _grid_intervals(a, b, g)
+        return _laws(moments, support(s, L), interval, dict(zip(names, s)), loadings_of(names, mixing, L), g)
 
     # In slices: a belief's rule over several variables is large, times thousands of states.
     return jax.lax.map(one, states, batch_size=64)
@@ -291,21 +328,23 @@ class LocalModel(_Bounded):
         for ik, cert in paper.items():
             inside[ik][:] = cert.inside
             outside[ik][:] = cert.outside
-        for member, (m, (ui, uj, uw), (li, lj, lw)) in enumerate(groups if members > 1 else (), start=1):
+        for member, (m, squeezed, (ui, uj, uw), (li, lj, lw)) in enumerate(groups if members > 1 else (), start=1):
             # The paper's bounds at the samples weigh their laws (relative fit).
-            upper = np.einsum("sk,sk->s", uw, np.einsum("skd,sd->sk", inside[ui, uj, 0], m))
+            paper_at = lambda laws: np.einsum("sk,sk->s", uw, np.einsum("skd,skd->sk", inside[ui, uj, 0], laws))
+            upper = np.minimum(paper_at(m[:, None, :]), paper_at(squeezed))
             weight = 1.0 / np.maximum(upper, _FLOOR)
             mixture, faintest = {}, {}
-            for rows, cols, ws in ((ui, uj, uw), (li, lj, lw)):
+            # Each interval is fitted to the laws it is applied to: squeezed (upper), as they are (lower).
+            for rows, cols, ws, laws in ((ui, uj, uw, squeezed), (li, lj, lw, np.repeat(m[:, None], 4, axis=1))):
                 for c in range(4):
                     for s in np.flatnonzero(ws[:, c] > 0):
                         ik = (int(rows[s, c]), int(cols[s, c]))
                         if ik in paper:
                             acc = mixture.setdefault(ik, [np.zeros(d + 1), 0.0])
-                            acc[0] += weight[s] * m[s]
+                            acc[0] += weight[s] * laws[s, c]
                             acc[1] += weight[s]
                             if weight[s] > faintest.get(ik, (0.0, None))[0]:
-                                faintest[ik] = (weight[s], m[s])
+                                faintest[ik] = (weight[s], laws[s, c])
             references = (
                 (member, {ik: total / wsum for ik, (total, wsum) in mixture.items()}),
                 (len(groups) + member, {ik: law / law[0] for ik, (_, law) in faintest.items()}),
@@ -332,7 +371,7 @@ class LocalModel(_Bounded):
         return self.intervals[0]
 
     def _samples(self, sc):
-        """The laws of z at the sample states and the grid intervals their bounds use, in numpy."""
+        """The laws of z at the sample states (identity and, per upper grid interval, squeezed) and the grid intervals their bounds use, in numpy."""
         names = self.state_variables
         n = len(names)
         lo, hi = sc.workspace
@@ -360,12 +399,12 @@ class LocalModel(_Bounded):
             # Padded to a power of two: few sizes, few compilations.
             size = 1 << int(math.ceil(math.log2(len(near))))
             padded = np.concatenate([near, np.repeat(near[:1], size - len(near), axis=0)])
-            m, a, b, (outer, inner) = jax.tree_util.tree_map(
+            m, squeezed, a, b, outer, inner = jax.tree_util.tree_map(
                 lambda x: np.asarray(x)[: len(near)],
                 _sample_laws(self.moments, self.support, self.interval, self.mixing, names, jnp.asarray(padded), L, self.grid),
             )
             keep = _reaches(a, b)
-            out.append((m[keep], *(tuple(x[keep] for x in part) for part in (outer, inner))))
+            out.append((m[keep], squeezed[keep], *(tuple(x[keep] for x in part) for part in (outer, inner))))
             for rows, cols, ws in (outer, inner):
                 for c in range(4):
                     use = keep & (ws[:, c] > 0)
@@ -388,13 +427,14 @@ class LocalModel(_Bounded):
             v = jnp.asarray(self.constant, dtype=jnp.float64)
             return _finish(self, s, L, v, v, result, throw)
         enclosure = self.support(s, L)
-        m, a, b = _local_law(self.moments, enclosure, self.interval, shifts, loadings)
-        (ui, uj, uw), (li, lj, lw) = _grid_intervals(a, b, self.grid)
-        # Every member of every grid interval around (inside) K(s) is valid: the least, blended.
+        m, squeezed, a, b, (ui, uj, uw), (li, lj, lw) = _laws(self.moments, enclosure, self.interval, shifts, loadings, self.grid)
+        # Every member of every grid interval around (inside) K(s) is valid, on the law as
+        # it is and (upper) squeezed onto the interval: the least, blended.
         if side == "lower":
             upper = jnp.ones(())
         else:
-            upper = uw @ least(self.inside[ui, uj] @ m + self.margin_inside[ui, uj])
+            values = jnp.concatenate([self.inside[ui, uj] @ m, jnp.einsum("kjd,kd->kj", self.inside[ui, uj], squeezed)], axis=-1)
+            upper = uw @ least(values + jnp.tile(self.margin_inside[ui, uj], 2))
         if side == "upper":
             lower = jnp.zeros(())
         else:

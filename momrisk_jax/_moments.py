@@ -326,6 +326,12 @@ def _center_halfwidth(low, high):
     return c, jnp.maximum(0.5 * (high - low), 1e-12 * (1.0 + jnp.abs(c)))
 
 
+def local_scaling(low: Float[Array, ""], high: Float[Array, ""], values: Float[Array, " n"]) -> tuple[Array, Array]:
+    """`(c, h)`: the least $[c - h, c + h]$ holding the enclosure `[low, high]` and every value (no gradient from the values)."""
+    pts = jax.lax.stop_gradient(values)
+    return _center_halfwidth(jnp.minimum(low, jnp.min(pts)), jnp.maximum(high, jnp.max(pts)))
+
+
 def _convolve(
     parts: Sequence[Part], degree: int, shifts, loadings, acc=None, compress_last: bool = False, own: bool = False
 ):
@@ -445,6 +451,34 @@ class MomentPlan(eqx.Module):
         vals, w, _, _ = _convolve(self.parts, d, shifts, loadings, acc)
         return _weighted_moments((vals + self.constant - center) / halfwidth, w, d)
 
+    def local_measure(
+        self, shifts: Mapping[str, Array] | None = None, loadings: Mapping[str, Array] | None = None
+    ) -> tuple[Float[Array, " n"], Float[Array, " n"]]:
+        r"""`(values, weights)`: a discrete measure with the moments of $P$ up to order $d$ at these shifts.
+
+        $\sum_i w_i f(v_i) = E[f(P)]$ for every polynomial $f$ of degree $\le d$, and
+        every $v_i$ lies within the range of $P$'s own quadrature values (no point
+        of a Lobatto compression outside it, see `_convolve`): so in any affine
+        scaling that maps that range into $[-1, 1]$, $|T_k| \le 1$ at every point and
+        the moments are exact and stable however narrow the scaling. At most
+        $d + 1$ points (a larger rule is compressed onto the Lobatto points of its
+        own range), so further scalings of it cost little.
+
+        **Arguments:** `shifts`, `loadings`: as for `moments`.
+
+        **Returns:** `values`, `weights`, each `(n,)`, $n \le d + 1$.
+        """
+        shifts, loadings = self._inputs(shifts, loadings)
+        d = self.degree
+        if self.fixed is None and not self.parts:
+            return jnp.full(1, self.constant, dtype=jnp.float64), jnp.ones(1)
+        acc = None if self.fixed is None else (*self.fixed, *self.fixed_range)
+        vals, w, _, _ = _convolve(self.parts, d, shifts, loadings, acc, own=True)
+        if vals.size > d + 1:
+            low, high = jax.lax.stop_gradient(jnp.min(vals)), jax.lax.stop_gradient(jnp.max(vals))
+            vals, w = _lobatto(lambda c, h: _weighted_moments((vals - c) / h, w, d), low, high, d)
+        return vals + self.constant, w
+
     def local_moments(
         self,
         low: Float[Array, ""],
@@ -455,26 +489,17 @@ class MomentPlan(eqx.Module):
         r"""`(m, c, h)`: $m_k = E[T_k((P - c)/h)]$ with $z$ scaled over a state's own range.
 
         $[c - h, c + h]$ is the least interval holding `[low, high]` (an enclosure
-        of $P$ at these shifts, e.g. `LocalSupport`) and every quadrature point, so
-        $|z| \le 1$ wherever $P$ can be. Unlike `moments` with a narrow scaling, no
-        Lobatto compression here has points outside the values' own range (see
-        `_convolve`): the moments stay exact and stable for any width of $[c - h, c + h]$.
+        of $P$ at these shifts, e.g. `LocalSupport`) and every point of
+        `local_measure`, so $|z| \le 1$ wherever $P$ can be, and the moments stay
+        exact and stable for any width of $[c - h, c + h]$.
 
         **Arguments:** `low`, `high`: the enclosure; `shifts`, `loadings`: as for `moments`.
 
         **Returns:** the moments `(d + 1,)`, and $c$, $h$.
         """
-        shifts, loadings = self._inputs(shifts, loadings)
-        d = self.degree
-        if self.fixed is None and not self.parts:
-            vals, w = jnp.zeros(1), jnp.ones(1)
-        else:
-            acc = None if self.fixed is None else (*self.fixed, *self.fixed_range)
-            vals, w, _, _ = _convolve(self.parts, d, shifts, loadings, acc, own=True)
-        vals = vals + self.constant
-        pts = jax.lax.stop_gradient(vals)
-        c, h = _center_halfwidth(jnp.minimum(low, jnp.min(pts)), jnp.maximum(high, jnp.max(pts)))
-        return _weighted_moments((vals - c) / h, w, d), c, h
+        vals, w = self.local_measure(shifts, loadings)
+        c, h = local_scaling(low, high, vals)
+        return _weighted_moments((vals - c) / h, w, self.degree), c, h
 
     def _groups(self) -> list[tuple[Part, ...]]:
         # The bilinear form couples two groups; more moving parts are dealt out

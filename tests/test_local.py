@@ -186,3 +186,36 @@ def test_bounds_bracket_the_truth_anywhere_near_the_obstacle(local, fns, x, angl
     t = truth("uniform", s)
     lo, up = pair(fns[0](local, jnp.asarray(s)))
     assert lo - TOL <= t <= up + TOL, (s, lo, t, up)
+
+
+@settings(max_examples=200, deadline=None, derandomize=True)
+@given(a=st.floats(-1.5, 1.5), width=st.floats(0.0, 3.0), grid=st.sampled_from([2, 5, 16, 64]))
+def test_squeezing_onto_the_grid_keeps_z_in_range_and_k_in_its_interval(a, width, grid):
+    # The upper bound's affine maps (`_squeezed`), checked on their defining properties
+    # for K(s) = [a, b] anywhere: psi([-1, 1]) inside [-1, 1], psi(K(s) & [-1, 1]) inside
+    # the grid interval it is applied with, and the map exact (an end onto the grid) or identity.
+    from momrisk_jax._local import _grid_intervals, _squeezed
+
+    b = a + width
+    g = -np.cos(np.pi * np.arange(grid + 1) / grid)
+    g[0], g[-1] = -1.0, 1.0
+    (rows, cols, _), _ = _grid_intervals(jnp.asarray(a), jnp.asarray(b), jnp.asarray(g))
+    z = np.linspace(-1.0, 1.0, 401)
+    lo, hi = np.clip(a, -1, 1), np.clip(b, -1, 1)
+    z = np.unique(np.concatenate([z, [lo, hi]]))
+    psi = np.asarray(_squeezed(jnp.asarray(z), jnp.asarray(a), jnp.asarray(b), rows, cols, jnp.asarray(g)))
+    slack = 4 * EPS
+    for k in range(4):
+        i, j = int(rows[k]), int(cols[k])
+        assert psi[k].min() >= -1 - slack and psi[k].max() <= 1 + slack
+        inside = (z >= lo) & (z <= hi)
+        assert np.all(psi[k][inside] >= g[i] - slack) and np.all(psi[k][inside] <= g[j] + slack), (k, i, j)
+        # Affine, increasing, and a contraction.
+        slope = 0.5 * (psi[k][-1] - psi[k][0])
+        assert 0 < slope <= 1 + 1e-12
+        np.testing.assert_allclose(psi[k], psi[k][0] + slope * (z + 1), rtol=0, atol=slack)
+        # Where the interval's other end is the grid's own, K(s)'s end lands on the grid.
+        if i == 0 and j < grid:
+            assert psi[k][z == hi][0] == pytest.approx(g[j], abs=slack)
+        if j == grid and i > 0:
+            assert psi[k][z == lo][0] == pytest.approx(g[i], abs=slack)
