@@ -16,7 +16,13 @@ near $\pm 1$, where $K(s)$ ends when the risk is small). For the upper bound eac
 of $K(s)$ is rounded outward to the grid, for the lower bound inward, and the bound
 is that of the nearest grid point, handed over to the next one with $C^2$ weights in
 the last quarter of each grid step (`_pick_up`): every term is valid, so the bound is, and it is continuous in
-$s$. A grid interval no sample state reached takes the certificates of the nearest
+$s$. Where the upper bound's interval has one end at $\pm 1$ (so it holds all of
+$[-1, 1]$ on that side of $K(s)$, the usual case at low risk), its certificate is
+also applied to $z' = \psi(z)$, an affine contraction of $[-1, 1]$ into itself that
+fixes that end and maps $K(s)$'s end exactly onto the grid point (`_squeezed`):
+rounding out puts the law's mass between the two into the bound, which in the far
+tail can be several times the risk, while the squeeze costs a fraction of a grid
+step over the distance to the fixed end. A grid interval no sample state reached takes the certificates of the nearest
 solved interval that holds it (upper bound) or that it holds (lower bound), or else
 the trivial ones (upper 1, lower 0): valid too (`_fill`).
 
@@ -30,8 +36,10 @@ the state where that bound is least, the farthest into the tail (a mixture fit i
 pulled towards the body: at the worst uniform state of `bench_workspace`, 55x the
 truth against 21x). The bound is the least (for the lower bound, the greatest) of them.
 
-**Moments.** $E[T_k(z)]$ in the local scaling are computed at the Gauss nodes
-(`MomentPlan.local_moments`): exact, and stable however narrow $[c - h, c + h]$ is.
+**Moments.** $E[T_k(z)]$ in the local scaling are computed at the Gauss nodes,
+compressed onto at most $d + 1$ points of their own range (`MomentPlan.local_measure`):
+exact, and stable however narrow $[c - h, c + h]$ is, and cheap to take in the
+squeezed scalings too.
 Where $K$ misses (or covers) the enclosure the bounds are exactly 0 (or 1), as for
 `RiskModel`'s local support.
 """
@@ -72,8 +80,11 @@ METHODS = ("fitted", "paper")
 # Intervals of the default grid (G + 1 Chebyshev-Lobatto points of [-1, 1]).
 GRID = 64
 # Sample states for the fitted laws: spaced this fraction of the state's own box's
-# half-width along each axis, at most this many (coarsened by whole factors).
-_SPACING = 0.25
+# half-width along each axis, at most this many (coarsened by whole factors). In the far
+# tail K(s)'s end crosses a grid interval within a few such steps, so at 0.25 an interval
+# saw one or two laws, and a state between them got 36x its truth (uniform noise, risk
+# 1e-5, d = 40) where at 0.1 it gets 6.4x (the sharp bound: 5x), for about the same build.
+_SPACING = 0.1
 _MAX_SAMPLES = 1 << 18
 _BELIEF_FRACTIONS = (0.25, 0.5, 1.0)
 # Below this the paper's bound at a sample state no longer raises that state's weight.
