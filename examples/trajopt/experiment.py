@@ -61,7 +61,8 @@ class Config:
     @classmethod
     def full(cls) -> "Config":
         # Degree 30: the bounds near the moving dumbbell are ~100x the truth at degree 20,
-        # and the plan's Monte Carlo risk is 0.036 Delta there; 0.10 Delta at 30.
+        # and the plan's Monte Carlo risk was 0.036 Delta there (0.10 Delta at 30, measured
+        # before LocalModel's squeeze; 0.15 Delta after).
         return cls(degree=30)
 
     @classmethod
