@@ -22,7 +22,10 @@ also applied to $z' = \psi(z)$, an affine contraction of $[-1, 1]$ into itself t
 fixes that end and maps $K(s)$'s end exactly onto the grid point (`_squeezed`):
 rounding out puts the law's mass between the two into the bound, which in the far
 tail can be several times the risk, while the squeeze costs a fraction of a grid
-step over the distance to the fixed end. A grid interval no sample state reached takes the certificates of the nearest
+step over the distance to the fixed end. As $[-1, b]$ and $[a, 1]$ hold
+$K(s) \cap [-1, 1]$ too, the upper bound is also taken over their grid intervals,
+squeezed, and is the least of the three blends: where the enclosure reaches past one
+end of $K$ but the law does not (a loose enclosure), that end costs nothing. A grid interval no sample state reached takes the certificates of the nearest
 solved interval that holds it (upper bound) or that it holds (lower bound), or else
 the trivial ones (upper 1, lower 0): valid too (`_fill`).
 
@@ -129,10 +132,33 @@ def _combinations(left, right) -> tuple[Array, Array, Array]:
 
 
 def _grid_intervals(a: Array, b: Array, g: Array):
-    """`(outer, inner)`: the grid intervals, and weights, around and inside $K(s) = [a, b]$."""
-    outer = _combinations(_pick_down(jnp.clip(a, -1.0, 1.0), g), _pick_up(jnp.clip(b, -1.0, 1.0), g))
-    inner = _combinations(_pick_up(a, g), _pick_down(b, g))
-    return outer, inner
+    r"""`(upper, inner)`: the grid intervals, and weights, around and inside $K(s) = [a, b]$.
+
+    `upper` holds three families (`FAMILIES`), each a valid bound on its own: the
+    4 intervals around $K(s)$, and the 2 around $[-1, b]$ and the 2 around $[a, 1]$
+    (supersets of $K(s) \cap [-1, 1]$ that end at $\pm 1$, so the squeeze applies:
+    tighter where the enclosure reaches past one end of $K$ but the law of $z$
+    does not, as for the moving dumbbell of `examples/trajopt`). `inner`: the 4
+    intervals inside $K(s)$, for the lower bound.
+    """
+    (ti, li, wi), (tj, lj, wj) = _pick_down(jnp.clip(a, -1.0, 1.0), g), _pick_up(jnp.clip(b, -1.0, 1.0), g)
+    rows, cols, weights = _combinations((ti, li, wi), (tj, lj, wj))
+    n, zero = g.shape[0] - 1, jnp.zeros_like(tj)
+    upper = (
+        jnp.concatenate([rows, jnp.stack([zero, zero, ti, li])]),
+        jnp.concatenate([cols, jnp.stack([tj, lj, zero + n, zero + n])]),
+        jnp.concatenate([weights, jnp.stack([wj, 1.0 - wj, wi, 1.0 - wi])]),
+    )
+    return upper, _combinations(_pick_up(a, g), _pick_down(b, g))
+
+
+# The upper bound's families of grid intervals (slices of `_grid_intervals`'s `upper`).
+FAMILIES = ((0, 4), (4, 6), (6, 8))
+
+
+def _least_family(weights: Array, values: Array) -> Array:
+    """The least of the families' blended bounds, `sum(weights * values)` over each family's slice."""
+    return least(jnp.stack([jnp.sum(weights[..., i:j] * values[..., i:j], axis=-1) for i, j in FAMILIES], axis=-1))
 
 
 def _reaches(a, b, edge: float = 1.0 + 2.0 * BLEND):
@@ -149,7 +175,7 @@ def _local_law(moments: MomentPlan, enclosure, interval, shifts, loadings):
 
 
 def _squeezed(z: Array, a: Array, b: Array, rows: Array, cols: Array, g: Array) -> Array:
-    r"""The values of $z' = \psi(z)$ for each grid interval $[g_i, g_j] \supseteq K(s)$ of the upper bound, `(4, n)`.
+    r"""The values of $z' = \psi(z)$ for each grid interval $[g_i, g_j] \supseteq K(s)$ of the upper bound, `(k, n)`.
 
     Rounding an end of $K(s) \cap [-1, 1] = [a, b]$ out to the grid adds the law's
     mass between them to the bound, and in the far tail that mass can be several
@@ -179,11 +205,11 @@ def _squeezed(z: Array, a: Array, b: Array, rows: Array, cols: Array, g: Array) 
 def _laws(moments, enclosure, interval, shifts, loadings, g):
     """At one state: the moments (identity scaling), those of each upper grid interval's $\psi$, $a$, $b$, the grid intervals."""
     z, w, a, b = _local_law(moments, enclosure, interval, shifts, loadings)
-    outer, inner = _grid_intervals(a, b, g)
+    upper, inner = _grid_intervals(a, b, g)
     d = moments.degree
     m = _weighted_moments(z, w, d)
-    squeezed = jax.vmap(lambda x: _weighted_moments(x, w, d))(_squeezed(z, a, b, outer[0], outer[1], g))
-    return m, squeezed, a, b, outer, inner
+    squeezed = jax.vmap(lambda x: _weighted_moments(x, w, d))(_squeezed(z, a, b, upper[0], upper[1], g))
+    return m, squeezed, a, b, upper, inner
 
 
 @functools.partial(jax.jit, static_argnames=("mixing", "names"))
@@ -341,13 +367,13 @@ class LocalModel(_Bounded):
             outside[ik][:] = cert.outside
         for member, (m, squeezed, (ui, uj, uw), (li, lj, lw)) in enumerate(groups if members > 1 else (), start=1):
             # The paper's bounds at the samples weigh their laws (relative fit).
-            paper_at = lambda laws: np.einsum("sk,sk->s", uw, np.einsum("skd,skd->sk", inside[ui, uj, 0], laws))
-            upper = np.minimum(paper_at(m[:, None, :]), paper_at(squeezed))
+            paper_at = lambda laws: np.einsum("skd,skd->sk", inside[ui, uj, 0], laws)
+            upper = np.asarray(_least_family(uw, np.minimum(paper_at(m[:, None, :]), paper_at(squeezed))))
             weight = 1.0 / np.maximum(upper, _FLOOR)
             mixture, faintest = {}, {}
             # Each interval is fitted to the laws it is applied to: squeezed (upper), as they are (lower).
             for rows, cols, ws, laws in ((ui, uj, uw, squeezed), (li, lj, lw, np.repeat(m[:, None], 4, axis=1))):
-                for c in range(4):
+                for c in range(rows.shape[1]):
                     for s in np.flatnonzero(ws[:, c] > 0):
                         ik = (int(rows[s, c]), int(cols[s, c]))
                         if ik in paper:
@@ -410,14 +436,14 @@ class LocalModel(_Bounded):
             # Padded to a power of two: few sizes, few compilations.
             size = 1 << int(math.ceil(math.log2(len(near))))
             padded = np.concatenate([near, np.repeat(near[:1], size - len(near), axis=0)])
-            m, squeezed, a, b, outer, inner = jax.tree_util.tree_map(
+            m, squeezed, a, b, upper, inner = jax.tree_util.tree_map(
                 lambda x: np.asarray(x)[: len(near)],
                 _sample_laws(self.moments, self.support, self.interval, self.mixing, names, jnp.asarray(padded), L, self.grid),
             )
             keep = _reaches(a, b)
-            out.append((m[keep], squeezed[keep], *(tuple(x[keep] for x in part) for part in (outer, inner))))
-            for rows, cols, ws in (outer, inner):
-                for c in range(4):
+            out.append((m[keep], squeezed[keep], *(tuple(x[keep] for x in part) for part in (upper, inner))))
+            for rows, cols, ws in (upper, inner):
+                for c in range(rows.shape[1]):
                     use = keep & (ws[:, c] > 0)
                     pairs |= set(zip(rows[use, c].tolist(), cols[use, c].tolist()))
         # States between the samples move K(s)'s ends continuously: the reached
@@ -440,12 +466,13 @@ class LocalModel(_Bounded):
         enclosure = self.support(s, L)
         m, squeezed, a, b, (ui, uj, uw), (li, lj, lw) = _laws(self.moments, enclosure, self.interval, shifts, loadings, self.grid)
         # Every member of every grid interval around (inside) K(s) is valid, on the law as
-        # it is and (upper) squeezed onto the interval: the least, blended.
+        # it is and (upper) squeezed onto the interval: the least, blended; for the upper
+        # bound the least of its three families' blends.
         if side == "lower":
             upper = jnp.ones(())
         else:
             values = jnp.concatenate([self.inside[ui, uj] @ m, jnp.einsum("kjd,kd->kj", self.inside[ui, uj], squeezed)], axis=-1)
-            upper = uw @ least(values + jnp.tile(self.margin_inside[ui, uj], 2))
+            upper = _least_family(uw, least(values + jnp.tile(self.margin_inside[ui, uj], 2)))
         if side == "upper":
             lower = jnp.zeros(())
         else:

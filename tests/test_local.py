@@ -205,7 +205,7 @@ def test_squeezing_onto_the_grid_keeps_z_in_range_and_k_in_its_interval(a, width
     z = np.unique(np.concatenate([z, [lo, hi]]))
     psi = np.asarray(_squeezed(jnp.asarray(z), jnp.asarray(a), jnp.asarray(b), rows, cols, jnp.asarray(g)))
     slack = 4 * EPS
-    for k in range(4):
+    for k in range(len(rows)):
         i, j = int(rows[k]), int(cols[k])
         assert psi[k].min() >= -1 - slack and psi[k].max() <= 1 + slack
         inside = (z >= lo) & (z <= hi)
