@@ -25,7 +25,9 @@ tail can be several times the risk, while the squeeze costs a fraction of a grid
 step over the distance to the fixed end. As $[-1, b]$ and $[a, 1]$ hold
 $K(s) \cap [-1, 1]$ too, the upper bound is also taken over their grid intervals,
 squeezed, and is the least of the three blends: where the enclosure reaches past one
-end of $K$ but the law does not (a loose enclosure), that end costs nothing. A grid interval no sample state reached takes the certificates of the nearest
+end of $K$ but the law does not (a loose enclosure), that end costs nothing.
+
+A grid interval no sample state reached takes the certificates of the nearest
 solved interval that holds it (upper bound) or that it holds (lower bound), or else
 the trivial ones (upper 1, lower 0): valid too (`_fill`).
 
