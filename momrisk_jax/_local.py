@@ -19,7 +19,8 @@ the last quarter of each grid step (`_pick_up`): every term is valid, so the bou
 $s$. Where the upper bound's interval has one end at $\pm 1$ (so it holds all of
 $[-1, 1]$ on that side of $K(s)$, the usual case at low risk), its certificate is
 also applied to $z' = \psi(z)$, an affine contraction of $[-1, 1]$ into itself that
-fixes that end and maps $K(s)$'s end exactly onto the grid point (`_squeezed`):
+fixes the opposite end ($1$ for $[-1, g_j]$) and maps $K(s)$'s end exactly onto the
+grid point (`_squeezed`):
 rounding out puts the law's mass between the two into the bound, which in the far
 tail can be several times the risk, while the squeeze costs a fraction of a grid
 step over the distance to the fixed end. As $[-1, b]$ and $[a, 1]$ hold
