@@ -39,6 +39,13 @@ def chebyshev_moments(
 
 
 @functools.lru_cache(maxsize=None)
+def lobatto_points(n: int) -> np.ndarray:
+    r"""The $n + 1$ Chebyshev–Lobatto points of $[-1, 1]$ in increasing order, $-\cos(\pi i / n)$, with the ends exactly $\pm 1$."""
+    g = -np.cos(np.pi * np.arange(n + 1) / n)
+    g[0], g[-1] = -1.0, 1.0
+    return g
+
+
 def lobatto_compression(degree: int) -> tuple[np.ndarray, np.ndarray]:
     r"""Nodes and moment-to-weight map of the Chebyshev–Lobatto rule with $d+1$ points.
 

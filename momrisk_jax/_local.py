@@ -74,6 +74,7 @@ from ._model import (
     state_supports,
     support_intervals,
 )
+from ._chebyshev import lobatto_points
 from ._moments import MomentPlan, _weighted_moments, check_x64, local_scaling, plan_moments
 from ._problem import Problem
 from ._reduce import least
@@ -350,8 +351,7 @@ class LocalModel(_Bounded):
         self.moments = plan_moments(con.polynomial, problem.variables, d, sc.box, sc.mixing, names)
         self.supports = state_supports(sc)
         self.intervals = support_intervals(sc)
-        g = -np.cos(np.pi * np.arange(grid + 1) / grid)
-        g[0], g[-1] = -1.0, 1.0
+        g = lobatto_points(grid)
         self.grid = f64(g)
 
         groups, pairs = self._samples(sc)

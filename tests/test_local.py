@@ -194,11 +194,11 @@ def test_squeezing_onto_the_grid_keeps_z_in_range_and_k_in_its_interval(a, width
     # The upper bound's affine maps (`_squeezed`), checked on their defining properties
     # for K(s) = [a, b] anywhere: psi([-1, 1]) inside [-1, 1], psi(K(s) & [-1, 1]) inside
     # the grid interval it is applied with, and the map exact (an end onto the grid) or identity.
+    from momrisk_jax._chebyshev import lobatto_points
     from momrisk_jax._local import _grid_intervals, _squeezed
 
     b = a + width
-    g = -np.cos(np.pi * np.arange(grid + 1) / grid)
-    g[0], g[-1] = -1.0, 1.0
+    g = lobatto_points(grid)
     (rows, cols, _), _ = _grid_intervals(jnp.asarray(a), jnp.asarray(b), jnp.asarray(g))
     z = np.linspace(-1.0, 1.0, 401)
     lo, hi = np.clip(a, -1, 1), np.clip(b, -1, 1)
