@@ -26,7 +26,11 @@ tail can be several times the risk, while the squeeze costs a fraction of a grid
 step over the distance to the fixed end. As $[-1, b]$ and $[a, 1]$ hold
 $K(s) \cap [-1, 1]$ too, the upper bound is also taken over their grid intervals,
 squeezed, and is the least of the three blends: where the enclosure reaches past one
-end of $K$ but the law does not (a loose enclosure), that end costs nothing.
+end of $K$ but the law does not (a loose enclosure), that end costs nothing. The
+lower bound's inner intervals with an end at $\pm 1$ are squeezed too, by a
+contraction that fixes that end and maps $K(s)$'s other end exactly onto the grid
+point, so that $\psi(z) \in J$ exactly when $z \in K(s)$ (the complement
+certificates were fitted to the laws as they are).
 
 A grid interval no sample state reached takes the certificates of the nearest
 solved interval that holds it (upper bound) or that it holds (lower bound), or else
@@ -178,42 +182,59 @@ def _local_law(moments: MomentPlan, enclosure, interval, shifts, loadings):
     return (vals - c) / h, w, (interval[0] - c) / h, (interval[1] - c) / h
 
 
-def _squeezed(z: Array, a: Array, b: Array, rows: Array, cols: Array, g: Array) -> Array:
-    r"""The values of $z' = \psi(z)$ for each grid interval $[g_i, g_j] \supseteq K(s)$ of the upper bound, `(k, n)`.
+def _squeezed(z: Array, a: Array, b: Array, rows: Array, cols: Array, g: Array, inner: bool = False) -> Array:
+    r"""The values of $z' = \psi(z)$ for each grid interval $J = [g_i, g_j]$ of a bound, `(k, n)`.
 
-    Rounding an end of $K(s) \cap [-1, 1] = [a, b]$ out to the grid adds the law's
-    mass between them to the bound, and in the far tail that mass can be several
-    times the risk itself. Where the other end is the grid's own ($g_i = -1$, so
-    $[g_i, g_j]$ holds everything below $b$), an affine $\psi$ that fixes $1$ and
-    maps $b$ onto $g_j$ exactly, $\psi(z) = 1 - \rho (1 - z)$ with
-    $\rho = (1 - g_j)/(1 - b) \le 1$, keeps $z'$ in $[-1, 1]$ and puts $\psi(K(s))$
-    inside $[g_i, g_j]$, with nothing added: the certificate of $[g_i, g_j]$ applied
-    to $z'$ is a valid upper bound, for the price of squeezing the law by $\rho$
-    (by a fraction of a grid step over $1 - b$: little where $b$ is near $-1$,
-    where the risk is small). Mirrored where $g_j = 1$. Other intervals: $\psi$ = identity.
+    Rounding an end of $K(s) \cap [-1, 1] = [a, b]$ to the grid (outward for the upper
+    bound, inward for the lower) puts the law's mass between them into the bound, and
+    in the far tail that mass can be several times the risk itself. Where $J$'s other
+    end is the grid's own ($g_i = -1$, so $K(s)$ reaches past $-1$ too), an affine
+    contraction $\psi$ of $[-1, 1]$ into itself that maps $b$ onto $g_j$ exactly
+    removes the rounding:
+
+    - upper bound ($J \supseteq K(s)$, $g_j \ge b$): $\psi$ fixes $1$,
+      $\psi(z) = 1 - \rho (1 - z)$, $\rho = (1 - g_j)/(1 - b) \le 1$, so
+      $\psi(K(s) \cap [-1, 1]) \subseteq J$ and $P(z \in K) \le E[p_J(\psi(z))]$;
+    - lower bound (`inner`, $J \subseteq K(s)$, $g_j \le b$): $\psi$ fixes $-1$,
+      $\psi(z) = -1 + \rho (1 + z)$, $\rho = (1 + g_j)/(1 + b) \le 1$, so
+      $\{z \in [-1, 1] : \psi(z) \in J\} = K(s) \cap [-1, 1]$ exactly and
+      $P(z \in K) \ge 1 - E[\bar p_J(\psi(z))]$.
+
+    Either way $\psi([-1, 1]) \subseteq [-1, 1]$, where the certificates are
+    non-negative, for the price of squeezing the law by $\rho$ (a fraction of a grid
+    step over $1 \mp b$). Mirrored where $g_j = 1$. Other intervals: $\psi$ = identity.
     """
     n = g.shape[0] - 1
     a, b = jnp.clip(a, -1.0, 1.0), jnp.clip(b, -1.0, 1.0)
-    top = (rows == 0) & (cols < n)
-    bottom = (cols == n) & (rows > 0)
-    # Safe denominators: the branch not taken must not put 0 / 0 into the gradient.
-    rho_top = (1.0 - g[cols]) / jnp.where(top, 1.0 - b, 1.0)
-    rho_bottom = (1.0 + g[rows]) / jnp.where(bottom, 1.0 + a, 1.0)
+    # An empty or one-point interval (i >= j: lower 0, upper 1 whatever z is) stays as it is.
+    top = (rows == 0) & (cols < n) & (rows < cols)
+    bottom = (cols == n) & (rows > 0) & (rows < cols)
+
+    def contract(fixed: float, end: Array, target: Array, where: Array) -> Array:
+        # psi(fixed) = fixed, psi(end) = target; a safe denominator where not applied
+        # (the branch not taken must not put 0 / 0 into the gradient).
+        rho = (target - fixed) / jnp.where(where, end - fixed, 1.0)
+        return fixed + rho[:, None] * (z - fixed)
+
+    sign = -1.0 if inner else 1.0
     return jnp.where(
         top[:, None],
-        1.0 - rho_top[:, None] * (1.0 - z),
-        jnp.where(bottom[:, None], rho_bottom[:, None] * (1.0 + z) - 1.0, z),
+        contract(sign, b, g[cols], top),
+        jnp.where(bottom[:, None], contract(-sign, a, g[rows], bottom), z),
     )
 
 
 def _laws(moments, enclosure, interval, shifts, loadings, g):
-    """At one state: the moments (identity scaling), those of each upper grid interval's $\psi$, $a$, $b$, the grid intervals."""
+    r"""At one state: the moments (identity scaling), those of each upper and inner grid interval's $\psi$, $a$, $b$, the grid intervals."""
     z, w, a, b = _local_law(moments, enclosure, interval, shifts, loadings)
     upper, inner = _grid_intervals(a, b, g)
     d = moments.degree
     m = _weighted_moments(z, w, d)
-    squeezed = jax.vmap(lambda x: _weighted_moments(x, w, d))(_squeezed(z, a, b, upper[0], upper[1], g))
-    return m, squeezed, a, b, upper, inner
+    # Two products, not one: a caller of one bound only drops the other's moments.
+    moments_of = jax.vmap(lambda x: _weighted_moments(x, w, d))
+    squeezed = moments_of(_squeezed(z, a, b, *upper[:2], g))
+    squeezed_inner = moments_of(_squeezed(z, a, b, *inner[:2], g, inner=True))
+    return m, squeezed, squeezed_inner, a, b, upper, inner
 
 
 @functools.partial(jax.jit, static_argnames=("mixing", "names"))
@@ -439,7 +460,7 @@ class LocalModel(_Bounded):
             # Padded to a power of two: few sizes, few compilations.
             size = 1 << int(math.ceil(math.log2(len(near))))
             padded = np.concatenate([near, np.repeat(near[:1], size - len(near), axis=0)])
-            m, squeezed, a, b, upper, inner = jax.tree_util.tree_map(
+            m, squeezed, _, a, b, upper, inner = jax.tree_util.tree_map(
                 lambda x: np.asarray(x)[: len(near)],
                 _sample_laws(self.moments, self.support, self.interval, self.mixing, names, jnp.asarray(padded), L, self.grid),
             )
@@ -467,10 +488,12 @@ class LocalModel(_Bounded):
             v = jnp.asarray(self.constant, dtype=jnp.float64)
             return _finish(self, s, L, v, v, result, throw)
         enclosure = self.support(s, L)
-        m, squeezed, a, b, (ui, uj, uw), (li, lj, lw) = _laws(self.moments, enclosure, self.interval, shifts, loadings, self.grid)
+        m, squeezed, squeezed_inner, a, b, (ui, uj, uw), (li, lj, lw) = _laws(
+            self.moments, enclosure, self.interval, shifts, loadings, self.grid
+        )
         # Every member of every grid interval around (inside) K(s) is valid, on the law as
-        # it is and (upper) squeezed onto the interval: the least, blended; for the upper
-        # bound the least of its three families' blends.
+        # it is and squeezed onto the interval: the least, blended; for the upper bound
+        # the least of its three families' blends.
         if side == "lower":
             upper = jnp.ones(())
         else:
@@ -479,5 +502,7 @@ class LocalModel(_Bounded):
         if side == "upper":
             lower = jnp.zeros(())
         else:
-            lower = lw @ (1.0 - least(self.outside[li, lj] @ m + self.margin_outside[li, lj]))
+            outside = self.outside[li, lj]
+            values = jnp.concatenate([outside @ m, jnp.einsum("kjd,kd->kj", outside, squeezed_inner)], axis=-1)
+            lower = lw @ (1.0 - least(values + jnp.tile(self.margin_outside[li, lj], 2)))
         return _finish(self, s, L, lower, upper, result, throw, enclosures=(enclosure,))

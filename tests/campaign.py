@@ -837,10 +837,25 @@ def build_model(case: Case, cache=None):
     if case.state_vars:
         state = StateSpec(tuple(case.state_vars), case.workspace[0], case.workspace[1])
     problem = Problem(variables=variables, constraints=constraints, scaling="auto", state=state)
-    # The certificate method (`--method`): the spawned workers read it from the environment.
+    # The certificate method and the model (`--method`, `--model`): the spawned workers
+    # read them from the environment.
     method = os.environ.get("MOMRISK_CAMPAIGN_METHOD", "paper")
-    return RiskModel(problem, case.degree, cache=cache, sqrt_cov_bound=case.sqrt_cov_bound,
-                     gaussian_tail=case.gaussian_tail, method=method)
+    kwargs = dict(cache=cache, sqrt_cov_bound=case.sqrt_cov_bound, gaussian_tail=case.gaussian_tail)
+    if campaign_model() == "local":
+        from momrisk_jax import LocalModel
+
+        return LocalModel(problem, case.degree, method="paper" if method == "paper" else "fitted", **kwargs)
+    return RiskModel(problem, case.degree, method=method, **kwargs)
+
+
+def campaign_model() -> str:
+    """`"risk"` (RiskModel, the default) or `"local"` (LocalModel), from `--model`."""
+    return os.environ.get("MOMRISK_CAMPAIGN_MODEL", "risk")
+
+
+def applies(case: Case) -> bool:
+    """Whether the campaign's model takes this case: LocalModel needs a state and one constraint."""
+    return campaign_model() != "local" or (bool(case.state_vars) and len(case.constraints) == 1)
 
 
 def case_truths(case: Case, evaluation: int) -> tuple[dict, dict | None]:
@@ -887,6 +902,7 @@ class Result:
     invalid: str | None = None
     truth_disagrees: bool = False
     truth_error: str | None = None  # the campaign's own truth failed (counted apart)
+    skipped: bool = False  # the model does not take this case (`applies`)
 
 
 def check_bounds(lower: float, upper: float, t: dict) -> str | None:
@@ -909,6 +925,10 @@ def run_case(case: Case, cache=None, jit: bool = True, timing=None) -> list[Resu
     timing = collections.defaultdict(float) if timing is None else timing
     evaluations = range(max(1, len(case.states)))
     results = [Result(case, e) for e in evaluations]
+    if not applies(case):
+        for r in results:
+            r.skipped = True
+        return results
     t0 = time.perf_counter()
     try:
         with warnings.catch_warnings():
@@ -977,9 +997,13 @@ def main(argv=None) -> int:
     parser.add_argument("--cache-dir", help="certificate cache to use (default: a fresh temporary one)")
     parser.add_argument("--jobs", type=int, default=2, help="worker processes (default 2)")
     parser.add_argument("-v", "--verbose", action="store_true", help="print every case")
-    parser.add_argument("--method", choices=("paper", "atlas"), default="paper", help="certificates (default paper)")
+    parser.add_argument("--method", choices=("paper", "atlas"), default="paper",
+                        help="certificates (default paper; atlas: LocalModel's fitted members with --model local)")
+    parser.add_argument("--model", choices=("risk", "local"), default="risk",
+                        help="RiskModel (default) or LocalModel (cases with a state and one constraint only)")
     args = parser.parse_args(argv)
     os.environ["MOMRISK_CAMPAIGN_METHOD"] = args.method
+    os.environ["MOMRISK_CAMPAIGN_MODEL"] = args.model
 
     import tempfile
 
@@ -1032,6 +1056,8 @@ def main(argv=None) -> int:
 
 
 def summarise(results: list[Result], wall: float) -> dict:
+    skipped = sum(r.skipped for r in results)
+    results = [r for r in results if not r.skipped]
     done = [r for r in results if r.error is None and r.truth_error is None]
     widths = [r.upper - r.lower for r in done]
     errors = collections.Counter(r.error.split(":", 1)[0] for r in results if r.error)
@@ -1041,6 +1067,7 @@ def summarise(results: list[Result], wall: float) -> dict:
     return {
         "problems": len({(r.case.seed, r.case.index) for r in results}),
         "evaluations": len(results),
+        "skipped_evaluations": skipped,
         "bounded": len(done),
         "invalid": sum(r.invalid is not None for r in results),
         "errors": dict(errors),
@@ -1070,7 +1097,8 @@ def summarise(results: list[Result], wall: float) -> dict:
 
 def format_summary(s: dict) -> str:
     lines = [
-        f"problems            {s['problems']}  (evaluations {s['evaluations']}, bounded {s['bounded']})",
+        f"problems            {s['problems']}  (evaluations {s['evaluations']}, bounded {s['bounded']}"
+        + (f"; {s['skipped_evaluations']} skipped: not for this model)" if s.get("skipped_evaluations") else ")"),
         f"invalid bounds      {s['invalid']}",
         f"errors              {sum(s['errors'].values())}  {s['errors']}",
     ]

@@ -62,6 +62,35 @@ def test_bounds_bracket_the_quadrature_truth(kind, scale, local, belief, fns):
         assert lo - TOL <= t <= up + TOL, (kind, s, lo, t, up)
 
 
+# States inside the disk's edge (risk 0.45 ... 0.9996) and, measured at D = 12, grid 16,
+# before the lower bound's squeeze (rounding K(s) inward) the truth minus the lower
+# bound was 0.0039 0.077 0.146 0.277 0.209 (uniform) and 0.012 0.161 0.526 0.420 0.424
+# (belief); with it 0.0015 0.034 0.100 0.168 0.169 and 0.0085 0.061 0.302 0.283 0.310.
+HIGH_RISK = np.array([[0.12, 0.05], [0.15, 0.05], [0.2, 0.05], [0.25, 0.05], [0.3, 0.05]])
+LOWER_GAPS = {"uniform": [0.0025, 0.05, 0.12, 0.22, 0.19], "belief": [0.01, 0.1, 0.4, 0.35, 0.36]}
+
+
+@pytest.mark.parametrize("kind", ["uniform", "belief"])
+def test_lower_bound_squeezes_k_onto_its_inner_interval(kind, local, belief, fns):
+    # Where K(s) reaches past -1 the lower bound's inner interval [-1, g_j] is squeezed so
+    # that K(s)'s end lands on g_j (`_squeezed(..., inner=True)`): valid, and closer to
+    # the quadrature truth than the inward rounding alone.
+    for s, gap in zip(HIGH_RISK, LOWER_GAPS[kind]):
+        if kind == "uniform":
+            t, b = truth("uniform", s), fns[0](local, jnp.asarray(s))
+        else:
+            t, b = belief_truth(s, SIGMA), fns[1](belief, jnp.asarray(s), jnp.asarray(L0))
+        lo, up = pair(b)
+        assert lo - TOL <= t <= up + TOL, (kind, s, lo, t, up)
+        assert t - lo <= gap, (kind, s, t - lo, gap)
+    if kind == "uniform":
+        # The squeeze's slope depends on K(s)'s end, so on the state: its derivative too.
+        f = jax.jit(lambda x: local.lower(x))
+        s, h = HIGH_RISK[2], np.sqrt(EPS)
+        fd = [(float(f(s + h * e)) - float(f(s - h * e))) / (2 * h) for e in np.eye(2)]
+        np.testing.assert_allclose(np.asarray(jax.grad(f)(jnp.asarray(s))), fd, rtol=1e-6, atol=1e-6)
+
+
 def test_local_moments_are_exact_in_a_narrow_scaling():
     # The belief's moments in the scaling of one state's own range, against numpy over
     # the full tensor rule (no compression), at a degree where a workspace-wide
@@ -191,31 +220,41 @@ def test_bounds_bracket_the_truth_anywhere_near_the_obstacle(local, fns, x, angl
 @settings(max_examples=200, deadline=None, derandomize=True)
 @given(a=st.floats(-1.5, 1.5), width=st.floats(0.0, 3.0), grid=st.sampled_from([2, 5, 16, 64]))
 def test_squeezing_onto_the_grid_keeps_z_in_range_and_k_in_its_interval(a, width, grid):
-    # The upper bound's affine maps (`_squeezed`), checked on their defining properties
-    # for K(s) = [a, b] anywhere: psi([-1, 1]) inside [-1, 1], psi(K(s) & [-1, 1]) inside
-    # the grid interval it is applied with, and the map exact (an end onto the grid) or identity.
+    # The bounds' affine maps (`_squeezed`), checked on their defining properties for
+    # K(s) = [a, b] anywhere: psi([-1, 1]) inside [-1, 1]; for the upper bound
+    # psi(K(s) & [-1, 1]) inside the grid interval J it is applied with, for the lower
+    # bound psi(z) in J exactly where z is in K(s); and the map exact (K(s)'s end onto
+    # the grid) or the identity.
     from momrisk_jax._chebyshev import lobatto_points
     from momrisk_jax._local import _grid_intervals, _squeezed
 
     b = a + width
     g = lobatto_points(grid)
-    (rows, cols, _), _ = _grid_intervals(jnp.asarray(a), jnp.asarray(b), jnp.asarray(g))
+    upper, inner = _grid_intervals(jnp.asarray(a), jnp.asarray(b), jnp.asarray(g))
     z = np.linspace(-1.0, 1.0, 401)
     lo, hi = np.clip(a, -1, 1), np.clip(b, -1, 1)
     z = np.unique(np.concatenate([z, [lo, hi]]))
-    psi = np.asarray(_squeezed(jnp.asarray(z), jnp.asarray(a), jnp.asarray(b), rows, cols, jnp.asarray(g)))
+    in_k = (z >= lo) & (z <= hi)
     slack = 4 * EPS
-    for k in range(len(rows)):
-        i, j = int(rows[k]), int(cols[k])
-        assert psi[k].min() >= -1 - slack and psi[k].max() <= 1 + slack
-        inside = (z >= lo) & (z <= hi)
-        assert np.all(psi[k][inside] >= g[i] - slack) and np.all(psi[k][inside] <= g[j] + slack), (k, i, j)
-        # Affine, increasing, and a contraction.
-        slope = 0.5 * (psi[k][-1] - psi[k][0])
-        assert 0 < slope <= 1 + 1e-12
-        np.testing.assert_allclose(psi[k], psi[k][0] + slope * (z + 1), rtol=0, atol=slack)
-        # Where the interval's other end is the grid's own, K(s)'s end lands on the grid.
-        if i == 0 and j < grid:
-            assert psi[k][z == hi][0] == pytest.approx(g[j], abs=slack)
-        if j == grid and i > 0:
-            assert psi[k][z == lo][0] == pytest.approx(g[i], abs=slack)
+    for is_inner, (rows, cols, _) in ((False, upper), (True, inner)):
+        psi = np.asarray(_squeezed(jnp.asarray(z), jnp.asarray(a), jnp.asarray(b), rows, cols, jnp.asarray(g), is_inner))
+        assert np.all(np.isfinite(psi))
+        for k in range(len(rows)):
+            i, j = int(rows[k]), int(cols[k])
+            assert psi[k].min() >= -1 - slack and psi[k].max() <= 1 + slack
+            # Affine, increasing, and a contraction.
+            slope = 0.5 * (psi[k][-1] - psi[k][0])
+            assert 0 < slope <= 1 + 1e-12
+            np.testing.assert_allclose(psi[k], psi[k][0] + slope * (z + 1), rtol=0, atol=slack)
+            in_j = (psi[k] >= g[i] - slack) & (psi[k] <= g[j] + slack)
+            if not is_inner:
+                assert np.all(in_j[in_k]), (k, i, j)
+            elif i < j:
+                # The lower bound counts z with psi(z) in J: only z in K(s) (to rounding at its ends).
+                strictly_in_j = (psi[k] >= g[i] + slack) & (psi[k] <= g[j] - slack)
+                assert np.all(in_k[strictly_in_j]), (k, i, j)
+            # Where the interval's other end is the grid's own, K(s)'s end lands on the grid.
+            if i == 0 and 0 < j < grid:
+                assert psi[k][z == hi][0] == pytest.approx(g[j], abs=slack)
+            if j == grid and 0 < i < grid:
+                assert psi[k][z == lo][0] == pytest.approx(g[i], abs=slack)
