@@ -97,6 +97,10 @@ GRID = 64
 # 1e-5, d = 40) where at 0.1 it gets 6.4x (the sharp bound: 5x), for about the same build.
 _SPACING = 0.1
 _MAX_SAMPLES = 1 << 18
+# ... and at most this many quadrature points (`_nodes_per_state`) over those that need
+# certificates, or the spacing doubles: a polynomial coupling three state variables has a
+# tensor rule of 41 x 41 x 61 nodes at d = 40, and 90,000 samples of it ran for hours.
+_MAX_NODES = 1 << 28
 _BELIEF_FRACTIONS = (0.25, 0.5, 1.0)
 # Below this the paper's bound at a sample state no longer raises that state's weight.
 _FLOOR = 1e-8
@@ -237,18 +241,34 @@ def _laws(moments, enclosure, interval, shifts, loadings, g):
     return m, squeezed, squeezed_inner, a, b, upper, inner
 
 
-@functools.partial(jax.jit, static_argnames=("mixing", "names"))
-def _sample_laws(moments, support, interval, mixing, names, states, L, g):
+@functools.partial(jax.jit, static_argnames=("mixing", "names", "batch"))
+def _sample_laws(moments, support, interval, mixing, names, states, L, g, batch):
     def one(s):
         return _laws(moments, support(s, L), interval, dict(zip(names, s)), loadings_of(names, mixing, L), g)
 
     # In slices: a belief's rule over several variables is large, times thousands of states.
-    return jax.lax.map(one, states, batch_size=64)
+    return jax.lax.map(one, states, batch_size=batch)
+
+
+# States per slice of `_sample_laws`: 64, fewer where one state's rule has more than
+# this many points over the slice (its moments may form a points x (d + 1) matrix).
+_SLICE_NODES = 1 << 20
 
 
 @jax.jit
 def _sample_supports(support, states, L):
     return jax.vmap(lambda s: support(s, L))(states)
+
+
+def _nodes_per_state(moments: MomentPlan) -> int:
+    """The points whose moments `MomentPlan.local_measure` takes at one state (its cost, up to the degree)."""
+    d1 = moments.degree + 1
+    acc = 1 if moments.fixed is None else moments.fixed[0].size
+    total = 0
+    for p in moments.parts:
+        total += acc * p.size
+        acc = min(acc * p.size, d1)
+    return max(total, 1)
 
 
 def _fill(inside: np.ndarray, outside: np.ndarray, solved: set, g: np.ndarray) -> None:
@@ -439,22 +459,27 @@ class LocalModel(_Bounded):
         half = _noise_half_widths(sc)
         step = _SPACING * np.where(half > 0, half, 0.5 * (hi - lo))
         fractions = (None,) if sc.sqrt_cov_bound is None else _BELIEF_FRACTIONS
+        nodes = _nodes_per_state(self.moments)
         while True:
             counts = [max(2, int(math.ceil((h - l) / w)) + 1) for l, h, w in zip(lo, hi, step)]
             if math.prod(counts) * len(fractions) <= _MAX_SAMPLES:
-                break
+                axes = [np.linspace(l, h, k) for l, h, k in zip(lo, hi, counts)]
+                states = np.stack(np.meshgrid(*axes, indexing="ij"), axis=-1).reshape(-1, n)
+                nears = []
+                for f in fractions:
+                    L = None if f is None else jnp.asarray(f * np.asarray(sc.sqrt_cov_bound))
+                    # The states that need certificates (`_reaches`), found from the
+                    # enclosure alone (cheap), before any moments.
+                    lo_, hi_ = map(np.asarray, _sample_supports(self.support, jnp.asarray(states), L))
+                    c, h = 0.5 * (lo_ + hi_), np.maximum(0.5 * (hi_ - lo_), 1e-300)
+                    a, b = (float(self.interval[0]) - c) / h, (float(self.interval[1]) - c) / h
+                    nears.append((L, states[_reaches(a, b)]))
+                # (Two samples per axis is as coarse as it gets.)
+                if sum(len(near) for _, near in nears) * nodes <= _MAX_NODES or max(counts) == 2:
+                    break
             step = 2.0 * step
-        axes = [np.linspace(l, h, k) for l, h, k in zip(lo, hi, counts)]
-        states = np.stack(np.meshgrid(*axes, indexing="ij"), axis=-1).reshape(-1, n)
         out, pairs = [], set()
-        for f in fractions:
-            L = None if f is None else jnp.asarray(f * np.asarray(sc.sqrt_cov_bound))
-            # The states that need certificates (`_reaches`), found from the enclosure
-            # alone (cheap), before any moments.
-            lo_, hi_ = map(np.asarray, _sample_supports(self.support, jnp.asarray(states), L))
-            c, h = 0.5 * (lo_ + hi_), np.maximum(0.5 * (hi_ - lo_), 1e-300)
-            a, b = (float(self.interval[0]) - c) / h, (float(self.interval[1]) - c) / h
-            near = states[_reaches(a, b)]
+        for L, near in nears:
             if not len(near):
                 continue
             # Padded to a power of two: few sizes, few compilations.
@@ -462,7 +487,8 @@ class LocalModel(_Bounded):
             padded = np.concatenate([near, np.repeat(near[:1], size - len(near), axis=0)])
             m, squeezed, _, a, b, upper, inner = jax.tree_util.tree_map(
                 lambda x: np.asarray(x)[: len(near)],
-                _sample_laws(self.moments, self.support, self.interval, self.mixing, names, jnp.asarray(padded), L, self.grid),
+                _sample_laws(self.moments, self.support, self.interval, self.mixing, names, jnp.asarray(padded), L,
+                             self.grid, max(1, min(64, _SLICE_NODES // nodes))),
             )
             keep = _reaches(a, b)
             out.append((m[keep], squeezed[keep], *(tuple(x[keep] for x in part) for part in (upper, inner))))

@@ -91,6 +91,24 @@ def test_lower_bound_squeezes_k_onto_its_inner_interval(kind, local, belief, fns
         np.testing.assert_allclose(np.asarray(jax.grad(f)(jnp.asarray(s))), fd, rtol=1e-6, atol=1e-6)
 
 
+def test_a_sampling_budget_coarsens_the_samples_and_the_bounds_stay_valid(uniform, fns, monkeypatch):
+    # A polynomial coupling several state variables has a tensor rule of ~(d + 1)^3 nodes
+    # per state: the build's sample states are coarsened until their points fit
+    # `_MAX_NODES` (here a budget of ~190 states instead of ~6,000).
+    import momrisk_jax._local as local_module
+
+    budget = 1 << 16
+    monkeypatch.setattr(local_module, "_MAX_NODES", budget)
+    p = within(uniform, 1.0)
+    model = mr.LocalModel(p, D, grid=GRID)
+    groups, _ = model._samples(mr.scale(p))
+    sampled = sum(len(group[0]) for group in groups)
+    assert 0 < sampled * local_module._nodes_per_state(model.moments) <= budget
+    for s in STATES:
+        lo, up = pair(fns[0](model, jnp.asarray(s)))
+        assert lo - TOL <= truth("uniform", s) <= up + TOL, (s, lo, up)
+
+
 def test_local_moments_are_exact_in_a_narrow_scaling():
     # The belief's moments in the scaling of one state's own range, against numpy over
     # the full tensor rule (no compression), at a degree where a workspace-wide
