@@ -158,3 +158,31 @@ def test_random_problem_bounds_bracket_the_truth(index):
         assert r.invalid is None, f"{where}: {r.invalid}"
         # The truth agrees with its own Monte Carlo cross-check (tests the truth, too).
         assert not r.truth_disagrees, f"{where}: truth {r.truth} vs check {r.check}"
+
+
+# LocalModel on the seeded cases it takes (a state and one constraint), at low degrees:
+# its own scaling, grid certificates and squeezes against the same truths.
+LOCAL_DEGREES = (10, 20)
+LOCAL_CASES = [
+    i for i in range(120)
+    if (lambda c: bool(c.state_vars) and len(c.constraints) == 1)(draw_case(CI_SEED, i, degrees=LOCAL_DEGREES))
+][:6]
+
+
+@pytest.mark.parametrize("index", LOCAL_CASES)
+def test_local_model_bounds_bracket_the_truth(index, monkeypatch):
+    import momrisk_jax._local
+
+    monkeypatch.setenv("MOMRISK_CAMPAIGN_MODEL", "local")
+    # Fewer sample states for the fits (the campaign's coupled cases have ~10^4 nodes
+    # per state): coarser fits, the same validity, minutes less in CI.
+    monkeypatch.setattr(momrisk_jax._local, "_MAX_NODES", 1 << 22)
+    case = draw_case(CI_SEED, index, degrees=LOCAL_DEGREES)
+    results = run_case(case)
+    assert results and not any(r.skipped for r in results)
+    for r in results:
+        where = f"LocalModel {case.describe()} evaluation {r.evaluation}"
+        assert r.error is None, f"{where}: {r.error}"
+        assert r.truth_error is None, f"{where}: the truth failed: {r.truth_error}"
+        assert r.invalid is None, f"{where}: {r.invalid}"
+        assert not r.truth_disagrees, f"{where}: truth {r.truth} vs check {r.check}"
