@@ -58,6 +58,7 @@ from __future__ import annotations
 
 import functools
 import math
+import warnings
 
 import equinox as eqx
 import jax
@@ -66,7 +67,7 @@ import numpy as np
 from jaxtyping import Array, ArrayLike, Float
 
 from ._cache import CertificateCache, Solver, get_certificate
-from ._errors import MomriskError
+from ._errors import MomriskError, SolverError
 from ._model import (
     Bounds,
     _Bounded,
@@ -405,7 +406,21 @@ class LocalModel(_Bounded):
         # [-1, 1] itself: K covers everything z can be, upper = lower = 1.
         outside[0, grid] = 0.0
         solved = sorted({(i, k) for i, k in pairs if i < k and (i, k) != (0, grid)})
-        paper = {ik: get_certificate(g[ik[0]], g[ik[1]], d, cache=cache, solve=solve) for ik in solved}
+        failed = []
+
+        def certificate(ik, reference=None):
+            # A solve that fails costs that interval (or member) its tightness only: the
+            # interval falls back to a solved one holding it (upper) or inside it (lower),
+            # a fitted slot keeps the paper's certificate (`_fill`).
+            try:
+                return get_certificate(g[ik[0]], g[ik[1]], d, cache=cache, solve=solve, reference=reference)
+            except SolverError as e:
+                failed.append((ik, reference is not None, e))
+                return None
+
+        paper = {ik: cert for ik in solved if (cert := certificate(ik)) is not None}
+        if solved and not paper:
+            raise failed[0][2]
         for ik, cert in paper.items():
             inside[ik][:] = cert.inside
             outside[ik][:] = cert.outside
@@ -432,10 +447,20 @@ class LocalModel(_Bounded):
             )
             for slot, fits in references:
                 for ik, reference in fits.items():
-                    cert = get_certificate(g[ik[0]], g[ik[1]], d, cache=cache, solve=solve, reference=reference)
-                    inside[ik][slot] = cert.inside
-                    outside[ik][slot] = cert.outside
+                    if (cert := certificate(ik, reference)) is not None:
+                        inside[ik][slot] = cert.inside
+                        outside[ik][slot] = cert.outside
         _fill(inside, outside, set(paper), g)
+        if failed:
+            fits = sum(fit for _, fit, _ in failed)
+            where = ", ".join(f"[{g[i]:.6g}, {g[k]:.6g}]" for (i, k), _, _ in failed[:3])
+            warnings.warn(
+                f"LocalModel: {len(failed) - fits} of {len(solved)} grid intervals' certificates and {fits} fitted "
+                f"members failed to solve at degree {d} (e.g. {where}: {failed[0][2]}); those bounds use the "
+                "nearest solved intervals instead (still valid, less tight). A lower degree or a coarser grid "
+                "avoids the narrowest intervals",
+                stacklevel=2,
+            )
         margin = lambda c: _rounding_margin(float(np.abs(c).sum()), d)
         self.inside, self.outside = f64(inside), f64(outside)
         self.margin_inside = f64(np.apply_along_axis(margin, -1, inside))

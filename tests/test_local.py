@@ -109,6 +109,34 @@ def test_a_sampling_budget_coarsens_the_samples_and_the_bounds_stay_valid(unifor
         assert lo - TOL <= truth("uniform", s) <= up + TOL, (s, lo, up)
 
 
+def test_a_failed_certificate_solve_falls_back_to_valid_neighbours(uniform, fns, monkeypatch):
+    # The narrowest grid intervals at a high degree can defeat the solver (campaign case
+    # 20240611:88, d = 60): the model warns, those intervals use solved ones holding them
+    # (upper) or inside them (lower), and the bounds stay valid. If nothing solves, it raises.
+    import momrisk_jax._local as local_module
+
+    real = local_module.get_certificate
+
+    def flaky(lower, upper, degree, **kwargs):
+        if upper - lower < 0.3:
+            raise mr.SolverError("the CLARABEL solve of the certificate failed: (simulated)")
+        return real(lower, upper, degree, **kwargs)
+
+    monkeypatch.setattr(local_module, "get_certificate", flaky)
+    with pytest.warns(UserWarning, match="failed to solve at degree 12.*still valid"):
+        model = mr.LocalModel(within(uniform, 1.0), D, grid=GRID)
+    for s in np.concatenate([STATES, HIGH_RISK, [[0.435, 0.0], [0.4, 0.1]]]):
+        lo, up = pair(fns[0](model, jnp.asarray(s)))
+        assert lo - TOL <= truth("uniform", s) <= up + TOL, (s, lo, up)
+
+    def broken(*args, **kwargs):
+        raise mr.SolverError("the CLARABEL solve of the certificate failed: (simulated)")
+
+    monkeypatch.setattr(local_module, "get_certificate", broken)
+    with pytest.raises(mr.SolverError, match="simulated"):
+        mr.LocalModel(within(uniform, 1.0), D, grid=GRID)
+
+
 def test_local_moments_are_exact_in_a_narrow_scaling():
     # The belief's moments in the scaling of one state's own range, against numpy over
     # the full tensor rule (no compression), at a degree where a workspace-wide
