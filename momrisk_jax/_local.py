@@ -101,7 +101,8 @@ _MAX_SAMPLES = 1 << 18
 # ... and at most this many quadrature points (`_nodes_per_state`) over those that need
 # certificates, or the spacing doubles: a polynomial coupling three state variables has a
 # tensor rule of 41 x 41 x 61 nodes at d = 40, and 90,000 samples of it ran for hours.
-_MAX_NODES = 1 << 28
+# (The trajectory example's star and dumbbell at d = 30: 115,000 nodes x 11,000 samples.)
+_MAX_NODES = 1 << 32
 _BELIEF_FRACTIONS = (0.25, 0.5, 1.0)
 # Below this the paper's bound at a sample state no longer raises that state's weight.
 _FLOOR = 1e-8
@@ -253,7 +254,7 @@ def _sample_laws(moments, support, interval, mixing, names, states, L, g, batch)
 
 # States per slice of `_sample_laws`: 64, fewer where one state's rule has more than
 # this many points over the slice (its moments may form a points x (d + 1) matrix).
-_SLICE_NODES = 1 << 20
+_SLICE_NODES = 1 << 23
 
 
 @jax.jit
