@@ -258,6 +258,18 @@ _SLICE_NODES = 1 << 23
 
 
 @jax.jit
+def _sample_intervals(support, interval, states, L, g):
+    # As `_sample_laws`' a, b and grid intervals, from the enclosure alone (see `LocalModel._samples`).
+    def one(s):
+        low, high = support(s, L)
+        c, h = local_scaling(low, high, jnp.stack([low, high]))
+        a, b = (interval[0] - c) / h, (interval[1] - c) / h
+        return a, b, *_grid_intervals(a, b, g)
+
+    return jax.vmap(one)(states)
+
+
+@jax.jit
 def _sample_supports(support, states, L):
     return jax.vmap(lambda s: support(s, L))(states)
 
@@ -397,7 +409,7 @@ class LocalModel(_Bounded):
         g = lobatto_points(grid)
         self.grid = f64(g)
 
-        groups, pairs = self._samples(sc)
+        groups, pairs = self._samples(sc, laws=method == "fitted")
         e0 = np.eye(d + 1)[0]
         # The paper's, then (fitted) per group of sample laws (a fraction of L's bound)
         # one for their mixture, and after all those one for the group's faintest law.
@@ -477,8 +489,13 @@ class LocalModel(_Bounded):
         """$[l, u]$ of the one constraint, in $P$'s own units."""
         return self.intervals[0]
 
-    def _samples(self, sc):
-        """The laws of z at the sample states (identity and, per upper grid interval, squeezed) and the grid intervals their bounds use, in numpy."""
+    def _samples(self, sc, laws: bool = True):
+        """The laws of z at the sample states (identity and, per upper grid interval, squeezed) and the grid intervals their bounds use, in numpy.
+
+        Without `laws` (the paper's certificates only: nothing to fit) the grid
+        intervals come from the enclosure alone, which holds every value of $P$ and so
+        gives the same scaling as the law's: no moments, whatever the rule's size.
+        """
         names = self.state_variables
         n = len(names)
         lo, hi = sc.workspace
@@ -501,7 +518,8 @@ class LocalModel(_Bounded):
                     a, b = (float(self.interval[0]) - c) / h, (float(self.interval[1]) - c) / h
                     nears.append((L, states[_reaches(a, b)]))
                 # (Two samples per axis is as coarse as it gets.)
-                if sum(len(near) for _, near in nears) * nodes <= _MAX_NODES or max(counts) == 2:
+                work = sum(len(near) for _, near in nears) * nodes if laws else 0
+                if work <= _MAX_NODES or max(counts) == 2:
                     break
             step = 2.0 * step
         out, pairs = [], set()
@@ -510,14 +528,20 @@ class LocalModel(_Bounded):
                 continue
             # Padded to a power of two: few sizes, few compilations.
             size = 1 << int(math.ceil(math.log2(len(near))))
-            padded = np.concatenate([near, np.repeat(near[:1], size - len(near), axis=0)])
-            m, squeezed, _, a, b, upper, inner = jax.tree_util.tree_map(
-                lambda x: np.asarray(x)[: len(near)],
-                _sample_laws(self.moments, self.support, self.interval, self.mixing, names, jnp.asarray(padded), L,
-                             self.grid, max(1, min(64, _SLICE_NODES // nodes))),
-            )
+            padded = jnp.asarray(np.concatenate([near, np.repeat(near[:1], size - len(near), axis=0)]))
+            if laws:
+                m, squeezed, _, a, b, upper, inner = jax.tree_util.tree_map(
+                    lambda x: np.asarray(x)[: len(near)],
+                    _sample_laws(self.moments, self.support, self.interval, self.mixing, names, padded, L,
+                                 self.grid, max(1, min(64, _SLICE_NODES // nodes))),
+                )
+            else:
+                a, b, upper, inner = jax.tree_util.tree_map(
+                    lambda x: np.asarray(x)[: len(near)], _sample_intervals(self.support, self.interval, padded, L, self.grid)
+                )
             keep = _reaches(a, b)
-            out.append((m[keep], squeezed[keep], *(tuple(x[keep] for x in part) for part in (upper, inner))))
+            if laws:
+                out.append((m[keep], squeezed[keep], *(tuple(x[keep] for x in part) for part in (upper, inner))))
             for rows, cols, ws in (upper, inner):
                 for c in range(rows.shape[1]):
                     use = keep & (ws[:, c] > 0)

@@ -107,6 +107,10 @@ def test_a_sampling_budget_coarsens_the_samples_and_the_bounds_stay_valid(unifor
     for s in STATES:
         lo, up = pair(fns[0](model, jnp.asarray(s)))
         assert lo - TOL <= truth("uniform", s) <= up + TOL, (s, lo, up)
+    # The paper's certificates need no laws: their grid intervals come from the
+    # enclosure alone (no budget), the same as from the laws' own scaling.
+    monkeypatch.setattr(local_module, "_MAX_NODES", 1 << 62)
+    assert model._samples(mr.scale(p), laws=False)[1] == model._samples(mr.scale(p), laws=True)[1]
 
 
 def test_a_failed_certificate_solve_falls_back_to_valid_neighbours(uniform, fns, monkeypatch):
