@@ -100,7 +100,8 @@ _SPACING = 0.1
 _MAX_SAMPLES = 1 << 18
 # ... and at most this many quadrature points (`_nodes_per_state`) over those that need
 # certificates, or the spacing doubles: a polynomial coupling three state variables has a
-# tensor rule of 41 x 41 x 61 nodes at d = 40, and 90,000 samples of it ran for hours.
+# tensor rule of 41 x 41 x 61 nodes at d = 40; sampled as densely as the disk, its build
+# was still running after 15 minutes in 5+ GB.
 # (The trajectory example's star and dumbbell at d = 30: 115,000 nodes x 11,000 samples.)
 _MAX_NODES = 1 << 32
 _BELIEF_FRACTIONS = (0.25, 0.5, 1.0)
