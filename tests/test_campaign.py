@@ -171,12 +171,9 @@ LOCAL_CASES = [
 
 @pytest.mark.parametrize("index", LOCAL_CASES)
 def test_local_model_bounds_bracket_the_truth(index, monkeypatch):
-    import momrisk_jax._local
-
+    # The paper's certificates (the campaign's default): the build needs no laws.
     monkeypatch.setenv("MOMRISK_CAMPAIGN_MODEL", "local")
-    # Fewer sample states for the fits (the campaign's coupled cases have ~10^4 nodes
-    # per state): coarser fits, the same validity, minutes less in CI.
-    monkeypatch.setattr(momrisk_jax._local, "_MAX_NODES", 1 << 22)
+    monkeypatch.setenv("MOMRISK_CAMPAIGN_METHOD", "paper")
     case = draw_case(CI_SEED, index, degrees=LOCAL_DEGREES)
     results = run_case(case)
     assert results and not any(r.skipped for r in results)
