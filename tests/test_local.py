@@ -94,7 +94,7 @@ def test_lower_bound_squeezes_k_onto_its_inner_interval(kind, local, belief, fns
 def test_a_sampling_budget_coarsens_the_samples_and_the_bounds_stay_valid(uniform, fns, monkeypatch):
     # A polynomial coupling several state variables has a tensor rule of ~(d + 1)^3 nodes
     # per state: the build's sample states are coarsened until their points fit
-    # `_MAX_NODES` (here a budget of ~190 states instead of ~6,000).
+    # `_MAX_NODES` (here 193 states instead of the 8,108 within reach of K).
     import momrisk_jax._local as local_module
 
     budget = 1 << 16
