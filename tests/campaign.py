@@ -903,6 +903,7 @@ class Result:
     truth_disagrees: bool = False
     truth_error: str | None = None  # the campaign's own truth failed (counted apart)
     skipped: bool = False  # the model does not take this case (`applies`)
+    build_warnings: tuple[str, ...] = ()  # "Category: message" of each warning the build raised
 
 
 def check_bounds(lower: float, upper: float, t: dict) -> str | None:
@@ -931,8 +932,10 @@ def run_case(case: Case, cache=None, jit: bool = True, timing=None) -> list[Resu
         return results
     t0 = time.perf_counter()
     try:
-        with warnings.catch_warnings():
-            warnings.simplefilter("ignore")
+        # Recorded, not shown: a build may warn (e.g. a certificate solve that fell back
+        # to its neighbours), and the summary counts what it said.
+        with warnings.catch_warnings(record=True) as caught:
+            warnings.simplefilter("always")
             model = build_model(case, cache)
     except Exception as e:  # noqa: BLE001 - counted by type
         for r in results:
@@ -940,6 +943,8 @@ def run_case(case: Case, cache=None, jit: bool = True, timing=None) -> list[Resu
         timing["build"] += time.perf_counter() - t0
         return results
     timing["build"] += time.perf_counter() - t0
+    said = tuple(f"{w.category.__name__}: {w.message}" for w in caught)
+    results[0].build_warnings = said
     # jit: one compilation per model is cheaper than eager dispatch, and it is how
     # the bounds are used online.
     from momrisk_jax import RESULTS
@@ -1049,7 +1054,8 @@ def main(argv=None) -> int:
             json.dump(
                 {"summary": summary, "results": [
                     {"case": r.case.describe(), "evaluation": r.evaluation, "lower": r.lower, "upper": r.upper,
-                     "truth": r.truth, "error": r.error, "invalid": r.invalid} for r in results]},
+                     "truth": r.truth, "error": r.error, "invalid": r.invalid,
+                     "build_warnings": list(r.build_warnings)} for r in results]},
                 f, indent=1, default=float,
             )
     return 1 if summary["invalid"] else 0
@@ -1091,6 +1097,7 @@ def summarise(results: list[Result], wall: float) -> dict:
         "belief_evaluations": sum(r.case.sqrt_cov_bound is not None for r in results),
         "two_constraint_evaluations": sum(len(r.case.constraints) == 2 for r in results),
         "flagged_out_of_range": sum(r.valid_flag is False for r in done),
+        "build_warnings": dict(collections.Counter(w[:90] for r in results for w in r.build_warnings).most_common(10)),
         "wall_s": wall,
     }
 
@@ -1117,6 +1124,11 @@ def format_summary(s: dict) -> str:
             for c, v in s["classes"].items()),
         f"state / belief / l=2 evaluations  {s['state_evaluations']} / {s['belief_evaluations']} / "
         f"{s['two_constraint_evaluations']}",
+        f"build warnings      {sum(s.get('build_warnings', {}).values())}",
+    ]
+    for m, k in s.get("build_warnings", {}).items():
+        lines.append(f"    {k:4d} x {m}")
+    lines += [
         f"wall time           {s['wall_s']:.1f} s"
         + (f"  (worker time: " + ", ".join(f"{k} {v:.0f} s" for k, v in s["cpu_s"].items()) + ")"
            if s.get("cpu_s") else ""),

@@ -183,3 +183,27 @@ def test_local_model_bounds_bracket_the_truth(index, monkeypatch):
         assert r.truth_error is None, f"{where}: the truth failed: {r.truth_error}"
         assert r.invalid is None, f"{where}: {r.invalid}"
         assert not r.truth_disagrees, f"{where}: truth {r.truth} vs check {r.check}"
+
+
+
+def test_build_warnings_are_recorded_and_counted_not_hidden(monkeypatch):
+    # A build that warns (as a certificate solve that falls back to its neighbours
+    # does) still has its bounds checked, and the summary says what it warned.
+    import warnings
+
+    import tests.campaign as campaign
+
+    build = campaign.build_model
+
+    def warning_build(case, cache=None):
+        warnings.warn("grid interval (3, 9): solver failed, filled from its neighbours", UserWarning)
+        return build(case, cache)
+
+    monkeypatch.setattr(campaign, "build_model", warning_build)
+    case = draw_case(CI_SEED, 0, degrees=CI_DEGREES)
+    results = run_case(case)
+    assert results[0].build_warnings == ("UserWarning: grid interval (3, 9): solver failed, filled from its neighbours",)
+    assert all(r.error is None and r.invalid is None for r in results)
+    said = campaign.summarise(results, 0.0)["build_warnings"]
+    assert said == {"UserWarning: grid interval (3, 9): solver failed, filled from its neighbours": 1}
+    assert "build warnings      1" in campaign.format_summary({**campaign.summarise(results, 0.0), "cpu_s": {}})
