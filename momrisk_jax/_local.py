@@ -83,9 +83,8 @@ from ._chebyshev import lobatto_points
 from ._moments import MomentPlan, _weighted_moments, check_x64, local_scaling, plan_moments
 from ._problem import Problem
 from ._reduce import least
-from ._scaling import scale
+from ._scaling import _noise_half_widths, scale
 from ._support import BLEND, LocalSupport, _smootherstep
-from ._tiles import _noise_half_widths
 from ._validation import check_degree
 
 METHODS = ("fitted", "paper")
@@ -325,6 +324,10 @@ class LocalModel(_Bounded):
     `jit`, `vmap` and `grad` (differentiable almost everywhere: the enclosure is a
     min and a max of Bernstein coefficients, the certificates' choice a least over two).
     """
+
+    # A state's moments are a few convolutions of (d + 1)^2 points: in slices of 64 they
+    # stay in cache (d = 40, disk: 179 us per state, against 457 at 1,024 and 719 at 8,192).
+    default_chunk = 64
 
     degree: int = eqx.field(static=True)
     state_variables: tuple[str, ...] = eqx.field(static=True)

@@ -387,6 +387,11 @@ class _Joint(eqx.Module):
 class _Bounded(eqx.Module):
     # What every model offers on top of its `bounds`: one copy for RiskModel and TiledModel.
 
+    # `batch_bounds`' default slice: an expansion's few floats per state vectorise best
+    # over large slices; see `LocalModel` for a model whose states need slices small
+    # enough for their quadrature to stay in cache.
+    default_chunk = 4096
+
     def bounds(self, state=None, sqrt_cov=None, *, throw: bool = False) -> Bounds:
         return self._bounds(state, sqrt_cov, throw, None)
 
@@ -417,7 +422,7 @@ class _Bounded(eqx.Module):
         return self._bounds(state, sqrt_cov, False, "lower").lower
 
     def batch_bounds(
-        self, states: ArrayLike, sqrt_covs: ArrayLike | None = None, *, chunk_size: int = 4096
+        self, states: ArrayLike, sqrt_covs: ArrayLike | None = None, *, chunk_size: int | None = None
     ) -> Bounds:
         """`bounds` over a batch of states (and L's), `chunk_size` at a time.
 
@@ -429,11 +434,13 @@ class _Bounded(eqx.Module):
 
         - `states`: shape `(batch, n_state)`.
         - `sqrt_covs`: shape `(batch, n_state, n_state)` for a mixed-noise model.
-        - `chunk_size`: states evaluated together.
+        - `chunk_size`: states evaluated together; default `default_chunk` (4,096 for
+          `RiskModel` and `TiledModel`, 64 for `LocalModel`).
 
         **Returns:** a `Bounds` whose fields have shape `(batch,)`.
         """
         states = jnp.asarray(states, dtype=jnp.float64)
+        chunk_size = self.default_chunk if chunk_size is None else chunk_size
         if sqrt_covs is None:
             return jax.lax.map(lambda s: self.bounds(s), states, batch_size=chunk_size)
         return jax.lax.map(lambda a: self.bounds(*a), (states, jnp.asarray(sqrt_covs)), batch_size=chunk_size)

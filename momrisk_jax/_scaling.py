@@ -177,3 +177,12 @@ def scale(problem: Problem, *, sqrt_cov_bound: ArrayLike | None = None, gaussian
         for j, c in enumerate(problem.constraints)
     )
     return ProblemScaling(problem, box, scalings, names, workspace, lmax, mixing, tail)
+
+
+def _noise_half_widths(sc: ProblemScaling) -> np.ndarray:
+    # The half-widths of a state's own box: each state variable's box is the workspace
+    # widened by the noise's spread (an axis without noise: the workspace's, or 1).
+    lo, hi = sc.workspace
+    spread = np.array([sc.box[v][1] - sc.box[v][0] for v in sc.state_variables]) - (hi - lo)
+    half = 0.5 * spread
+    return np.where(half > 0, half, np.maximum(0.5 * (hi - lo), 1.0))
