@@ -8,7 +8,9 @@ and in a 10 m x 10 m workspace. For states on two rays moving away from the
 obstacle (along x1, and at 30 degrees, which crosses the tiles off their grid),
 each model's upper bound (RiskModel; TiledModel with the paper's certificate per
 tile, 2 m only; TiledModel with its default fitted certificates; LocalModel, z scaled
-over each state's own range, fitted grid certificates) is compared with
+over each state's own range, fitted grid certificates; TiledModel(method="local"),
+tiles a quarter of the state's box wide whose certificates are composed from
+LocalModel's grid) is compared with
 the independent quadrature truth of
 `bench_tightness.truth`: the worst upper / truth per risk band, beside the sharp
 degree-d bound with z scaled over each state's own box (an LP per state, the best
@@ -49,6 +51,7 @@ KINDS = (
     ("TiledModel (paper)", lambda *a, **k: mr.TiledModel(*a, method="paper", **k)),
     ("TiledModel", mr.TiledModel),
     ("LocalModel", mr.LocalModel),
+    ("TiledModel (local)", lambda *a, **k: mr.TiledModel(*a, method="local", **k)),
 )
 FAR = [np.array([0.9, -0.8]), np.array([-0.7, 0.9]), np.array([4.5, -3.0]), np.array([-4.0, 4.8])]
 BATCH, CHUNK = 10_000, 1000

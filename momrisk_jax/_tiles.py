@@ -43,6 +43,14 @@ sharp certificate for their mixture, with each state weighted by its blend weigh
 relative to the paper's bound there, so states of risk $10^{-5}$ count as much as
 states of risk $10^{-1}$. The bound is the least of the two blends (both valid),
 computed cell by cell as above: twice the series, no selection.
+
+Certificates from a grid (`method="local"`): the tile's scaling is then only as much
+wider than a state's own box as the tile is (tiles a quarter of the box wide by
+default), and its certificate is one of `LocalModel`'s grid certificates composed
+with the affine squeeze that maps the tile's $K$ onto the grid point
+(`_grid_candidates`): the least on the tile's laws, verified and lifted on the tile's
+$K$. No certificate is solved per tile, so the fine grid of tiles costs plans only,
+and online one series per cell, as with the paper's.
 """
 
 from __future__ import annotations
@@ -55,11 +63,14 @@ import equinox as eqx
 import jax
 import jax.numpy as jnp
 import numpy as np
+import numpy.polynomial.chebyshev as C
 from jaxtyping import Array, ArrayLike, Float, Int
 
+from ._atlas import Atlas
 from ._cache import CertificateCache, Solver
+from ._certificate import Certificate, verify
 from ._errors import MomriskError
-from ._certificate import Certificate
+from ._local import LocalModel, _grid_intervals
 from ._model import (
     Bounds,
     RiskModel,
@@ -78,13 +89,14 @@ from ._chebyshev import lobatto_compression
 from ._moments import _chebyshev_vector, _truncated_coefficients, check_x64, moments_at, plan_moments
 from ._problem import Problem, StateSpec
 from ._reduce import greatest, least
-from ._scaling import ProblemScaling, scale
+from ._scaling import ProblemScaling, _noise_half_widths, scale
 from ._support import LocalSupport, _smootherstep
 from ._validation import EPS, check_degree
+from ._verification import ge1_pieces, integral, lift
 
 # Past this many tiles the grid is coarsened (by whole factors): scaling each tile
 # costs about a millisecond, and each non-trivial one a certificate and a plan.
-MAX_TILES = 1 << 16
+MAX_TILES = 1 << 20
 # Sample states per axis of a tile (by state dimension) for its fitted certificate's law,
 # and the fractions of sqrt_cov_bound a belief's laws are taken at.
 _SAMPLES = {1: 9, 2: 5, 3: 3}
@@ -95,7 +107,12 @@ _FLOOR = 1e-8
 # fitted certificate may grow large there, and the cells' series of its blend then need
 # 2-3x the orders (at d = 40, 78 x 80 against 35 x 35) with a 1e3x larger rounding bound.
 _EDGE = 0.03
-METHODS = ("fitted", "paper")
+# `method="local"`: tiles this fraction of the state's own box wide by default. At a
+# quarter the tile's scaling costs the sharp bound 1.0-1.25x against each state's own
+# box at risks 1e-2 ... 5e-5 (uniform noise, d = 40; 1.0-2.1x at 3.5e-6), and a 2 m map
+# holds about 1,000 non-trivial tiles.
+LOCAL_WIDTH = 0.25
+METHODS = ("fitted", "paper", "local")
 
 
 def tile_width(problem: Problem, *, sqrt_cov_bound: ArrayLike | None = None, gaussian_tail: bool = False) -> np.ndarray:
@@ -108,14 +125,6 @@ def tile_width(problem: Problem, *, sqrt_cov_bound: ArrayLike | None = None, gau
     **Returns:** shape `(n_state,)`.
     """
     return _noise_half_widths(scale(problem, sqrt_cov_bound=sqrt_cov_bound, gaussian_tail=gaussian_tail))
-
-
-def _noise_half_widths(sc: ProblemScaling) -> np.ndarray:
-    # The box of each state variable is the workspace widened by the noise's spread.
-    lo, hi = sc.workspace
-    spread = np.array([sc.box[v][1] - sc.box[v][0] for v in sc.state_variables]) - (hi - lo)
-    half = 0.5 * spread
-    return np.where(half > 0, half, np.maximum(0.5 * (hi - lo), 1.0))
 
 
 class TiledModel(_Bounded):
@@ -180,14 +189,21 @@ class TiledModel(_Bounded):
         - `problem`: a `Problem` with a `[state]` table.
         - `degree`: the certificates' degree $d$; defaults to `problem.degree`.
         - `width`: the tiles' half-width $w$ (scalar or per state axis); default
-          `tile_width(problem, ...)`, the half-width of the state's own box. Smaller
-          is tighter and costs more tiles; past `MAX_TILES` it is doubled until they fit.
+          `tile_width(problem, ...)`, the half-width of the state's own box (for
+          `method="local"` a quarter of it, `LOCAL_WIDTH`). Smaller is tighter and
+          costs more tiles; past `MAX_TILES` it is doubled until they fit.
         - `cache`, `solve`, `sqrt_cov_bound`, `gaussian_tail`, `local_support`: as for
           `RiskModel`.
         - `method`: `"fitted"` (default): each tile's bound is the least of the paper's
           certificate's and of one fitted to the laws of $z$ over the tile (see the
           module docs; one more certificate per tile to solve, then cached);
-          `"paper"`: the paper's certificate alone.
+          `"paper"`: the paper's certificate alone; `"local"`: no solve per tile: a
+          `LocalModel` of the problem is built first (its grid of interval
+          certificates, paper's and fitted, solved once and cached), and each tile
+          takes the one of them, composed with `LocalModel`'s squeeze onto its own
+          $K$, that is least on the tile's laws of $z$ (`_grid_atlases`), verified
+          and lifted. With tiles a quarter of the state's box wide, nearly as tight
+          as `LocalModel` at low risk and as cheap online as `"paper"`.
         - `cells`: for additive noise, expand the blend over each grid cell as one
           polynomial (see the module docs; the default). `False` blends the $2^n$
           tiles at every state instead: the same bounds to rounding, several times
@@ -210,7 +226,7 @@ class TiledModel(_Bounded):
         whole = scale(problem, **kwargs)
         lo, hi = whole.workspace
         if width is None:
-            w = _noise_half_widths(whole)
+            w = _noise_half_widths(whole) * (LOCAL_WIDTH if method == "local" else 1.0)
         else:
             try:
                 w = np.broadcast_to(np.asarray(width, dtype=np.float64), (n,)).copy()
@@ -227,6 +243,9 @@ class TiledModel(_Bounded):
             w = 2.0 * w
         origin = first * w
 
+        # method="local": no solve per tile; each tile composes its certificates from
+        # those of a LocalModel's grid of intervals (solved and fitted once, cached).
+        source = LocalModel(problem, d, cache=cache, solve=solve, **kwargs) if method == "local" else None
         models, slots, known = [], [], []
         for index in itertools.product(*(range(k) for k in shape)):
             centre = origin + np.asarray(index) * w
@@ -236,9 +255,12 @@ class TiledModel(_Bounded):
                 slots.append(-1)
                 known.append((0.0, 0.0) if sc.zero else (1.0, 1.0))
                 continue
-            atlases = certify(sc, d, cache=cache, solve=solve)
+            if source is not None:
+                atlases = _grid_atlases(source, sc, d)
+            else:
+                atlases = certify(sc, d, cache=cache, solve=solve)
             if method == "fitted" and len(sc.active) == 1:
-                reference = _tile_reference(sc, d, atlases[sc.active[0]].paper)
+                reference = _tile_reference(sc, d, atlases[sc.active[0]].paper.inside[None])
                 atlases = certify(sc, d, method="atlas", references=reference[None], cache=cache, solve=solve)
             slots.append(len(models))
             known.append((0.0, 1.0))
@@ -444,7 +466,7 @@ def _cell_series(tiles: RiskModel, slots, known, shape, names, origin, width):
     return cells, np.asarray(cell_slots, dtype=np.int32), np.asarray(cell_known, dtype=np.float64), np.asarray(cuts)
 
 
-def _tile_reference(sc: ProblemScaling, degree: int, paper: Certificate) -> np.ndarray:
+def _tile_reference(sc: ProblemScaling, degree: int, inside: np.ndarray) -> np.ndarray:
     r"""The law of $z$ a tile's fitted certificate is sharp for: a mixture of its states' laws.
 
     Over a grid of sample states $s$ of the tile $x_k + [-w, w]$ (for a belief, with
@@ -471,5 +493,81 @@ def _tile_reference(sc: ProblemScaling, degree: int, paper: Certificate) -> np.n
     states = node + w * grid
     loadings = [{} if f is None else bound_loadings(sc, f) for f in fractions]
     laws = np.concatenate([np.asarray(moments_at(plan_, s.center, s.halfwidth, states, ld, names)) for ld in loadings])
-    weights = np.tile(weights, len(fractions)) / np.maximum(laws @ paper.inside, _FLOOR)
+    weights = np.tile(weights, len(fractions)) / np.maximum(np.min(laws @ inside.T, axis=1), _FLOOR)
     return weights @ laws / weights.sum()
+
+
+_grid_intervals_jit = jax.jit(_grid_intervals)
+
+
+def _grid_candidates(source: LocalModel, a: float, b: float) -> tuple[np.ndarray, np.ndarray]:
+    r"""The certificates of `source`'s grid that hold for $K = [a, b] \subseteq [-1, 1]$: `(inside, outside)`.
+
+    For the upper bound the grid intervals $J \supseteq K$ that `LocalModel` would
+    use (`_grid_intervals`), each member of each; for the lower bound those
+    $J \subseteq K$. Each as it is, and where $J$ has an end at $\pm 1$ also composed
+    with `LocalModel`'s squeeze $\psi$ (an affine contraction of $[-1, 1]$ that maps
+    $K$'s end exactly onto the grid point, see `_squeezed`): $p_J \circ \psi \ge 1$ on
+    $K$ (for the complement, on $[-1, 1] \setminus K$) and $\ge 0$ on $[-1, 1]$. The
+    composition is interpolated at $d + 1$ Chebyshev points, so its coefficients
+    carry rounding: the chosen one is verified and lifted (`_grid_atlases`).
+
+    **Returns:** two arrays of shape `(N, d + 1)`, distinct rows, the constant 1
+    (trivially valid) among them.
+    """
+    g = np.asarray(source.grid)
+    n, d = g.size - 1, source.degree
+    upper, inner = _grid_intervals_jit(jnp.asarray(a), jnp.asarray(b), source.grid)
+    # p(alpha + rho x) at the d + 1 Chebyshev points x, back to coefficients: one matrix per map.
+    nodes = C.chebpts1(d + 1)
+    to_coefficients = np.linalg.inv(C.chebvander(nodes, d))
+    out = []
+    for (rows, cols, _), table, inside in ((upper, source.inside, True), (inner, source.outside, False)):
+        found = [np.eye(d + 1)[:1]]  # the trivial certificate, 1 (bound 1, or 0 below)
+        for i, j in sorted(set(zip(np.asarray(rows).tolist(), np.asarray(cols).tolist()))):
+            if i >= j:
+                continue
+            # psi(z) = alpha + rho z: fixing 1 is (1 - rho, rho), fixing -1 is (rho - 1, rho).
+            maps = [(0.0, 1.0)]
+            if i == 0 and j < n and (b < 1.0 if inside else b > -1.0):
+                rho = (1.0 - g[j]) / (1.0 - b) if inside else (1.0 + g[j]) / (1.0 + b)
+                maps.append((1.0 - rho, rho) if inside else (rho - 1.0, rho))
+            if j == n and i > 0 and (a > -1.0 if inside else a < 1.0):
+                rho = (1.0 + g[i]) / (1.0 + a) if inside else (1.0 - g[i]) / (1.0 - a)
+                maps.append((rho - 1.0, rho) if inside else (1.0 - rho, rho))
+            members = np.asarray(table[i, j])
+            for alpha, rho in maps:
+                if not 0.0 < rho <= 1.0:
+                    continue
+                compose = 1.0 if rho == 1.0 else to_coefficients @ C.chebvander(alpha + rho * nodes, d)
+                found.append(members if rho == 1.0 else members @ compose.T)
+        out.append(np.unique(np.concatenate(found), axis=0))
+    return out[0], out[1]
+
+
+def _grid_atlases(source: LocalModel, sc: ProblemScaling, d: int) -> tuple[Atlas | None, ...]:
+    r"""A tile's certificates (`method="local"`): the best of `_grid_candidates` for its laws, verified.
+
+    The candidates are scored on the mixture of the tile's laws of $z$
+    (`_tile_reference`, each state weighted by one over the least candidate bound
+    there, so low-risk states count as much as high-risk ones); the least $E[p]$
+    and the least $E[ar p]$ are kept, lifted to feasibility on this tile's $K$
+    exactly (`lift`: the composition's rounding) and checked again (`verify`).
+
+    **Returns:** one `Atlas` (of one certificate) per constraint, `None` where trivial.
+    """
+    (j,) = sc.active
+    a, b = sc.scalings[j].interval
+    inside, outside = _grid_candidates(source, a, b)
+    reference = _tile_reference(sc, d, inside)
+    polys, lifts = [], []
+    for side, rows in (("inside", inside), ("outside", outside)):
+        p, lifted = lift(rows[int(np.argmin(rows @ reference))], ge1_pieces(a, b, side))
+        polys.append(p)
+        lifts.append(lifted)
+    cert = Certificate(
+        d, a, b, polys[0], polys[1], lifts[0], lifts[1], integral(polys[0]), integral(polys[1]),
+        "lp", "grid", {"source": f"LocalModel grid of {source.grid.shape[0] - 1}"}, 0.0,
+    )
+    verify(cert)
+    return tuple(Atlas((cert,)) if k == j else None for k in range(len(sc.scalings)))

@@ -213,3 +213,86 @@ def test_the_fitted_cells_bracket_the_truth_anywhere_near_the_obstacle(tiled, bo
     t = truth("uniform", s)
     lo, up = pair(bounds_fn[0](tiled, jnp.asarray(s)))
     assert lo - TOL <= t <= up + TOL, (s, lo, t, up)
+
+
+# --- method="local": quarter-width tiles, certificates composed from LocalModel's grid ----
+
+
+@pytest.fixture(scope="module")
+def strip(uniform):
+    # Beside the obstacle, where the risk falls from 0.2 to 0: a quarter-width grid of
+    # tiles over it stays small (the whole 2 m map holds ~1,300 non-trivial ones).
+    return dataclasses.replace(uniform, state=mr.StateSpec(("x1", "x2"), np.array([0.3, -0.06]), np.array([0.5, 0.06])))
+
+
+@pytest.fixture(scope="module")
+def local_tiles(strip):
+    return mr.TiledModel(strip, D, method="local")
+
+
+@pytest.fixture(scope="module")
+def grid_source(strip):
+    # The LocalModel whose grid the local tiles compose from (its certificates now cached).
+    return mr.LocalModel(strip, D)
+
+
+# True risks 1.1e-3, 2.0e-4, 2.0e-5 and 3.5e-6 (uniform noise ends at 0.45).
+LOW_RISK = np.array([[0.44, 0.0], [0.445, 0.0], [0.448, 0.0], [0.449, 0.01]])
+
+
+def test_local_tiles_are_a_quarter_of_the_box_and_bracket_the_truth(local_tiles, bounds_fn):
+    np.testing.assert_allclose(np.asarray(local_tiles.width), [0.025, 0.025], rtol=1e-12)
+    assert local_tiles.cells is not None and local_tiles.size[1] > 0
+    rng = np.random.default_rng(3)
+    states = np.concatenate([LOW_RISK, rng.uniform([0.3, -0.06], [0.5, 0.06], size=(12, 2))])
+    for s in states:
+        t = truth("uniform", s)
+        lo, up = pair(bounds_fn[0](local_tiles, jnp.asarray(s)))
+        assert lo - TOL <= t <= up + TOL, (s, lo, t, up)
+
+
+def test_local_tiles_are_nearly_as_tight_as_local_model_and_beat_the_fitted_tiles(strip, local_tiles, grid_source, bounds_fn):
+    # Measured at D = 12: 0.19-0.34x the fitted tiles' upper bound at these states and
+    # 1.2-1.4x LocalModel's (whose scaling is each state's own box, not a tile's).
+    fitted, local = mr.TiledModel(strip, D), grid_source
+    f = bounds_fn[0]
+    for s in LOW_RISK:
+        t = truth("uniform", s)
+        assert 1e-6 < t < 1e-2
+        up = float(f(local_tiles, jnp.asarray(s)).upper)
+        assert t <= up <= 0.5 * float(f(fitted, jnp.asarray(s)).upper), s
+        assert up <= 1.5 * float(f(local, jnp.asarray(s)).upper), s
+
+
+@pytest.mark.parametrize("s", [[0.43, 0.03], [0.4375, 0.0125], [0.446, -0.02]])
+def test_local_tiles_gradient_matches_central_differences(local_tiles, s):
+    # Between tile nodes and on one (0.4375 = 17.5 tile widths is a cell edge: 0.025 * 17.5).
+    s = np.asarray(s)
+    f = jax.jit(lambda x: local_tiles.upper(x))
+    grad = np.asarray(jax.jit(jax.grad(lambda x: local_tiles.upper(x)))(jnp.asarray(s)))
+    h = np.sqrt(EPS) * 1.0
+    fd = [(float(f(s + h * e)) - float(f(s - h * e))) / (2 * h) for e in np.eye(2)]
+    np.testing.assert_allclose(grad, fd, rtol=1e-5, atol=1e-6)
+    batched = local_tiles.batch_bounds(jnp.asarray([s, s + 0.001]), chunk_size=1)
+    mapped = jax.vmap(lambda x: local_tiles.bounds(x))(jnp.asarray([s, s + 0.001]))
+    np.testing.assert_allclose(batched.upper, mapped.upper, rtol=0, atol=1e-14)
+
+
+@settings(max_examples=30, deadline=None, derandomize=True, suppress_health_check=[HealthCheck.function_scoped_fixture])
+@given(b=st.floats(-0.999, 0.999), width=st.floats(0.0, 1.5), one_sided=st.booleans())
+def test_composed_grid_certificates_hold_on_their_interval(grid_source, b, width, one_sided):
+    # Every candidate a tile may pick, before its lift: p >= 1 on K and >= 0 on [-1, 1]
+    # (for the complement, >= 1 off K), checked on a dense grid up to the composition's rounding.
+    from momrisk_jax._tiles import _grid_candidates
+
+    a = -1.0 if one_sided else max(-1.0, b - width)
+    inside, outside = _grid_candidates(grid_source, a, b)
+    x = np.sort(np.concatenate([np.linspace(-1.0, 1.0, 20001), [a, b]]))
+    on_k = (x >= a) & (x <= b)
+    for p in inside:
+        v = np.polynomial.chebyshev.chebval(x, p)
+        assert v.min() >= -1e-9 and v[on_k].min() >= 1 - 1e-9
+    for p in outside:
+        v = np.polynomial.chebyshev.chebval(x, p)
+        assert v.min() >= -1e-9 and (on_k.all() or v[~on_k].min() >= 1 - 1e-9)
+
