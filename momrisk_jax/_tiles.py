@@ -260,7 +260,7 @@ class TiledModel(_Bounded):
             else:
                 atlases = certify(sc, d, cache=cache, solve=solve)
             if method == "fitted" and len(sc.active) == 1:
-                reference = _tile_reference(sc, d, atlases[sc.active[0]].paper.inside[None])
+                reference = _tile_reference(sc, d, atlases[sc.active[0]].paper.inside)
                 atlases = certify(sc, d, method="atlas", references=reference[None], cache=cache, solve=solve)
             slots.append(len(models))
             known.append((0.0, 1.0))
@@ -478,6 +478,14 @@ def _tile_reference(sc: ProblemScaling, degree: int, inside: np.ndarray) -> np.n
 
     **Returns:** the mixture's Chebyshev moments, shape `(d + 1,)`.
     """
+    laws, weights = _tile_laws(sc, degree)
+    least_bound = laws @ inside if inside.ndim == 1 else np.min(laws @ inside.T, axis=1)
+    weights = weights / np.maximum(least_bound, _FLOOR)
+    return weights @ laws / weights.sum()
+
+
+def _tile_laws(sc: ProblemScaling, degree: int) -> tuple[np.ndarray, np.ndarray]:
+    """The laws of $z$ at a tile's sample states, `(S, d + 1)`, and their blend weights (kept off 0), `(S,)`."""
     (j,) = sc.active
     s = sc.scalings[j]
     names = sc.state_variables
@@ -493,8 +501,7 @@ def _tile_reference(sc: ProblemScaling, degree: int, inside: np.ndarray) -> np.n
     states = node + w * grid
     loadings = [{} if f is None else bound_loadings(sc, f) for f in fractions]
     laws = np.concatenate([np.asarray(moments_at(plan_, s.center, s.halfwidth, states, ld, names)) for ld in loadings])
-    weights = np.tile(weights, len(fractions)) / np.maximum(np.min(laws @ inside.T, axis=1), _FLOOR)
-    return weights @ laws / weights.sum()
+    return laws, np.tile(weights, len(fractions))
 
 
 _grid_intervals_jit = jax.jit(_grid_intervals)
@@ -548,21 +555,32 @@ def _grid_candidates(source: LocalModel, a: float, b: float) -> tuple[np.ndarray
 def _grid_atlases(source: LocalModel, sc: ProblemScaling, d: int) -> tuple[Atlas | None, ...]:
     r"""A tile's certificates (`method="local"`): the best of `_grid_candidates` for its laws, verified.
 
-    The candidates are scored on the mixture of the tile's laws of $z$
-    (`_tile_reference`, each state weighted by one over the least candidate bound
-    there, so low-risk states count as much as high-risk ones); the least $E[p]$
-    and the least $E[ar p]$ are kept, lifted to feasibility on this tile's $K$
-    exactly (`lift`: the composition's rounding) and checked again (`verify`).
+    The candidates are scored on the tile's laws of $z$ at its sample states
+    (`_tile_laws`): for the upper bound the one whose worst ratio $E[p]/U$ over the
+    tile's inner sample states is least ($U$ the least candidate bound at each), for
+    the lower bound the least $E[\bar p]$ on the mixture of the laws weighted by
+    $1/U$ (so low-risk states count as much as high-risk ones). Both are lifted to
+    feasibility on this tile's $K$ exactly (`lift`: the composition's rounding) and
+    checked again (`verify`).
 
     **Returns:** one `Atlas` (of one certificate) per constraint, `None` where trivial.
     """
     (j,) = sc.active
     a, b = sc.scalings[j].interval
     inside, outside = _grid_candidates(source, a, b)
-    reference = _tile_reference(sc, d, inside)
+    laws, weights = _tile_laws(sc, d)
+    values = laws @ inside.T
+    least_bound = np.maximum(np.min(values, axis=1), _FLOOR)
+    # Upper: minimax, the candidate whose worst ratio to the best candidate over the
+    # tile's inner sample states is least (at the noise's support edge the mixture's
+    # choice was 1.6x looser: 41.6 against 26.5x the truth, uniform, d = 40).
+    ratios = np.where((weights > _EDGE)[:, None], values / least_bound[:, None], 0.0)
+    # Lower: the least on the mixture of the laws, each weighted by one over its least bound.
+    mixture = (weights / least_bound) @ laws
+    picks = {"inside": int(np.argmin(ratios.max(axis=0))), "outside": int(np.argmin(outside @ mixture))}
     polys, lifts = [], []
     for side, rows in (("inside", inside), ("outside", outside)):
-        p, lifted = lift(rows[int(np.argmin(rows @ reference))], ge1_pieces(a, b, side))
+        p, lifted = lift(rows[picks[side]], ge1_pieces(a, b, side))
         polys.append(p)
         lifts.append(lifted)
     cert = Certificate(
