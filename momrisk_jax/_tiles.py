@@ -70,7 +70,7 @@ from ._atlas import Atlas
 from ._cache import CertificateCache, Solver
 from ._certificate import Certificate, verify
 from ._errors import MomriskError
-from ._local import LocalModel, _grid_intervals
+from ._local import LocalModel, _grid_intervals, _squeezed
 from ._model import (
     Bounds,
     RiskModel,
@@ -476,11 +476,18 @@ def _tile_reference(sc: ProblemScaling, degree: int, inside: np.ndarray) -> np.n
     $\sum_s \max(\phi_k(s), 0.03)\,U_p(s) / U(s)$, the tile's bounds relative to the
     paper's, so low-risk states are not drowned out by high-risk ones.
 
+    **Arguments:** `sc`, `degree`: the tile's scaling and $d$; `inside`: the paper's
+    $p_K$ (its Chebyshev coefficients, `(d + 1,)`).
+
     **Returns:** the mixture's Chebyshev moments, shape `(d + 1,)`.
     """
     laws, weights = _tile_laws(sc, degree)
-    least_bound = laws @ inside if inside.ndim == 1 else np.min(laws @ inside.T, axis=1)
-    weights = weights / np.maximum(least_bound, _FLOOR)
+    return _mixture(laws, weights, laws @ inside)
+
+
+def _mixture(laws: np.ndarray, weights: np.ndarray, bound: np.ndarray) -> np.ndarray:
+    """The laws' mixture, each weighted by its blend weight over the bound there (floored at `_FLOOR`)."""
+    weights = weights / np.maximum(bound, _FLOOR)
     return weights @ laws / weights.sum()
 
 
@@ -516,38 +523,30 @@ def _grid_candidates(source: LocalModel, a: float, b: float) -> tuple[np.ndarray
     with `LocalModel`'s squeeze $\psi$ (an affine contraction of $[-1, 1]$ that maps
     $K$'s end exactly onto the grid point, see `_squeezed`): $p_J \circ \psi \ge 1$ on
     $K$ (for the complement, on $[-1, 1] \setminus K$) and $\ge 0$ on $[-1, 1]$. The
-    composition is interpolated at $d + 1$ Chebyshev points, so its coefficients
+    composition is interpolated at the $d + 1$ Lobatto points, so its coefficients
     carry rounding: the chosen one is verified and lifted (`_grid_atlases`).
 
     **Returns:** two arrays of shape `(N, d + 1)`, distinct rows, the constant 1
     (trivially valid) among them.
     """
-    g = np.asarray(source.grid)
-    n, d = g.size - 1, source.degree
-    upper, inner = _grid_intervals_jit(jnp.asarray(a), jnp.asarray(b), source.grid)
-    # p(alpha + rho x) at the d + 1 Chebyshev points x, back to coefficients: one matrix per map.
-    nodes = C.chebpts1(d + 1)
-    to_coefficients = np.linalg.inv(C.chebvander(nodes, d))
+    g, d = source.grid, source.degree
+    upper, inner = _grid_intervals_jit(jnp.asarray(a), jnp.asarray(b), g)
+    # p(psi(x)) at the Lobatto points x, back to coefficients: exact for degree d.
+    nodes, inverse = lobatto_compression(d)
     out = []
-    for (rows, cols, _), table, inside in ((upper, source.inside, True), (inner, source.outside, False)):
+    for (rows, cols, _), table, squeeze_inner in ((upper, source.inside, False), (inner, source.outside, True)):
         found = [np.eye(d + 1)[:1]]  # the trivial certificate, 1 (bound 1, or 0 below)
-        for i, j in sorted(set(zip(np.asarray(rows).tolist(), np.asarray(cols).tolist()))):
-            if i >= j:
-                continue
-            # psi(z) = alpha + rho z: fixing 1 is (1 - rho, rho), fixing -1 is (rho - 1, rho).
-            maps = [(0.0, 1.0)]
-            if i == 0 and j < n and (b < 1.0 if inside else b > -1.0):
-                rho = (1.0 - g[j]) / (1.0 - b) if inside else (1.0 + g[j]) / (1.0 + b)
-                maps.append((1.0 - rho, rho) if inside else (rho - 1.0, rho))
-            if j == n and i > 0 and (a > -1.0 if inside else a < 1.0):
-                rho = (1.0 + g[i]) / (1.0 + a) if inside else (1.0 - g[i]) / (1.0 - a)
-                maps.append((rho - 1.0, rho) if inside else (1.0 - rho, rho))
-            members = np.asarray(table[i, j])
-            for alpha, rho in maps:
-                if not 0.0 < rho <= 1.0:
-                    continue
-                compose = 1.0 if rho == 1.0 else to_coefficients @ C.chebvander(alpha + rho * nodes, d)
-                found.append(members if rho == 1.0 else members @ compose.T)
+        pairs = sorted({(i, j) for i, j in zip(np.asarray(rows).tolist(), np.asarray(cols).tolist()) if i < j})
+        if pairs:
+            i, j = (jnp.asarray(v) for v in zip(*pairs))
+            # LocalModel's own maps: psi where the interval ends at +-1, the identity elsewhere.
+            psis = np.asarray(_squeezed(jnp.asarray(nodes), a, b, i, j, g, inner=squeeze_inner))
+            for (i, j), psi in zip(pairs, psis):
+                members = np.asarray(table[i, j])
+                found.append(members)
+                # A contraction of [-1, 1] (a 0 / 0 at an end, were there one, fails this too).
+                if not np.array_equal(psi, nodes) and np.all(np.abs(psi) <= 1.0):
+                    found.append(members @ (inverse.T @ C.chebvander(psi, d)).T)
         out.append(np.unique(np.concatenate(found), axis=0))
     return out[0], out[1]
 
@@ -570,13 +569,13 @@ def _grid_atlases(source: LocalModel, sc: ProblemScaling, d: int) -> tuple[Atlas
     inside, outside = _grid_candidates(source, a, b)
     laws, weights = _tile_laws(sc, d)
     values = laws @ inside.T
-    least_bound = np.maximum(np.min(values, axis=1), _FLOOR)
+    least_bound = np.min(values, axis=1)
     # Upper: minimax, the candidate whose worst ratio to the best candidate over the
     # tile's inner sample states is least (at the noise's support edge the mixture's
     # choice was 1.6x looser: 41.6 against 26.5x the truth, uniform, d = 40).
-    ratios = np.where((weights > _EDGE)[:, None], values / least_bound[:, None], 0.0)
+    ratios = np.where((weights > _EDGE)[:, None], values / np.maximum(least_bound, _FLOOR)[:, None], 0.0)
     # Lower: the least on the mixture of the laws, each weighted by one over its least bound.
-    mixture = (weights / least_bound) @ laws
+    mixture = _mixture(laws, weights, least_bound)
     picks = {"inside": int(np.argmin(ratios.max(axis=0))), "outside": int(np.argmin(outside @ mixture))}
     polys, lifts = [], []
     for side, rows in (("inside", inside), ("outside", outside)):
