@@ -247,14 +247,13 @@ class TiledModel(_Bounded):
         # those of a LocalModel's grid of intervals (solved and fitted once, cached).
         source = LocalModel(problem, d, cache=cache, solve=solve, **kwargs) if method == "local" else None
         models, slots, known = [], [], []
-        for index in itertools.product(*(range(k) for k in shape)):
-            centre = origin + np.asarray(index) * w
-            tile = dataclasses.replace(problem, state=StateSpec(names, centre - w, centre + w))
-            sc = scale(tile, **kwargs)
-            if sc.zero or not sc.active:
+        decided, undecided = _decide_tiles(problem, kwargs, origin, w, shape)
+        for flat in range(math.prod(shape)):
+            if flat not in undecided:
                 slots.append(-1)
-                known.append((0.0, 0.0) if sc.zero else (1.0, 1.0))
+                known.append(decided.get(flat, (0.0, 0.0)))
                 continue
+            sc = undecided[flat]
             if source is not None:
                 atlases = _grid_atlases(source, sc, d)
             else:
@@ -360,6 +359,45 @@ class TiledModel(_Bounded):
         return _finish(self, s, L, lower, upper, result, throw)
 
 
+def _decide_tiles(problem: Problem, kwargs: dict, origin: np.ndarray, w: np.ndarray, shape: tuple[int, ...]):
+    r"""The tiles whose risk the enclosure decides, found block by block; the others' scalings.
+
+    A block of tiles (indices `start .. stop - 1` per axis) is scaled as one box, the
+    union of its tiles' boxes $x_k + [-w, w]$. Where $K$ misses (covers) every value $P$
+    can take over it, it does over each tile inside, whose risk is then exactly 0 (1):
+    an enclosure of the block holds the range over each tile. Else the block is halved
+    along every axis longer than one tile, down to single tiles, whose scaling is the
+    one the tile would get alone. So a map costs a scaling per tile near the obstacles
+    and a few per level elsewhere, not one per tile (a 10 m map of 162,409 tiles:
+    about 2 minutes one by one).
+
+    **Returns:** `(decided, undecided)`: `{flat index: (lower, upper)}` for the tiles
+    of decided blocks (`(0, 0)`, or `(1, 1)` where $K$ covers everything; flat in C
+    order), and `{flat index: ProblemScaling}` for the single tiles left.
+    """
+    names = tuple(problem.state.variables)
+    decided, undecided = {}, {}
+    stack = [(np.zeros(len(shape), dtype=int), np.asarray(shape))]
+    while stack:
+        start, stop = stack.pop()
+        # The corner tiles' boxes computed as for one tile (`x_k -+ w`), so a single tile's is bitwise its own.
+        box = dataclasses.replace(problem, state=StateSpec(names, origin + start * w - w, origin + (stop - 1) * w + w))
+        sc = scale(box, **kwargs)
+        if sc.zero or not sc.active:
+            value = (0.0, 0.0) if sc.zero else (1.0, 1.0)
+            axes = [range(a, b) for a, b in zip(start, stop)]
+            for index in itertools.product(*axes):
+                decided[int(np.ravel_multi_index(index, shape))] = value
+        elif np.all(stop - start == 1):
+            undecided[int(np.ravel_multi_index(tuple(start), shape))] = sc
+        else:
+            mid = (start + stop) // 2
+            halves = [((a, b),) if b - a == 1 else ((a, m), (m, b)) for a, m, b in zip(start, mid, stop)]
+            for part in itertools.product(*halves):
+                stack.append((np.array([p[0] for p in part]), np.array([p[1] for p in part])))
+    return decided, undecided
+
+
 def _with_orders(model: RiskModel, built, orders: tuple[int, ...]) -> RiskModel:
     # A tile at the common orders: its series padded with zero coefficients (the same
     # polynomial, and its truncation bound still holds), or re-planned when its
@@ -419,13 +457,21 @@ def _cell_series(tiles: RiskModel, slots, known, shape, names, origin, width):
     grid = (2 * members, *(g + 1 for g in degrees))
     # The largest 1-norm of a value's row in each axis's values-to-coefficients map.
     spread = math.prod(float(np.abs(lobatto_compression(g)[1]).sum(axis=1).max()) for g in degrees)
-    cell_slots, cell_known, kept, cuts = [], [], [], []
-    for cell in itertools.product(*(range(k - 1) for k in shape)):
+    # The cells whose corners are all the same known tile are constant: found at once
+    # (a 10 m map has 160,000 cells, of which a thousand or so hold a series).
+    cell_shape = tuple(k - 1 for k in shape)
+    grid_slots, grid_known = np.reshape(slots, shape), np.reshape(known, (*shape, 2))
+    at = lambda a, b: a[tuple(slice(c, c + k) for c, k in zip(b, cell_shape))]
+    first_known = at(grid_known, corners[0])
+    constant = np.ones(cell_shape, dtype=bool)
+    for b in corners:
+        constant &= (at(grid_slots, b) < 0) & np.all(at(grid_known, b) == first_known, axis=-1)
+    cell_slots = np.full(math.prod(cell_shape), -1, dtype=np.int32)
+    cell_known = first_known.reshape(-1, 2).copy()
+    kept, cuts = [], []
+    for flat in np.flatnonzero(~constant.ravel()):
+        cell = np.unravel_index(flat, cell_shape)
         nodes = [int(np.ravel_multi_index(tuple(np.add(cell, b)), shape)) for b in corners]
-        if all(slots[k] < 0 for k in nodes) and all(np.array_equal(known[k], known[nodes[0]]) for k in nodes):
-            cell_slots.append(-1)
-            cell_known.append(known[nodes[0]])
-            continue
         values = np.zeros(grid)
         for b, k in zip(corners, nodes):
             weight = np.ones(())
@@ -455,15 +501,15 @@ def _cell_series(tiles: RiskModel, slots, known, shape, names, origin, width):
         )
         error = (2 * sum(o + 1 for o in e.orders) + 8 * 2**n) * EPS * size
         rounding = math.prod(grid[1:]) * (spread * error + 4 * n * EPS * float(np.abs(values).max()) * spread)
-        cell_slots.append(len(kept))
-        cell_known.append(np.zeros(2))
+        cell_slots[flat] = len(kept)
+        cell_known[flat] = 0.0
         kept.append(coefficients)
         cuts.append(dropped + rounding)
     if not kept:
         kept, cuts = [np.zeros((2 * members,) + (1,) * n)], [0.0]
     orders = [max(c.shape[1 + i] for c in kept) for i in range(n)]
     cells = np.stack([np.pad(c, [(0, 0)] + [(0, o - k) for o, k in zip(orders, c.shape[1:])]) for c in kept])
-    return cells, np.asarray(cell_slots, dtype=np.int32), np.asarray(cell_known, dtype=np.float64), np.asarray(cuts)
+    return cells, cell_slots, np.asarray(cell_known, dtype=np.float64), np.asarray(cuts)
 
 
 def _tile_reference(sc: ProblemScaling, degree: int, inside: np.ndarray) -> np.ndarray:
