@@ -138,14 +138,15 @@ def _sharp(sc: mr.ProblemScaling, moments: mr.MomentPlan, s: np.ndarray, sqrt_co
     return (1 - sc.tail_mass) * up + sc.tail_mass
 
 
-def arguments(doc: str, quick: str, argv=None, kinds: tuple[str, ...] = ()) -> argparse.Namespace:
+def arguments(doc: str, quick: str, argv=None, kinds: tuple[str, ...] = (), default_kinds=None) -> argparse.Namespace:
     """The disk benchmarks' command line: `--degree`, `--noise`, `--quick` (doing what `quick` says), `--kinds`."""
     parser = argparse.ArgumentParser(description=doc.splitlines()[0])
     parser.add_argument("--degree", type=int, default=40)
     parser.add_argument("--noise", default="uniform,truncnorm,belief")
     parser.add_argument("--quick", action="store_true", help=quick)
     if kinds:
-        parser.add_argument("--kinds", default=",".join(kinds), help=f"models to run, of {','.join(kinds)}")
+        default = ",".join(kinds if default_kinds is None else default_kinds)
+        parser.add_argument("--kinds", default=default, help=f"models to run, of {','.join(kinds)} (default {default})")
     return parser.parse_args(argv)
 
 

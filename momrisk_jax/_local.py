@@ -96,7 +96,13 @@ GRID = 64
 # saw one or two laws, and a state between them got 36x its truth (uniform noise, risk
 # 1e-5, d = 40) where at 0.1 it gets 6.4x (the sharp bound: 5x), for about the same build.
 _SPACING = 0.1
-_MAX_SAMPLES = 1 << 18
+# The sample grid is anchored at the origin (the multiples of the spacing), not at the
+# workspace, so a state near an obstacle sees the same samples, laws and certificates
+# in a 2 m and a 10 m map; it is coarsened only past this many states in all. Only
+# the enclosure is evaluated at each (about 1.5 us); moments only at those that
+# reach K (at most `_MAX_NODES` quadrature points).
+_MAX_SAMPLES = 1 << 22
+_REACH_SLICE = 1 << 15
 # ... and at most this many quadrature points (`_nodes_per_state`) over those that need
 # certificates, or the spacing doubles: a polynomial coupling three state variables has a
 # tensor rule of 41 x 41 x 61 nodes at d = 40; sampled as densely as the disk, its build
@@ -272,6 +278,12 @@ def _sample_intervals(support, interval, states, L, g):
 @jax.jit
 def _sample_supports(support, states, L):
     return jax.vmap(lambda s: support(s, L))(states)
+
+
+def _sample_axis(low: float, high: float, step: float) -> np.ndarray:
+    """The multiples of `step` in `[low, high]`, and its ends (far from any obstacle, they cost a check only)."""
+    inner = step * np.arange(math.ceil(low / step), math.floor(high / step) + 1)
+    return np.unique(np.concatenate([[low], inner, [high]]))
 
 
 def _nodes_per_state(moments: MomentPlan) -> int:
@@ -508,22 +520,18 @@ class LocalModel(_Bounded):
         fractions = (None,) if sc.sqrt_cov_bound is None else _BELIEF_FRACTIONS
         nodes = _nodes_per_state(self.moments)
         while True:
-            counts = [max(2, int(math.ceil((h - l) / w)) + 1) for l, h, w in zip(lo, hi, step)]
-            if math.prod(counts) * len(fractions) <= _MAX_SAMPLES:
-                axes = [np.linspace(l, h, k) for l, h, k in zip(lo, hi, counts)]
+            axes = [_sample_axis(l, h, w) for l, h, w in zip(lo, hi, step)]
+            if math.prod(map(len, axes)) * len(fractions) <= _MAX_SAMPLES:
                 states = np.stack(np.meshgrid(*axes, indexing="ij"), axis=-1).reshape(-1, n)
                 nears = []
                 for f in fractions:
                     L = None if f is None else jnp.asarray(f * np.asarray(sc.sqrt_cov_bound))
                     # The states that need certificates (`_reaches`), found from the
                     # enclosure alone (cheap), before any moments.
-                    lo_, hi_ = map(np.asarray, _sample_supports(self.support, jnp.asarray(states), L))
-                    c, h = 0.5 * (lo_ + hi_), np.maximum(0.5 * (hi_ - lo_), 1e-300)
-                    a, b = (float(self.interval[0]) - c) / h, (float(self.interval[1]) - c) / h
-                    nears.append((L, states[_reaches(a, b)]))
+                    nears.append((L, states[self._reaching(states, L)]))
                 # (Two samples per axis is as coarse as it gets.)
                 work = sum(len(near) for _, near in nears) * nodes if laws else 0
-                if work <= _MAX_NODES or max(counts) == 2:
+                if work <= _MAX_NODES or max(map(len, axes)) <= 2:
                     break
             step = 2.0 * step
         out, pairs = [], set()
@@ -560,6 +568,17 @@ class LocalModel(_Bounded):
         near |= {(i2, k) for i, k in near if k >= grid - r for i2 in range(i + 1, k)}
         pairs = {(i, k) for i, k in near if 0 <= i < k <= grid}
         return out, pairs
+
+    def _reaching(self, states: np.ndarray, L) -> np.ndarray:
+        # In slices of one size: one compilation, and memory flat however many states.
+        out = []
+        for k in range(0, len(states), _REACH_SLICE):
+            part = states[k : k + _REACH_SLICE]
+            padded = np.concatenate([part, np.repeat(part[:1], _REACH_SLICE - len(part), axis=0)])
+            lo_, hi_ = (np.asarray(x)[: len(part)] for x in _sample_supports(self.support, jnp.asarray(padded), L))
+            c, h = 0.5 * (lo_ + hi_), np.maximum(0.5 * (hi_ - lo_), 1e-300)
+            out.append(_reaches((float(self.interval[0]) - c) / h, (float(self.interval[1]) - c) / h))
+        return np.concatenate(out)
 
     def _bounds(self, state, sqrt_cov, throw: bool, side: str | None) -> Bounds:
         check_x64()
