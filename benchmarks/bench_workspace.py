@@ -53,7 +53,7 @@ KINDS = (
     ("LocalModel", mr.LocalModel),
     ("TiledModel (local)", lambda *a, **k: mr.TiledModel(*a, method="local", **k)),
     # Tiles half as wide again (an eighth of the state's box): the support edge of uniform noise.
-    ("TiledModel (local, 1/8)", lambda p, *a, **k: mr.TiledModel(p, *a, method="local", width=tile_eighth(p, **k), **k)),
+    ("TiledModel (local w/8)", lambda p, *a, **k: mr.TiledModel(p, *a, method="local", width=tile_eighth(p, **k), **k)),
 )
 FAR = [np.array([0.9, -0.8]), np.array([-0.7, 0.9]), np.array([4.5, -3.0]), np.array([-4.0, 4.8])]
 BATCH, CHUNK = 10_000, 1000

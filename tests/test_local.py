@@ -188,6 +188,17 @@ def test_the_workspace_size_does_not_change_the_bounds(uniform, fns):
     assert float(fns[0](small, s).upper) < plain[0] < plain[1]
 
 
+def test_the_samples_near_the_obstacle_do_not_depend_on_the_workspace(uniform, local):
+    # The sample grid is the multiples of the spacing: a map three times as wide (361,201
+    # grid states, past the 2^18 at which the spacing used to double) samples the same
+    # states near the obstacle, so its laws, intervals and fitted certificates are the same.
+    near, pairs = local._samples(mr.scale(within(uniform, 1.0)))
+    wide_near, wide_pairs = local._samples(mr.scale(within(uniform, 3.0)))
+    assert wide_pairs == pairs and len(wide_near) == len(near) == 1
+    for a, b in zip(jax.tree_util.tree_leaves(near), jax.tree_util.tree_leaves(wide_near)):
+        np.testing.assert_array_equal(a, b)
+
+
 def test_fitted_is_never_looser_than_paper_and_tighter_at_low_risk(uniform, local, fns):
     paper = mr.LocalModel(within(uniform, 1.0), D, grid=GRID, method="paper")
     rng = np.random.default_rng(5)
