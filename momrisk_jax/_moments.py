@@ -619,14 +619,19 @@ class MomentPlan(eqx.Module):
             return None
         scalings = [tuple(map(float, _center_halfwidth(*ranges[v]))) for v in names]
         grids = [c + h * lobatto_compression(n)[0] for (c, h), n in zip(scalings, degrees)]
-        mesh = [g.ravel() for g in np.meshgrid(*grids, indexing="ij")]
+        # The groups are independent and each moves with its own shift, so
+        # E[p(z)] = sum_jk C_jk mu^A_j(s_A) mu^B_k(s_B): its values on the tensor grid are
+        # the tensor contracted with each group's moments on its own axis's points, one
+        # expectation per point of an axis instead of one per point of the grid (a tile
+        # of TiledModel(method="local") at d = 40: 2 x 81 against 81^2).
         with jax.ensure_compile_time_eval():
-            # Each shift holds its groups' quadratures, up to (nodes x (order + 1)) floats
-            # on the matrix path: size the batch so a batch stays near 2^24 floats.
-            per_shift = sum(p.size * (plan.degree + 1) for plan in nodal.groups for p in plan.parts)
-            batch = max(1, min(4096, (1 << 24) // max(1, per_shift)))
-            values = _series_values(nodal, jnp.stack(mesh, axis=-1), tuple(names), batch)
-            values = np.asarray(values).reshape(*(n + 1 for n in degrees), -1)
+            values = np.moveaxis(np.asarray(nodal.tensor), 0, -1)  # (*orders + 1, r)
+            for g, (c, h), v, grid in zip(nodal.groups, nodal.scalings, names, grids):
+                mu = np.asarray(_group_moments_at(g, c, h, v, jnp.asarray(grid)))  # (points, order + 1)
+                # Contract the leading axis (this group's order); its points' axis goes last.
+                values = np.tensordot(values, mu, axes=([0], [1]))
+            # Axes now (r, *grid axes in group order): the grid's axes first.
+            values = np.moveaxis(values, 0, -1)
         tensor, truncation = _truncated_coefficients(values, degrees, orders)
         return tensor, truncation, Series(tuple(names), tuple(c for c, _ in scalings), tuple(h for _, h in scalings))
 
@@ -744,11 +749,11 @@ def moments_at(plan: "MomentPlan", center, halfwidth, states: Array, loadings, n
     return jax.vmap(lambda st: plan.moments(center, halfwidth, dict(zip(names, st)), loadings))(states)
 
 
-# One compiled program per structure of `nodal`, not per plan: plans of one shape
-# (the tiles of a `TiledModel`, models rebuilt with new parameters) share it.
-@functools.partial(jax.jit, static_argnames=("names", "batch"))
-def _series_values(nodal: "Expectation", mesh: Array, names: tuple[str, ...], batch: int) -> Array:
-    return jax.lax.map(lambda t: nodal(dict(zip(names, t))), mesh, batch_size=batch)
+# One compiled program per structure of the group's plan, not per plan: plans of one
+# shape (the tiles of a `TiledModel`, models rebuilt with new parameters) share it.
+@functools.partial(jax.jit, static_argnames=("name",))
+def _group_moments_at(group: MomentPlan, center, halfwidth, name: str, points: Array) -> Array:
+    return jax.vmap(lambda t: group.moments(center, halfwidth, {name: t}, {}))(points)
 
 
 def _truncated_coefficients(
