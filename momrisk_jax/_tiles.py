@@ -45,7 +45,7 @@ states of risk $10^{-1}$. The bound is the least of the two blends (both valid),
 computed cell by cell as above: twice the series, no selection.
 
 Certificates from a grid (`method="local"`): the tile's scaling is then only as much
-wider than a state's own box as the tile is (tiles a quarter of the box wide by
+wider than a state's own box as the tile is (tiles an eighth of the box wide by
 default), and its certificate is one of `LocalModel`'s grid certificates composed
 with the affine squeeze that maps the tile's $K$ onto the grid point
 (`_grid_candidates`): the least on the tile's laws, verified and lifted on the tile's
@@ -107,11 +107,12 @@ _FLOOR = 1e-8
 # fitted certificate may grow large there, and the cells' series of its blend then need
 # 2-3x the orders (at d = 40, 78 x 80 against 35 x 35) with a 1e3x larger rounding bound.
 _EDGE = 0.03
-# `method="local"`: tiles this fraction of the state's own box wide by default. At a
-# quarter the tile's scaling costs the sharp bound 1.0-1.25x against each state's own
-# box at risks 1e-2 ... 5e-5 (uniform noise, d = 40; 1.0-2.1x at 3.5e-6), and a 2 m map
-# holds about 1,000 non-trivial tiles.
-LOCAL_WIDTH = 0.25
+# `method="local"`: tiles this fraction of the state's own box wide by default. Within
+# 0.002 of uniform noise's support edge (risk 1e-5, d = 40) the laws of z change so fast
+# across a tile that one certificate serves it badly: with tiles a quarter wide the best
+# candidate there is 26x the truth (the tile's sharp bound 6.7x), an eighth wide 6.3x.
+# A 2 m disk map then holds about 4,600 non-trivial tiles (1,260 at a quarter).
+LOCAL_WIDTH = 0.125
 METHODS = ("fitted", "paper", "local")
 
 
@@ -190,7 +191,7 @@ class TiledModel(_Bounded):
         - `degree`: the certificates' degree $d$; defaults to `problem.degree`.
         - `width`: the tiles' half-width $w$ (scalar or per state axis); default
           `tile_width(problem, ...)`, the half-width of the state's own box (for
-          `method="local"` a quarter of it, `LOCAL_WIDTH`). Smaller is tighter and
+          `method="local"` an eighth of it, `LOCAL_WIDTH`). Smaller is tighter and
           costs more tiles; past `MAX_TILES` it is doubled until they fit.
         - `cache`, `solve`, `sqrt_cov_bound`, `gaussian_tail`, `local_support`: as for
           `RiskModel`.
@@ -202,7 +203,7 @@ class TiledModel(_Bounded):
           certificates, paper's and fitted, solved once and cached), and each tile
           takes the one of them, composed with `LocalModel`'s squeeze onto its own
           $K$, that is least on the tile's laws of $z$ (`_grid_atlases`), verified
-          and lifted. With tiles a quarter of the state's box wide, nearly as tight
+          and lifted. With tiles an eighth of the state's box wide, nearly as tight
           as `LocalModel` at low risk and as cheap online as `"paper"`.
         - `cells`: for additive noise, expand the blend over each grid cell as one
           polynomial (see the module docs; the default). `False` blends the $2^n$

@@ -215,13 +215,13 @@ def test_the_fitted_cells_bracket_the_truth_anywhere_near_the_obstacle(tiled, bo
     assert lo - TOL <= t <= up + TOL, (s, lo, t, up)
 
 
-# --- method="local": quarter-width tiles, certificates composed from LocalModel's grid ----
+# --- method="local": eighth-width tiles, certificates composed from LocalModel's grid -----
 
 
 @pytest.fixture(scope="module")
 def strip(uniform):
-    # Beside the obstacle, where the risk falls from 0.2 to 0: a quarter-width grid of
-    # tiles over it stays small (the whole 2 m map holds ~1,300 non-trivial ones).
+    # Beside the obstacle, where the risk falls from 0.2 to 0: an eighth-width grid of
+    # tiles over it stays small (the whole 2 m map holds ~4,600 non-trivial ones).
     return dataclasses.replace(uniform, state=mr.StateSpec(("x1", "x2"), np.array([0.3, -0.06]), np.array([0.5, 0.06])))
 
 
@@ -240,8 +240,8 @@ def grid_source(strip):
 LOW_RISK = np.array([[0.44, 0.0], [0.445, 0.0], [0.448, 0.0], [0.449, 0.01]])
 
 
-def test_local_tiles_are_a_quarter_of_the_box_and_bracket_the_truth(local_tiles, bounds_fn):
-    np.testing.assert_allclose(np.asarray(local_tiles.width), [0.025, 0.025], rtol=1e-12)
+def test_local_tiles_are_an_eighth_of_the_box_and_bracket_the_truth(local_tiles, bounds_fn):
+    np.testing.assert_allclose(np.asarray(local_tiles.width), [0.0125, 0.0125], rtol=1e-12)
     assert local_tiles.cells is not None and local_tiles.size[1] > 0
     rng = np.random.default_rng(3)
     states = np.concatenate([LOW_RISK, rng.uniform([0.3, -0.06], [0.5, 0.06], size=(12, 2))])
@@ -252,8 +252,9 @@ def test_local_tiles_are_a_quarter_of_the_box_and_bracket_the_truth(local_tiles,
 
 
 def test_local_tiles_are_nearly_as_tight_as_local_model_and_beat_the_fitted_tiles(strip, local_tiles, grid_source, bounds_fn):
-    # Measured at D = 12: 0.19-0.34x the fitted tiles' upper bound at these states and
-    # 1.2-1.4x LocalModel's (whose scaling is each state's own box, not a tile's).
+    # Measured at D = 12: 0.17-0.26x the fitted tiles' upper bound at these states and
+    # 1.03-1.10x LocalModel's (whose scaling is each state's own box, not a tile's; with
+    # tiles a quarter wide, 1.2-1.4x).
     fitted, local = mr.TiledModel(strip, D), grid_source
     f = bounds_fn[0]
     for s in LOW_RISK:
@@ -261,21 +262,27 @@ def test_local_tiles_are_nearly_as_tight_as_local_model_and_beat_the_fitted_tile
         assert 1e-6 < t < 1e-2
         up = float(f(local_tiles, jnp.asarray(s)).upper)
         assert t <= up <= 0.5 * float(f(fitted, jnp.asarray(s)).upper), s
-        assert up <= 1.5 * float(f(local, jnp.asarray(s)).upper), s
+        assert up <= 1.25 * float(f(local, jnp.asarray(s)).upper), s
 
 
 @pytest.mark.parametrize("s", [[0.43, 0.03], [0.4375, 0.0125], [0.446, -0.02]])
 def test_local_tiles_gradient_matches_central_differences(local_tiles, s):
-    # Between tile nodes and on one (0.4375 = 17.5 tile widths is a cell edge: 0.025 * 17.5).
+    # Between tile nodes and on one (0.4375 = 35 tile widths is a node: 0.0125 * 35).
     s = np.asarray(s)
     f = jax.jit(lambda x: local_tiles.upper(x))
     grad = np.asarray(jax.jit(jax.grad(lambda x: local_tiles.upper(x)))(jnp.asarray(s)))
     h = np.sqrt(EPS) * 1.0
     fd = [(float(f(s + h * e)) - float(f(s - h * e))) / (2 * h) for e in np.eye(2)]
-    np.testing.assert_allclose(grad, fd, rtol=1e-5, atol=1e-6)
+    # Across a cell edge the two cells' cut series differ by up to their cut bounds
+    # (~1e-12), which a difference over 2h turns into an error of cut / h.
+    t = (s - np.asarray(local_tiles.origin)) / np.asarray(local_tiles.width)
+    edge = np.any(np.abs(t - np.round(t)) * np.asarray(local_tiles.width) < h)
+    cut = float(np.max(local_tiles.cell_truncation)) if edge else 0.0
+    np.testing.assert_allclose(grad, fd, rtol=1e-5, atol=1e-6 + cut / h)
     batched = local_tiles.batch_bounds(jnp.asarray([s, s + 0.001]), chunk_size=1)
     mapped = jax.vmap(lambda x: local_tiles.bounds(x))(jnp.asarray([s, s + 0.001]))
-    np.testing.assert_allclose(batched.upper, mapped.upper, rtol=0, atol=1e-14)
+    # On a node the cell is chosen by rounding, which may differ between the two programs.
+    np.testing.assert_allclose(batched.upper, mapped.upper, rtol=0, atol=1e-14 + cut)
 
 
 @settings(max_examples=30, deadline=None, derandomize=True, suppress_health_check=[HealthCheck.function_scoped_fixture])
