@@ -9,8 +9,8 @@ obstacle (along x1, and at 30 degrees, which crosses the tiles off their grid),
 each model's upper bound (RiskModel; TiledModel with the paper's certificate per
 tile, 2 m only; TiledModel with its default fitted certificates; LocalModel, z scaled
 over each state's own range, fitted grid certificates; TiledModel(method="local"),
-tiles a quarter of the state's box wide whose certificates are composed from
-LocalModel's grid; the same with tiles an eighth wide, not run by default) is compared with
+tiles an eighth of the state's box wide whose certificates are composed from
+LocalModel's grid; the same with tiles a quarter wide, not run by default) is compared with
 the independent quadrature truth of
 `bench_tightness.truth`: the worst upper / truth per risk band, beside the sharp
 degree-d bound with z scaled over each state's own box (an LP per state, the best
@@ -52,16 +52,16 @@ KINDS = (
     ("TiledModel", mr.TiledModel),
     ("LocalModel", mr.LocalModel),
     ("TiledModel (local)", lambda *a, **k: mr.TiledModel(*a, method="local", **k)),
-    # Tiles half as wide again (an eighth of the state's box): the support edge of uniform noise.
-    ("TiledModel (local w/8)", lambda p, *a, **k: mr.TiledModel(p, *a, method="local", width=tile_eighth(p, **k), **k)),
+    # Tiles twice as wide (a quarter of the state's box; the default until 2026-12-13).
+    ("TiledModel (local w/4)", lambda p, *a, **k: mr.TiledModel(p, *a, method="local", width=tile_quarter(p, **k), **k)),
 )
 FAR = [np.array([0.9, -0.8]), np.array([-0.7, 0.9]), np.array([4.5, -3.0]), np.array([-4.0, 4.8])]
 BATCH, CHUNK = 10_000, 1000
 
 
-def tile_eighth(problem: mr.Problem, **kwargs) -> np.ndarray:
+def tile_quarter(problem: mr.Problem, **kwargs) -> np.ndarray:
     kwargs.pop("cache", None)
-    return mr.tile_width(problem, **kwargs) / 8
+    return mr.tile_width(problem, **kwargs) / 4
 
 
 def within(problem: mr.Problem, half: float) -> mr.Problem:
