@@ -94,8 +94,9 @@ from ._support import LocalSupport, _smootherstep
 from ._validation import EPS, check_degree
 from ._verification import ge1_pieces, integral, lift
 
-# Past this many tiles the grid is coarsened (by whole factors): scaling each tile
-# costs about a millisecond, and each non-trivial one a certificate and a plan.
+# Past this many tiles the grid is coarsened (by whole factors): each non-trivial tile
+# costs a certificate and a plan (~0.1 s at d = 40), the others a share of the scaling
+# of a block the enclosure decides (`_decide_tiles`) and a few slots of memory.
 MAX_TILES = 1 << 20
 # Sample states per axis of a tile (by state dimension) for its fitted certificate's law,
 # and the fractions of sqrt_cov_bound a belief's laws are taken at.
