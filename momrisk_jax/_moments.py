@@ -627,7 +627,10 @@ class MomentPlan(eqx.Module):
         with jax.ensure_compile_time_eval():
             values = np.moveaxis(np.asarray(nodal.tensor), 0, -1)  # (*orders + 1, r)
             for g, (c, h), v, grid in zip(nodal.groups, nodal.scalings, names, grids):
-                mu = np.asarray(_group_moments_at(g, c, h, v, jnp.asarray(grid)))  # (points, order + 1)
+                # A point holds the group's quadratures, up to (nodes x (order + 1)) floats
+                # on the matrix path: in batches of about 2^24 floats.
+                batch = max(1, min(4096, (1 << 24) // max(1, sum(p.size for p in g.parts) * (g.degree + 1))))
+                mu = np.asarray(_group_moments_at(g, c, h, v, jnp.asarray(grid), batch))  # (points, order + 1)
                 # Contract the leading axis (this group's order); its points' axis goes last.
                 values = np.tensordot(values, mu, axes=([0], [1]))
             # Axes now (r, *grid axes in group order): the grid's axes first.
@@ -751,9 +754,9 @@ def moments_at(plan: "MomentPlan", center, halfwidth, states: Array, loadings, n
 
 # One compiled program per structure of the group's plan, not per plan: plans of one
 # shape (the tiles of a `TiledModel`, models rebuilt with new parameters) share it.
-@functools.partial(jax.jit, static_argnames=("name",))
-def _group_moments_at(group: MomentPlan, center, halfwidth, name: str, points: Array) -> Array:
-    return jax.vmap(lambda t: group.moments(center, halfwidth, {name: t}, {}))(points)
+@functools.partial(jax.jit, static_argnames=("name", "batch"))
+def _group_moments_at(group: MomentPlan, center, halfwidth, name: str, points: Array, batch: int) -> Array:
+    return jax.lax.map(lambda t: group.moments(center, halfwidth, {name: t}, {}), points, batch_size=batch)
 
 
 def _truncated_coefficients(
