@@ -253,7 +253,7 @@ class TiledModel(_Bounded):
         for flat in range(math.prod(shape)):
             if flat not in undecided:
                 slots.append(-1)
-                known.append(decided.get(flat, (0.0, 0.0)))
+                known.append(decided[flat])  # every tile is in one of the two
                 continue
             sc = undecided[flat]
             if source is not None:
