@@ -187,7 +187,7 @@ def run_model(noise: str, degree: int, batches: list[int], cache_dir: str, metho
     t = time.perf_counter()
     model = build_model(noise, degree, mr.CertificateCache(cache_dir), method)
     built = time.perf_counter() - t
-    print(f"  {noise} d={degree}: runtime {runtime:.0f} MiB; built in {built:.1f} s, orders {model.orders}, "
+    print(f"  {noise} d={degree}: runtime {runtime:.0f} MiB; built in {built:.1f} s, orders {model.orders}, cells {model.cells}, "
           f"load {load()}", file=sys.stderr, flush=True)
     fns, rows = model_fns(noise), []
     problem = problems()[noise]

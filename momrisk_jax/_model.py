@@ -232,6 +232,8 @@ class ModelPlan:
             }
         if self.expectation is not None:
             out["orders"] = list(self.expectation.orders)
+            cells = self.expectation.cells
+            out["cells"] = None if cells is None else list(cells)
             out["truncation"] = float(self.expectation.truncation)
         return out
 
@@ -242,6 +244,7 @@ def plan(
     degree: int,
     *,
     orders: Sequence[int] | None = None,
+    cells: Sequence[int] | bool | None = None,
     local_support: bool = True,
 ) -> ModelPlan:
     r"""Stage 3: the Gauss rules and the online expansion of the bounds.
@@ -254,6 +257,12 @@ def plan(
       for the lowest whose dropped tail is below $10^{-13}$. Pass another model's
       `ModelPlan.expectation.orders` (or `RiskModel.orders`) to give a model the same
       structure, so that both trace once and stack: the cut's bound is added either way.
+    - `cells`: for a state model whose expansion is a series in the state, split it
+      into this many cells per axis, each a short series (`RiskModel.cells`; see
+      `MomentPlan.expectation`). `None`: the split that reads the fewest floats per
+      state, where one pays (at d = 88, 32 x 32 cells of orders about 10 x 8 for one
+      series of 101 x 94), unless `orders` is given; `False`: none. With both, the
+      orders are the cells'.
     - `local_support`: for a state model, also enclose each polynomial over the
       state's own box (`LocalSupport`), so the bounds are exactly 0 (or 1) where
       $K$ misses (or covers) everything $P$ can be at that state. `False` leaves the
@@ -293,10 +302,10 @@ def plan(
         rows = [atlas.outside, atlas.inside]
         if len(atlas) > 1:
             rows.insert(0, np.eye(d + 1)[1:3])
-        expectation = moments.expectation(np.concatenate(rows), s.center, s.halfwidth, orders=orders)
+        expectation = moments.expectation(np.concatenate(rows), s.center, s.halfwidth, orders=orders, cells=cells)
         return ModelPlan(scaling, atlases, d, moments, expectation, None, margin_lower, margin_upper, supports)
-    if orders is not None:
-        raise MomriskError("orders: only a model with one non-trivial constraint has an expansion to order")
+    if orders is not None or cells:
+        raise MomriskError("orders, cells: only a model with one non-trivial constraint has an expansion to order")
     joint = _joint_rule(scaling, d)
     return ModelPlan(scaling, atlases, d, None, None, joint, margin_lower, margin_upper, supports)
 
@@ -491,6 +500,7 @@ class RiskModel(_Bounded):
         sqrt_cov_bound: ArrayLike | None = None,
         gaussian_tail: bool = False,
         orders: Sequence[int] | None = None,
+        cells: Sequence[int] | bool | None = None,
         local_support: bool = True,
         method: str = "paper",
         selection: int = 4,
@@ -505,8 +515,9 @@ class RiskModel(_Bounded):
           $\bar L$ (scalar or `(n, n)`) on $|L_{ij}|$; zeros fix the sparsity of $L$.
         - `gaussian_tail`: the $\xi_i$ are `truncated_normal(0, 1, -k, k)` stand-ins
           for standard normals; add the truncated mass to the upper bound.
-        - `orders`: the online expansion's orders (see `plan`); `like.orders` of
-          another model gives this one the same structure.
+        - `orders`, `cells`: the online expansion's orders and cells (see `plan`);
+          `orders=like.orders, cells=like.cells` of another model gives this one the
+          same structure.
         - `local_support`: see `plan` (default on).
         - `method`: `"paper"` (default) or `"atlas"`, see `certify`.
         - `selection`: with an atlas, how many members (besides the paper's) are
@@ -517,10 +528,10 @@ class RiskModel(_Bounded):
         check_x64()
         if isinstance(problem, ModelPlan):
             if (degree is not None or sqrt_cov_bound is not None or gaussian_tail or orders is not None
-                    or not local_support or method != "paper"):
+                    or cells is not None or not local_support or method != "paper"):
                 raise MomriskError(
-                    "RiskModel(plan): the plan fixes degree, sqrt_cov_bound, gaussian_tail, orders, local_support "
-                    "and method"
+                    "RiskModel(plan): the plan fixes degree, sqrt_cov_bound, gaussian_tail, orders, cells, "
+                    "local_support and method"
                 )
             p = problem
         else:
@@ -533,7 +544,7 @@ class RiskModel(_Bounded):
             degree = check_degree(degree)
             s = scale(problem, sqrt_cov_bound=sqrt_cov_bound, gaussian_tail=gaussian_tail)
             atlases = certify(s, degree, method=method, cache=cache, solve=solve)
-            p = plan(s, atlases, degree, orders=orders, local_support=local_support)
+            p = plan(s, atlases, degree, orders=orders, cells=cells, local_support=local_support)
         sc = p.scaling
         f64 = lambda x: jnp.asarray(x, dtype=jnp.float64)
         self.degree = p.degree
@@ -583,6 +594,11 @@ class RiskModel(_Bounded):
         """The online expansion's orders (pass as `orders=` to build a model of the same structure)."""
         return None if self.expectation is None else self.expectation.orders
 
+    @property
+    def cells(self) -> tuple[int, ...] | None:
+        """The cells per axis the expansion is split into (pass as `cells=` with `orders=`), or `None`."""
+        return None if self.expectation is None else self.expectation.cells
+
     # -- the pure functions -------------------------------------------------------
     def _raw_bounds(self, shifts, loadings, side: str | None = None) -> tuple[Array, Array]:
         if self.constant is not None:
@@ -600,10 +616,10 @@ class RiskModel(_Bounded):
                     return 1.0 - v - self.margin_lower, jnp.ones(())
                 outside, inside = e(shifts, loadings) + e.truncation
                 return 1.0 - outside - self.margin_lower, inside + self.margin_upper
-            vectors = e.vectors(shifts, loadings)
-            members = self._select(e.contract(vectors, jnp.arange(2)))
-            outside = e.contract(vectors, 2 + members) + e.truncation + self.row_margins[0, members]
-            inside = e.contract(vectors, 2 + self.members + members) + e.truncation + self.row_margins[1, members]
+            vectors, cell = e.vectors(shifts, loadings), e.cell(shifts)
+            members = self._select(e.contract(vectors, jnp.arange(2), cell))
+            outside = e.contract(vectors, 2 + members, cell) + e.truncation + self.row_margins[0, members]
+            inside = e.contract(vectors, 2 + self.members + members, cell) + e.truncation + self.row_margins[1, members]
             # Every member is a valid certificate: the least of their bounds is one.
             return 1.0 - least(outside), least(inside)
         j = self.joint
@@ -763,7 +779,7 @@ def stack_models(models: Sequence[RiskModel]) -> RiskModel:
 
     The same as `jax.tree_util.tree_map(lambda *x: jnp.stack(x), *models)`, with a
     clear error where the structures differ (build the others with
-    `orders=models[0].orders`).
+    `orders=models[0].orders, cells=models[0].cells`).
 
     **Arguments:**
 
@@ -780,7 +796,7 @@ def stack_models(models: Sequence[RiskModel]) -> RiskModel:
         if jax.tree_util.tree_structure(m) != jax.tree_util.tree_structure(models[0]) or sh != shapes[0]:
             raise MomriskError(
                 f"stack_models: models[{i}] has another structure than models[0] (degree, state, active "
-                f"constraints or expansion orders {m.orders} vs {models[0].orders}); build them with "
-                "orders=models[0].orders"
+                f"constraints or expansion orders {m.orders} vs {models[0].orders}, cells {m.cells} vs "
+                f"{models[0].cells}); build them with orders=models[0].orders, cells=models[0].cells"
             )
     return jax.tree_util.tree_map(lambda *x: jnp.stack(x), *models)

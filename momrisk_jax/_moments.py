@@ -58,6 +58,7 @@ import numpy as np
 from jaxtyping import Array, Float
 from numpy.polynomial import chebyshev as np_chebyshev
 
+from . import _cells
 from ._chebyshev import chebvander, chebyshev_moments, lobatto_compression
 from ._distributions import Distribution
 from ._enclosure import enclosure
@@ -516,6 +517,7 @@ class MomentPlan(eqx.Module):
         *,
         orders: Sequence[int] | None = None,
         coupled: bool | None = None,
+        cells: Sequence[int] | bool | None = None,
     ) -> "Expectation":
         r"""$E[p_i((P - c)/h)]$ for the fixed Chebyshev series $p_i = \sum_k C_{ik} T_k$, $k \le d$.
 
@@ -536,6 +538,12 @@ class MomentPlan(eqx.Module):
           coefficient tensor fits (`_COUPLED_FLOATS`), else the groups' rules;
           `True`: always, raising `MomriskError` where it does not fit; `False`:
           never (the groups' tensor rules, evaluated per state).
+        - `cells`: for an expansion in the shifts, re-expand it on a grid of cells,
+          this many per axis (equal powers of two), each a short series
+          (`_cells.split`); `orders` are then the cells' orders. `None` (default): the
+          grid that reads the fewest floats per state, where one pays, unless `orders`
+          is given (then none: pass both, as `Expectation.cells` and `.orders` report
+          them, for the same structure); `False`: none.
 
         **Returns:** an `Expectation`, called as `expectation(shifts, loadings)`.
         """
@@ -584,19 +592,18 @@ class MomentPlan(eqx.Module):
                     tensor, truncation = _truncated_coefficients(values, [d] * len(groups), orders)
         if several is not None:
             cA, hA = scalings[0]
-            tensor, extra, shifts = self._coupled_series(several, groups[0], tensor, cA, hA, orders)
-            result = Expectation((), (), tensor, truncation + extra, shifts)
-            return result if not squeeze else eqx.tree_at(lambda e: e.tensor, result, result.tensor[0])
+            tensor, extra, shifts = self._coupled_series(several, groups[0], tensor, cA, hA, _series_orders(cells, orders))
+            return _celled(tensor, truncation + extra, shifts, cells, orders, squeeze)
         distributions = dict(self.distributions)
         plans = tuple(
             MomentPlan(tuple(p.at_degree(distributions, e) for p in g), 0.0, e)
             for g, e in zip(groups, (n - 1 for n in tensor.shape[1:]))
         )
         result = Expectation(plans, tuple(scalings), tensor, truncation)
-        series = None if names is None else self._state_series(names, groups, result, orders)
+        series = None if names is None else self._state_series(names, groups, result, _series_orders(cells, orders))
         if series is not None:
             tensor, extra, shifts = series
-            result = Expectation((), (), tensor, truncation + extra, shifts)
+            return _celled(tensor, truncation + extra, shifts, cells, orders, squeeze)
         return result if not squeeze else eqx.tree_at(lambda e: e.tensor, result, result.tensor[0])
 
     def _series_names(self, groups) -> list[str] | None:
@@ -742,6 +749,29 @@ def _degree_in(v: str, parts: Sequence[Part]) -> int:
     return max(max((e for m in p.poly.monomials for u, e in m if u == v), default=0) for p in parts)
 
 
+def _series_orders(cells, orders):
+    # The orders to cut the series at before any cells: the given ones where no cells
+    # follow (cells=False, or orders without cells), else its own.
+    if cells is not None and cells is not False and (isinstance(cells, bool) or not isinstance(cells, Sequence)):
+        raise MomriskError(f"cells must be None, False or the cells per axis (as Expectation.cells), got {cells!r}")
+    return orders if cells is False or (cells is None and orders is not None) else None
+
+
+def _celled(tensor, truncation, series: "Series", cells, orders, squeeze: bool) -> "Expectation":
+    # The expansion in the shifts, on cells where asked for (or, by default, where they
+    # pay and no orders were given): the same polynomial, a short series per cell.
+    if _series_orders(cells, orders) is None and cells is not False:
+        split = _cells.split(np.asarray(tensor), cells, orders)
+        if split is not None:
+            tensor, counts, bound = split
+            series = Series(series.names, series.centers, series.halfwidths, counts)
+            truncation = truncation + bound
+    result = Expectation((), (), tensor, truncation, series)
+    if squeeze:
+        result = eqx.tree_at(lambda e: e.tensor, result, result.tensor[:, 0] if series.cells else result.tensor[0])
+    return result
+
+
 @functools.partial(jax.jit, static_argnames=("names",))
 def moments_at(plan: "MomentPlan", center, halfwidth, states: Array, loadings, names: tuple[str, ...]) -> Array:
     """`plan.moments(center, halfwidth, shifts, loadings)` at each of `states` (shifts of `names`), `(S, d + 1)`.
@@ -836,11 +866,13 @@ def _chebyshev_vector(x: Float[Array, ""], degree: int) -> Float[Array, " degree
 
 
 class Series(eqx.Module):
-    """The shifts an `Expectation` expands in: names (structure), centres and half-widths (leaves)."""
+    """The shifts an `Expectation` expands in: names and cells per axis (structure), centres and half-widths (leaves)."""
 
     names: tuple[str, ...] = eqx.field(static=True)
     centers: tuple[Float[Array, ""], ...] = eqx.field(converter=lambda t: tuple(map(jnp.asarray, t)))
     halfwidths: tuple[Float[Array, ""], ...] = eqx.field(converter=lambda t: tuple(map(jnp.asarray, t)))
+    # None: one series over the whole box; else `tensor` has a leading axis of cells (`_cells`).
+    cells: tuple[int, ...] | None = eqx.field(static=True, default=None)
 
 
 class Expectation(eqx.Module):
@@ -858,8 +890,10 @@ class Expectation(eqx.Module):
     polynomials of degree $\deg_{s_g} \cdot e_g$ in it; so $E[p_i(z)]$ is too, and
     `tensor` holds its Chebyshev coefficients in the scaled shifts
     $(s_g - c_g)/h_g \in [-1, 1]$, cut the same way: the online cost is two short
-    recurrences and a small tensor contraction (`groups` is then empty). The
-    same holds for one group moving with several shifts (no mixing): `tensor` then
+    recurrences and a small tensor contraction (`groups` is then empty). With
+    `series.cells`, that polynomial is re-expanded on a grid of cells (`_cells`):
+    `tensor` holds one short series per cell (a leading axis), and a state reads
+    its cell's. The same holds for one group moving with several shifts (no mixing): `tensor` then
     has one axis per shift (`MomentPlan._coupled_series`).
 
     Without `series`, when every group is one part (`nodal`), the same sum is
@@ -875,7 +909,7 @@ class Expectation(eqx.Module):
 
     groups: tuple[MomentPlan, ...]
     scalings: tuple[tuple[Float[Array, ""], Float[Array, ""]], ...]
-    tensor: Float[Array, "r *orders"] = eqx.field(converter=jnp.asarray)
+    tensor: Float[Array, "*cells r *orders"] = eqx.field(converter=jnp.asarray)
     truncation: Float[Array, ""] = eqx.field(converter=jnp.asarray)
     series: Series | None = None
 
@@ -885,6 +919,24 @@ class Expectation(eqx.Module):
         axes = len(self.series.names) if self.series is not None else len(self.groups)
         return tuple(n - 1 for n in self.tensor.shape[self.tensor.ndim - axes :])
 
+    @property
+    def cells(self) -> tuple[int, ...] | None:
+        """The cells per axis of the expansion in the shifts (pass to `MomentPlan.expectation`), or `None`."""
+        return None if self.series is None else self.series.cells
+
+    @property
+    def _single(self) -> bool:
+        # One series (no row axis), as from 1-D coefficients.
+        return self.tensor.ndim - (self.cells is not None) == len(self.orders)
+
+    def cell(self, shifts: Mapping[str, Array] | None = None) -> Array | None:
+        """The index of the cell holding `shifts` (with `series.cells`), else `None`."""
+        if self.cells is None:
+            return None
+        s = self.series
+        t = jnp.stack([(shifts[v] - c) / h for v, c, h in zip(s.names, s.centers, s.halfwidths)])
+        return _cells.locate(t, s.cells)[0]
+
     def vectors(
         self, shifts: Mapping[str, Array] | None = None, loadings: Mapping[str, Array] | None = None
     ) -> list[Array]:
@@ -892,15 +944,16 @@ class Expectation(eqx.Module):
         shifts = {} if shifts is None else shifts
         if self.series is not None:
             s = self.series
-            return [
-                _chebyshev_vector((shifts[v] - c) / h, n)
-                for v, c, h, n in zip(s.names, s.centers, s.halfwidths, self.orders)
-            ]
+            t = [(shifts[v] - c) / h for v, c, h in zip(s.names, s.centers, s.halfwidths)]
+            if s.cells is not None:
+                t = list(_cells.locate(jnp.stack(t), s.cells)[1])
+            return [_chebyshev_vector(x, n) for x, n in zip(t, self.orders)]
         return [g.moments(c, h, shifts, loadings) for g, (c, h) in zip(self.groups, self.scalings)]
 
-    def contract(self, vectors: list[Array], rows: Array | None = None) -> Array:
-        """$E[p_i(z)]$ for the series `rows` (all by default) from `vectors`."""
-        out = self.tensor if rows is None else self.tensor[rows]
+    def contract(self, vectors: list[Array], rows: Array | None = None, cell: Array | None = None) -> Array:
+        """$E[p_i(z)]$ for the series `rows` (all by default) from `vectors` (and the `cell`, with cells)."""
+        out = self.tensor if cell is None else self.tensor[cell]
+        out = out if rows is None else out[rows]
         # The first contractions are with the fixed tensor (a plain matrix product even
         # under vmap); the last is a multiply-and-sum, as a product of two batched
         # operands is slow on CPU.
@@ -922,10 +975,10 @@ class Expectation(eqx.Module):
         `truncation` (plus rounding) of the exact value.
         """
         picked = None if rows is None else np.asarray(rows, dtype=int)
-        if picked is not None and self.tensor.ndim == len(self.orders):
+        if picked is not None and self._single:
             raise MomriskError("rows: this expectation holds a single series (no row axis); pass rows=None")
         if not self.nodal:
-            return self.contract(self.vectors(shifts, loadings), picked)
+            return self.contract(self.vectors(shifts, loadings), picked, self.cell(shifts))
         check_x64()
         shifts = {} if shifts is None else dict(shifts)
         loadings = {} if loadings is None else dict(loadings)

@@ -265,7 +265,8 @@ class TiledModel(_Bounded):
                 atlases = certify(sc, d, method="atlas", references=reference[None], cache=cache, solve=solve)
             slots.append(len(models))
             known.append((0.0, 1.0))
-            models.append(plan(sc, atlases, d, local_support=False))
+            # One series per tile, no cells: the blend over a grid cell is interpolated from it.
+            models.append(plan(sc, atlases, d, cells=False, local_support=False))
         tiles = None
         if models:
             built = [RiskModel(p) for p in models]
@@ -410,7 +411,7 @@ def _with_orders(model: RiskModel, built, orders: tuple[int, ...]) -> RiskModel:
     if e.series is not None:
         pad = [(0, 0)] * (e.tensor.ndim - len(orders)) + [(0, o - k) for o, k in zip(orders, e.orders)]
         return eqx.tree_at(lambda m: m.expectation.tensor, model, jnp.pad(e.tensor, pad))
-    return RiskModel(plan(built.scaling, built.atlases, built.degree, orders=orders, local_support=False))
+    return RiskModel(plan(built.scaling, built.atlases, built.degree, orders=orders, cells=False, local_support=False))
 
 
 def _cell_series(tiles: RiskModel, slots, known, shape, names, origin, width):

@@ -49,7 +49,10 @@ def test_the_state_model_takes_the_coupled_series(plans):
     assert coupled.series is not None and coupled.series.names == ("x1", "x2", "x3")
     assert coupled.groups == () and len(coupled.orders) == 3
     assert nodal.series is None and len(nodal.groups) == 1
-    assert 0.0 <= float(coupled.truncation) <= 3e-13
+    # Split into 8^3 cells of short series (they pay at D = 10 already), to a bound
+    # of about 1e-11 on top of the series' own cut.
+    assert coupled.cells == (8, 8, 8) and max(coupled.orders) <= 10
+    assert 0.0 <= float(coupled.truncation) <= 1e-10
 
 
 def test_agrees_with_the_per_state_tensor_rule(plans):
@@ -72,10 +75,11 @@ def test_bounds_bracket_monte_carlo(problem, models):
 def test_jit_equals_eager_and_the_old_model(models):
     model, old = models
     jitted = jax.jit(lambda m, s: m.bounds(s))
+    slack = float(model.expectation.truncation) + float(old.expectation.truncation) + 5e-13
     for s in STATES:
         eager, fast, ref = model.bounds(jnp.asarray(s)), jitted(model, jnp.asarray(s)), old.bounds(jnp.asarray(s))
         np.testing.assert_allclose([fast.lower, fast.upper], [eager.lower, eager.upper], rtol=0, atol=1e-14)
-        np.testing.assert_allclose([eager.lower, eager.upper], [ref.lower, ref.upper], rtol=0, atol=5e-13)
+        np.testing.assert_allclose([eager.lower, eager.upper], [ref.lower, ref.upper], rtol=0, atol=slack)
 
 
 def test_gradient_matches_central_differences(models):
@@ -138,13 +142,13 @@ def test_two_coupled_shifts_with_skewed_noise_agree_with_the_tensor_rule():
 def test_orders_fix_the_structure_and_models_stack(problem, models):
     model, _ = models
     lower = dataclasses.replace(problem.constraints[0], lower=0.86)
-    other = mr.RiskModel(dataclasses.replace(problem, constraints=(lower,)), D, orders=model.orders, local_support=False)
-    assert other.orders == model.orders
+    other = mr.RiskModel(dataclasses.replace(problem, constraints=(lower,)), D, orders=model.orders, cells=model.cells, local_support=False)
+    assert other.orders == model.orders and other.cells == model.cells
     both = mr.stack_models([model, other])
     s = jnp.asarray(STATES[1])
     uppers = jax.vmap(lambda m: m.upper(s))(both)
     np.testing.assert_allclose(uppers, [model.upper(s), other.upper(s)], rtol=0, atol=1e-14)
     # Fewer orders cut more: the larger tail is bounded and added all the same.
-    short = mr.RiskModel(problem, D, orders=tuple(max(1, o - 6) for o in model.orders), local_support=False)
+    short = mr.RiskModel(problem, D, orders=tuple(max(1, o - 6) for o in model.orders), cells=False, local_support=False)
     assert float(short.expectation.truncation) > float(model.expectation.truncation)
     assert float(short.upper(s)) >= float(model.upper(s)) - float(short.expectation.truncation) - 1e-13

@@ -137,17 +137,22 @@ def test_expectation_paths_match_moments(d):
     coeffs = rng.normal(size=(2, d + 1)) / (1 + np.arange(d + 1))
     series_plan, c, h = _example1_plan(d, {"x1": (-0.5, 0.5), "x2": (-0.8, -0.2)})
     nodal_plan, _, _ = _example1_plan(d, ("x1", "x2"))
-    series, nodal = series_plan.expectation(coeffs, c, h), nodal_plan.expectation(coeffs, c, h)
+    series, nodal = series_plan.expectation(coeffs, c, h, cells=False), nodal_plan.expectation(coeffs, c, h)
+    # At d = 40 the series is long enough for cells to pay (by default): the same
+    # polynomial as short series on 32 x 32 cells, to a bound of 1e-11 or so.
+    celled = series_plan.expectation(coeffs, c, h)
     assert series.series is not None and nodal.series is None
+    assert (celled.cells is not None) == (d == 40) and series.cells is None
     # x1's part is narrow next to z's range: its expansion is cut, its rule shrinks.
     x1_group = next(g for g in nodal.groups if g.parts[0].variables == ("x1",))
     assert x1_group.degree < d and x1_group.parts[0].size < 2 * d + 1
-    assert series.truncation < 1e-12 and nodal.truncation < 1e-12
+    assert series.truncation < 1e-12 and nodal.truncation < 1e-12 and celled.truncation < 1e-10
     for state in rng.uniform([-0.5, -0.8], [0.5, -0.2], size=(4, 2)):
         shifts = dict(zip(("x1", "x2"), jnp.asarray(state)))
         exact = coeffs @ np.asarray(series_plan.moments(c, h, shifts))
         assert np.abs(nodal(shifts) - exact).max() <= nodal.truncation + 1e-13
         assert np.abs(series(shifts) - exact).max() <= series.truncation + 1e-13
+        assert np.abs(celled(shifts) - exact).max() <= celled.truncation + 1e-13
 
 
 def test_belief_bounds_match_full_tensor_rule(belief_built):
