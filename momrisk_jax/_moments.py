@@ -32,7 +32,9 @@ sized for that order. When each group moves with a single shift $s_g$ over a kno
 range, its moments are polynomials of known degree in $s_g$, so $E[p(z)]$ is a
 polynomial in the shifts: it is interpolated once, exactly, on a Lobatto grid
 and cut the same way, which leaves two short recurrences and a small tensor
-contraction per state. When instead one group moves with several shifts (a
+contraction per state; where that series is long (it changes on the scale of the
+noise, not of the workspace), it is re-expanded on a grid of cells, each a short
+series (`_cells`), and a state reads its cell's. When instead one group moves with several shifts (a
 polynomial coupling several state variables, such as Example 2), $E[p(z)]$ is a
 polynomial in all of them; its coefficients are found without any expectation on
 a grid of shifts: the values of $p(z)$ on a Lobatto grid of the box the variables
