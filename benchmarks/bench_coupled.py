@@ -12,7 +12,8 @@ small tensor contraction per state. For each degree this prints
 - `build`: seconds of `plan` (certificates come from the cache, solved before
   timing; `plan` also builds the local support), of which the coupled series
   alone, and the peak of numpy's allocations during it (tracemalloc);
-- `orders`, `kept`: the expansion's orders in (s1, s2, s3) and the floats kept;
+- `orders`, `kept`: the expansion's orders in (s1, s2, s3) and the floats kept (with
+  cells, `G×G×G cells of` the cells' orders, `_cells`);
 - `value`, `value+grad`: `jit(bounds)` and `jit(value_and_grad(upper))` per state
   for one state, `jit(vmap(...))` for a batch, the model passed as an argument;
 - `old rule`: the same bounds through the per-state tensor Gauss rule
@@ -56,6 +57,11 @@ STATES = np.array([[0.0, 0.0, 0.0], [0.2, -0.1, 0.05], [-0.3, 0.3, -0.2]])
 
 SERIES_SECONDS: list[float] = []
 _coupled_series = MomentPlan._coupled_series
+
+
+def _orders(orders, cells) -> str:
+    text = "×".join(str(o) for o in orders)
+    return text if cells is None else "×".join(str(c) for c in cells) + " cells of " + text
 
 
 def _timed_series(self, *args, **kwargs):
@@ -141,7 +147,7 @@ def main(argv=None) -> None:
         coupled = e.series is not None and len(e.series.names) == 3
         model = mr.RiskModel(built)
         print(f"  d={d}: certificates {t_cert:.1f} s, build {t_build:.1f} s, of which the coupled series {t_series:.1f} s (peak {peak / 2**20:.0f} MiB), "
-              f"coupled series {coupled}, orders {e.orders}, truncation {float(e.truncation):.2e}", flush=True)
+              f"coupled series {coupled}, orders {e.orders}, cells {e.cells}, truncation {float(e.truncation):.2e}", flush=True)
         old = None
         if d <= args.old_max_degree:
             (j,) = scaling.active
@@ -162,7 +168,7 @@ def main(argv=None) -> None:
                 t_grad = time_per_state(grad_n, (model, states), n)
                 t_mc = time_per_state(mc_batch, (states,), n)
                 t_old = t_old_grad = None
-            rows.append((d, n, e.orders, int(e.tensor.size), t_build, t_series, peak, t_value, t_grad, t_old, t_old_grad, t_mc))
+            rows.append((d, n, (e.orders, e.cells), int(e.tensor.size), t_build, t_series, peak, t_value, t_grad, t_old, t_old_grad, t_mc))
             print(f"  d={d} batch={n}: value {fmt(t_value)} us, value+grad {fmt(t_grad)} us, old rule {fmt(t_old)} / "
                   f"{fmt(t_old_grad)} us, MC {fmt(t_mc)} us", flush=True)
         for s in STATES:
@@ -179,7 +185,7 @@ def main(argv=None) -> None:
             "value+grad (µs/state)", "old rule value (µs/state)", "old rule value+grad (µs/state)",
             f"MC, {args.mc_samples:.0e} samples (µs/state)"]
     print(table(head, [
-        (d, n, "×".join(str(o) for o in orders), kept, f"{tb:.1f}", f"{ts:.1f}", f"{pk / 2**20:.0f}", fmt(tv), fmt(tg), fmt(to),
+        (d, n, _orders(*orders), kept, f"{tb:.1f}", f"{ts:.1f}", f"{pk / 2**20:.0f}", fmt(tv), fmt(tg), fmt(to),
          fmt(tog), fmt(tm))
         for d, n, orders, kept, tb, ts, pk, tv, tg, to, tog, tm in rows
     ]))
