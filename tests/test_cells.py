@@ -15,6 +15,8 @@ import jax
 import jax.numpy as jnp
 import numpy as np
 import pytest
+from hypothesis import given, settings
+from hypothesis import strategies as st
 from numpy.polynomial import chebyshev as C
 
 import momrisk_jax as mr
@@ -67,6 +69,32 @@ def test_cells_hold_the_series_within_their_bound(axes, counts):
         local = _evaluate(cells[int(cell)], np.asarray(u))
         worst = max(worst, np.abs(local - _evaluate(tensor, t)).max())
     assert worst <= bound
+
+
+@settings(max_examples=30, deadline=None, derandomize=True)
+@given(
+    axes=st.integers(1, 2),
+    order=st.integers(8, 70),
+    decay=st.floats(0.3, 1.0),
+    scale=st.floats(1e-3, 1e3),
+    levels=st.integers(1, 3),
+    seed=st.integers(0, 2**16),
+)
+def test_every_cell_is_within_the_bound_of_the_series(axes, order, decay, scale, levels, seed):
+    # Random series (coefficients decaying like decay^k, of any size) on forced cells:
+    # at random points of every cell the cell's series is within `bound` of numpy's
+    # value of the whole series.
+    rng = np.random.default_rng(seed)
+    shape = (2,) + (order + 1,) * axes
+    k = sum(np.indices(shape[1:]))
+    tensor = scale * rng.normal(size=shape) * decay**k
+    cells, grid, bound = split(tensor, (2**levels,) * axes)
+    assert grid == (2**levels,) * axes
+    for t in rng.uniform(-1, 1, size=(40, axes)):
+        cell, u = locate(jnp.asarray(t), grid)
+        error = np.abs(_evaluate(cells[int(cell)], np.asarray(u)) - _evaluate(tensor, t)).max()
+        # numpy's own evaluation of the whole series rounds too (a few ulps of its 1-norm).
+        assert error <= bound + 8 * order * axes * EPS * np.abs(tensor).sum(), (error, bound)
 
 
 def test_short_series_are_not_split():
