@@ -459,7 +459,7 @@ class RiskModel(_Bounded):
     r"""Certified bounds on $P(l_j \le P_j(x, q) \le u_j \ \forall j)$ as JAX functions of the state.
 
     An `equinox.Module`: arrays are leaves and the structure (degree, state names,
-    which constraints are active, the expansion's orders) is static. So a model can
+    which constraints are active, the expansion's orders and cells) is static. So a model can
     be passed into a jitted function as an argument, and models of one structure
     share one compilation and can be stacked and `vmap`ped over.
 

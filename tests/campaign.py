@@ -904,6 +904,7 @@ class Result:
     truth_error: str | None = None  # the campaign's own truth failed (counted apart)
     skipped: bool = False  # the model does not take this case (`applies`)
     build_warnings: tuple[str, ...] = ()  # "Category: message" of each warning the build raised
+    cells: bool = False  # the model's expansion in the state is split into cells (`momrisk_jax._cells`)
 
 
 def check_bounds(lower: float, upper: float, t: dict) -> str | None:
@@ -945,6 +946,8 @@ def run_case(case: Case, cache=None, jit: bool = True, timing=None) -> list[Resu
     timing["build"] += time.perf_counter() - t0
     said = tuple(f"{w.category.__name__}: {w.message}" for w in caught)
     results[0].build_warnings = said
+    for r in results:
+        r.cells = getattr(model, "cells", None) is not None
     # jit: one compilation per model is cheaper than eager dispatch, and it is how
     # the bounds are used online.
     from momrisk_jax import RESULTS
@@ -1055,7 +1058,7 @@ def main(argv=None) -> int:
                 {"summary": summary, "results": [
                     {"case": r.case.describe(), "evaluation": r.evaluation, "lower": r.lower, "upper": r.upper,
                      "truth": r.truth, "error": r.error, "invalid": r.invalid,
-                     "build_warnings": list(r.build_warnings)} for r in results]},
+                     "build_warnings": list(r.build_warnings), "cells": r.cells} for r in results]},
                 f, indent=1, default=float,
             )
     return 1 if summary["invalid"] else 0
@@ -1096,6 +1099,7 @@ def summarise(results: list[Result], wall: float) -> dict:
         "state_evaluations": sum(bool(r.case.state_vars) for r in results),
         "belief_evaluations": sum(r.case.sqrt_cov_bound is not None for r in results),
         "two_constraint_evaluations": sum(len(r.case.constraints) == 2 for r in results),
+        "cells_evaluations": sum(r.cells for r in results),
         "flagged_out_of_range": sum(r.valid_flag is False for r in done),
         "build_warnings": dict(collections.Counter(w[:90] for r in results for w in r.build_warnings).most_common(10)),
         "wall_s": wall,
@@ -1122,8 +1126,8 @@ def format_summary(s: dict) -> str:
             f"{c}: {v['problems']} problems, {v['evaluations']} evaluations, {v['invalid']} invalid, "
             f"{v['errors']} errors, median width {v['median_width']:.3g}"
             for c, v in s["classes"].items()),
-        f"state / belief / l=2 evaluations  {s['state_evaluations']} / {s['belief_evaluations']} / "
-        f"{s['two_constraint_evaluations']}",
+        f"state / belief / l=2 / on cells evaluations  {s['state_evaluations']} / {s['belief_evaluations']} / "
+        f"{s['two_constraint_evaluations']} / {s.get('cells_evaluations', 0)}",
         f"build warnings      {sum(s.get('build_warnings', {}).values())}",
     ]
     for m, k in s.get("build_warnings", {}).items():
