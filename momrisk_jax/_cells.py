@@ -68,11 +68,19 @@ def _along(tensor: np.ndarray, matrix: np.ndarray, axis: int) -> np.ndarray:
     return np.moveaxis(np.tensordot(tensor, matrix, axes=([axis], [1])), -1, axis)
 
 
-def _cut(tensor: np.ndarray, tail: float, orders: Sequence[int] | None = None) -> tuple[np.ndarray, np.ndarray]:
-    # Common orders for every series in `tensor` (series, *coefficients): the lowest
-    # whose dropped coefficients sum to at most tail / axes along each axis, or `orders`.
+def cut(tensor: np.ndarray, tail: float, orders: Sequence[int] | None = None) -> tuple[np.ndarray, np.ndarray]:
+    r"""Chebyshev series `(series, n_1 + 1, ..., n_a + 1)` cut at common orders.
+
+    Each axis is cut at the lowest order whose dropped coefficients, over every other
+    index, sum to at most `tail / a` for every series, or at the given `orders`
+    (padded with zero coefficients where an order exceeds $n_i$). The sum of a
+    series' dropped $|C|$ bounds its change anywhere in $[-1, 1]^a$ ($|T_j| \le 1$).
+
+    **Returns:** `(kept, dropped)`: shape `(series, e_1 + 1, ..., e_a + 1)`, and each
+    series' sum of dropped magnitudes.
+    """
     axes = tensor.ndim - 1
-    mags = np.abs(tensor)
+    mags = np.abs(tensor)  # one copy, for the cut and for its tail
     if orders is None:
         orders = []
         for a in range(axes):
@@ -82,6 +90,8 @@ def _cut(tensor: np.ndarray, tail: float, orders: Sequence[int] | None = None) -
             orders.append(max(1, int(np.argmax(ok))))
     region = (slice(None), *(slice(0, e + 1) for e in orders))
     kept = tensor[region]
+    # The dropped magnitudes summed themselves (not a difference of two large sums,
+    # whose rounding can exceed the tail).
     mags[region] = 0.0
     dropped = mags.sum(axis=tuple(range(1, tensor.ndim)))
     kept = np.pad(kept, [(0, 0)] + [(0, e + 1 - k) for e, k in zip(orders, kept.shape[1:])])
@@ -137,7 +147,7 @@ def _halve(cells: np.ndarray, counts: tuple[int, ...], tail: float) -> tuple[np.
     out = out.reshape(*counts, *(2,) * a, rows, *shape)
     out = out.transpose(*itertools.chain.from_iterable((i, a + i) for i in range(a)), *range(2 * a, out.ndim))
     out = out.reshape(-1, rows, *shape)
-    kept, dropped = _cut(out.reshape(-1, *shape), tail)
+    kept, dropped = cut(out.reshape(-1, *shape), tail)
     dropped = dropped.reshape(-1, rows).max(axis=1)
     # halves_bound is in (cell, half) order; its max is all the caller needs.
     return kept.reshape(-1, rows, *kept.shape[1:]), float(halves_bound.max() + dropped.max())
@@ -189,7 +199,7 @@ def split(
         if grid == (1,) * a:
             return None
     if orders is not None:
-        flat, dropped = _cut(cells.reshape(-1, *cells.shape[2:]), 0.0, orders)
+        flat, dropped = cut(cells.reshape(-1, *cells.shape[2:]), 0.0, orders)
         cells, bound = flat.reshape(-1, rows, *flat.shape[1:]), bound + float(dropped.max(initial=0.0))
     return cells, grid, bound
 

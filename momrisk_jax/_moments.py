@@ -819,25 +819,11 @@ def _cut_coefficients(tensor: np.ndarray, orders: Sequence[int] | None = None) -
 
     **Returns:** `(kept, dropped)`, see `_truncated_coefficients`.
     """
-    degrees = [k - 1 for k in tensor.shape[1:]]
-    magnitudes = np.abs(tensor)  # one copy, for the cut and for its tail
-    if orders is None:
-        orders = []
-        for g, n in enumerate(degrees):
-            mags = magnitudes.sum(axis=tuple(a for a in range(1, tensor.ndim) if a != g + 1))  # (r, n + 1)
-            tails = np.cumsum(mags[:, ::-1], axis=1)[:, ::-1]  # tails[:, e] = sum over orders >= e
-            cut = np.append(tails.max(axis=0)[1:], 0.0) <= _TAIL / len(degrees)
-            orders.append(max(1, int(np.argmax(cut))))
-    elif len(orders) != len(degrees) or not all(isinstance(e, int) and e >= 1 for e in orders):
-        raise MomriskError(f"orders must be {len(degrees)} integer(s) >= 1 (see Expectation.orders), got {orders!r}")
-    region = (slice(None), *(slice(0, e + 1) for e in orders))
-    kept = tensor[region]
-    # The dropped magnitudes summed themselves (not a difference of two large sums,
-    # whose rounding can exceed the tail).
-    magnitudes[region] = 0.0
-    dropped = magnitudes.sum(axis=tuple(range(1, tensor.ndim)))
-    # Zero coefficients beyond the computed ones: the same polynomial, the requested shape.
-    kept = np.pad(kept, [(0, 0)] + [(0, e + 1 - k) for e, k in zip(orders, kept.shape[1:])])
+    if orders is not None and (
+        len(orders) != tensor.ndim - 1 or not all(isinstance(e, int) and e >= 1 for e in orders)
+    ):
+        raise MomriskError(f"orders must be {tensor.ndim - 1} integer(s) >= 1 (see Expectation.orders), got {orders!r}")
+    kept, dropped = _cells.cut(tensor, _TAIL, orders)
     return kept, float(max(dropped.max(initial=0.0), 0.0))
 
 
