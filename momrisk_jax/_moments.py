@@ -103,21 +103,50 @@ def check_x64() -> None:
 def _weighted_moments(z: Float[Array, " n"], w: Float[Array, " n"], degree: int) -> Float[Array, " degree+1"]:
     r"""$\sum_i w_i T_k(z_i)$, $k = 0..d$: `chebyshev_moments`, faster for small $d$.
 
-    Each $T_k$ is reduced against the weights as soon as the (unrolled) recurrence
-    has made it, so no Vandermonde matrix is stored and no matrix product formed:
-    under `vmap` on CPU a product of a batch of small matrices is several times
-    slower than these fused multiply-and-sum steps, and so is a `scan`. Unrolling
-    costs compile time, so large degrees keep the `scan` of `chebyshev_moments`.
+    The (unrolled) recurrence's $w T_k$ are the operands of one variadic reduction,
+    which XLA compiles to a single loop over the points with every $T_k$ and every
+    partial sum in registers: no Vandermonde matrix is stored, no matrix product
+    formed, and memory is read once. Separate sums (one per $k$) each made a pass of
+    their own over a batch's nodes: a belief's moments at d = 40 under `vmap`, 47
+    points and order 23, ran 2-3x slower. Unrolling costs compile time, so large
+    degrees keep the matrix product of `chebyshev_moments`.
     """
     if degree > _UNROLL or jnp.size(z) > _UNROLL_POINTS:
         return chebyshev_moments(z, w, degree)
-    z, w = jnp.asarray(z), jnp.asarray(w)
-    t_prev, t = jnp.ones_like(z), z
-    out = [jnp.sum(w)]
-    for _ in range(degree):
-        out.append(jnp.sum(w * t))
-        t_prev, t = t, 2.0 * z * t - t_prev
-    return jnp.stack(out)
+    return _fused_moments(jnp.asarray(z), jnp.asarray(w), degree)
+
+
+def _chebyshev_terms(z: Array, degree: int, second_kind: bool = False) -> list[Array]:
+    # T_0..T_d (or U_0..U_d) at z, by the three-term recurrence.
+    terms = [jnp.ones_like(z), (2.0 if second_kind else 1.0) * z][: degree + 1]
+    while len(terms) <= degree:
+        terms.append(2.0 * z * terms[-1] - terms[-2])
+    return terms
+
+
+@functools.partial(jax.custom_jvp, nondiff_argnums=(2,))
+def _fused_moments(z: Array, w: Array, degree: int) -> Array:
+    shape = jnp.broadcast_shapes(z.shape, w.shape)
+    terms = tuple(jnp.broadcast_to(w * t, shape) for t in _chebyshev_terms(z, degree))
+    zero = (jnp.zeros((), terms[0].dtype),) * len(terms)
+    sums = jax.lax.reduce(terms, zero, lambda a, b: tuple(x + y for x, y in zip(a, b)), tuple(range(len(shape))))
+    return jnp.stack(sums)
+
+
+@_fused_moments.defjvp
+def _fused_moments_jvp(degree, primals, tangents):
+    # lax.reduce with a general computation has no derivative. The tangent
+    # d mu_k = sum dw T_k + sum w dz k U_{k-1} is a plain (transposable) sum per k,
+    # as autodiff of the unrolled sums would be; stacking the terms into matrices
+    # instead compiled 4x slower (a belief's gradient at d = 128).
+    (z, w), (dz, dw) = primals, tangents
+    value = _fused_moments(z, w, degree)
+    shape = jnp.broadcast_shapes(z.shape, w.shape)
+    dw, wdz = jnp.broadcast_to(dw, shape), jnp.broadcast_to(w * dz, shape)
+    U = _chebyshev_terms(z, degree - 1, second_kind=True) if degree else []
+    tangent = [jnp.sum(dw * t) for t in _chebyshev_terms(z, degree)]
+    tangent = [tangent[0]] + [dt + k * jnp.sum(wdz * u) for k, (dt, u) in enumerate(zip(tangent[1:], U), start=1)]
+    return value, jnp.stack(tangent)
 
 
 def _clenshaw(x: Float[Array, "*n"], coeffs: Float[Array, "*r e+1"], second_kind: bool = False) -> Float[Array, "*r *n"]:

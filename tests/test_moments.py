@@ -9,7 +9,7 @@ import scipy.special
 from numpy.polynomial import chebyshev as C
 
 import momrisk_jax as mr
-from momrisk_jax._moments import _clenshaw
+from momrisk_jax._moments import _clenshaw, _weighted_moments
 
 EPS = np.finfo(np.float64).eps
 
@@ -215,6 +215,31 @@ def test_nodal_expectation_of_a_belief(mixing):
         g_new = jax.grad(lambda a: eqx.tree_at(where, e, a)(shifts, loadings)[0])(where(e))
         g_old = jax.grad(lambda a: plain(eqx.tree_at(where, e, a)))(where(e))
         np.testing.assert_allclose(g_new, g_old, rtol=0, atol=1e-13)
+
+
+@pytest.mark.parametrize("d", [0, 1, 23, 200])  # the fused reduction, and the product above _UNROLL
+def test_weighted_moments_against_numpy(d):
+    # The moments, their derivatives (the fused path's own jvp, in both modes) and a
+    # second derivative, against numpy's Vandermonde matrix and the closed forms
+    # d mu_k / d z_i = w_i T_k'(z_i), d mu_k / d w_i = T_k(z_i).
+    rng = np.random.default_rng(d)
+    z, w = rng.uniform(-1, 1, size=47), rng.uniform(0, 1, size=47)
+    size = (d + 1) * w.sum()
+    V = C.chebvander(z, d)
+    np.testing.assert_allclose(jax.jit(_weighted_moments, static_argnums=2)(z, w, d), w @ V, rtol=0, atol=size * EPS)
+    batch = jax.jit(jax.vmap(lambda y: _weighted_moments(y, w, d)))(np.stack([z, -z]))
+    np.testing.assert_allclose(batch[1], w @ C.chebvander(-z, d), rtol=0, atol=size * EPS)
+    slopes = np.stack([C.chebval(z, C.chebder(np.eye(d + 1)[k])) if k else np.zeros_like(z) for k in range(d + 1)])
+    c = rng.normal(size=d + 1)
+    f = lambda z, w: c @ _weighted_moments(z, w, d)
+    gz, gw = jax.grad(f, argnums=(0, 1))(z, w)
+    tol = (d + 1) ** 3 * EPS * np.abs(c).sum()
+    np.testing.assert_allclose(gz, w * (c @ slopes), rtol=0, atol=tol)
+    np.testing.assert_allclose(gw, V @ c, rtol=0, atol=tol)
+    np.testing.assert_allclose(jax.jacfwd(f)(z, w), gz, rtol=0, atol=tol)
+    # d^2 (c . mu) / dz_i dw_i = (c . T'(z_i)): the mixed second derivative's diagonal.
+    mixed = jax.jacfwd(jax.grad(f), argnums=1)(z, w)
+    np.testing.assert_allclose(np.diag(mixed), c @ slopes, rtol=0, atol=tol)
 
 
 @pytest.mark.parametrize("e", [20, 200])  # unrolled, and the scan above _UNROLL
