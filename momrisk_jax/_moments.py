@@ -81,6 +81,8 @@ _UNROLL = 128
 # sums re-read every T_k once more, and one matrix product (`chebyshev_moments`)
 # is several times faster (Example 2, d = 48: 2.0 s against 0.6 s).
 _UNROLL_POINTS = 1 << 13
+# Above `_UNROLL`, `_weighted_moments` reduces this many orders per pass.
+_BLOCK = 16
 # Above this many grid shifts the state series (see `Expectation`) is not formed:
 # plan time and memory grow with it.
 _SERIES_GRID = 1 << 18
@@ -101,17 +103,19 @@ def check_x64() -> None:
 
 
 def _weighted_moments(z: Float[Array, " n"], w: Float[Array, " n"], degree: int) -> Float[Array, " degree+1"]:
-    r"""$\sum_i w_i T_k(z_i)$, $k = 0..d$: `chebyshev_moments`, faster for small $d$.
+    r"""$\sum_i w_i T_k(z_i)$, $k = 0..d$: `chebyshev_moments`, faster for the nodes of one state.
 
-    The (unrolled) recurrence's $w T_k$ are the operands of one variadic reduction,
-    which XLA compiles to a single loop over the points with every $T_k$ and every
-    partial sum in registers: no Vandermonde matrix is stored, no matrix product
-    formed, and memory is read once. Separate sums (one per $k$) each made a pass of
-    their own over a batch's nodes: a belief's moments at d = 40 under `vmap`, 47
-    points and order 23, ran 2-3x slower. Unrolling costs compile time, so large
-    degrees keep the matrix product of `chebyshev_moments`.
+    The recurrence's $w T_k$ are the operands of one variadic reduction, which XLA
+    compiles to a single loop over the points with every $T_k$ and every partial
+    sum in registers: no Vandermonde matrix is stored, no matrix product formed,
+    and memory is read once. Separate sums (one per $k$) each made a pass of their
+    own over a batch's nodes: a belief's moments at d = 40 under `vmap`, 47 points
+    and order 23, ran 2-3x slower. Above `_UNROLL` orders the reduction runs in
+    blocks of `_BLOCK` (a `scan`: one pass per block, compile time flat in the
+    degree), where the Vandermonde matrix of `chebyshev_moments` took 14x longer
+    (182 points, order 181, under `vmap`). Large point sets keep the matrix product.
     """
-    if degree > _UNROLL or jnp.size(z) > _UNROLL_POINTS:
+    if jnp.size(z) > _UNROLL_POINTS:
         return chebyshev_moments(z, w, degree)
     return _fused_moments(jnp.asarray(z), jnp.asarray(w), degree)
 
@@ -124,13 +128,29 @@ def _chebyshev_terms(z: Array, degree: int, second_kind: bool = False) -> list[A
     return terms
 
 
+def _sums(terms: Sequence[Array]) -> Array:
+    # Every term summed over all its axes, in one variadic reduction.
+    zero = (jnp.zeros((), terms[0].dtype),) * len(terms)
+    add = lambda a, b: tuple(x + y for x, y in zip(a, b))
+    return jnp.stack(jax.lax.reduce(tuple(terms), zero, add, tuple(range(terms[0].ndim))))
+
+
 @functools.partial(jax.custom_jvp, nondiff_argnums=(2,))
 def _fused_moments(z: Array, w: Array, degree: int) -> Array:
     shape = jnp.broadcast_shapes(z.shape, w.shape)
-    terms = tuple(jnp.broadcast_to(w * t, shape) for t in _chebyshev_terms(z, degree))
-    zero = (jnp.zeros((), terms[0].dtype),) * len(terms)
-    sums = jax.lax.reduce(terms, zero, lambda a, b: tuple(x + y for x, y in zip(a, b)), tuple(range(len(shape))))
-    return jnp.stack(sums)
+    if degree <= _UNROLL:
+        return _sums([jnp.broadcast_to(w * t, shape) for t in _chebyshev_terms(z, degree)])
+
+    def block(carry, _):
+        t_prev, t = carry
+        terms = []
+        for _ in range(_BLOCK):
+            terms.append(jnp.broadcast_to(w * t_prev, shape))
+            t_prev, t = t, 2.0 * z * t - t_prev
+        return (t_prev, t), _sums(terms)
+
+    _, out = jax.lax.scan(block, (jnp.ones_like(z), z), length=-(-(degree + 1) // _BLOCK))
+    return out.ravel()[: degree + 1]
 
 
 @_fused_moments.defjvp
@@ -138,9 +158,12 @@ def _fused_moments_jvp(degree, primals, tangents):
     # lax.reduce with a general computation has no derivative. The tangent
     # d mu_k = sum dw T_k + sum w dz k U_{k-1} is a plain (transposable) sum per k,
     # as autodiff of the unrolled sums would be; stacking the terms into matrices
-    # instead compiled 4x slower (a belief's gradient at d = 128).
+    # instead compiled 4x slower (a belief's gradient at d = 128). Above `_UNROLL`:
+    # autodiff of the matrix product.
     (z, w), (dz, dw) = primals, tangents
     value = _fused_moments(z, w, degree)
+    if degree > _UNROLL:
+        return value, jax.jvp(lambda z, w: chebyshev_moments(z, w, degree), (z, w), (dz, dw))[1]
     shape = jnp.broadcast_shapes(z.shape, w.shape)
     dw, wdz = jnp.broadcast_to(dw, shape), jnp.broadcast_to(w * dz, shape)
     U = _chebyshev_terms(z, degree - 1, second_kind=True) if degree else []
