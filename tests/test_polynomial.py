@@ -276,7 +276,10 @@ def test_not_a_string():
 # --- resource limits: fast, clear errors, never RecursionError/MemoryError/hang -----
 
 
-def _fast(thunk, seconds=1.0):
+def _fast(thunk, seconds=30.0):
+    # A guard against a hang (an unchecked expansion runs for hours), not a timing: speed
+    # is benchmarked, not tested. The bound leaves a slow or shared CI machine room: the
+    # 2,000 powers below took 3.2 s on a 2-core AMD EPYC with another test run beside them.
     start = time.perf_counter()
     try:
         return thunk()
@@ -319,7 +322,7 @@ def test_deep_nesting():
 )
 def test_size_limits(text, fragment):
     with pytest.raises(MomriskError, match=fragment):
-        _fast(lambda: parse_polynomial(text), seconds=3.0)
+        _fast(lambda: parse_polynomial(text))
 
 
 @settings(max_examples=300, deadline=None)
