@@ -48,8 +48,10 @@ def sharp_bounds(moments, lower: float, upper: float) -> tuple[float, float]:
 
     Solves the weighted LP for $m$ itself (cvxpy + Clarabel, `fit_certificate` with
     `reference=moments`), verifies and lifts the result exactly, and evaluates it
-    with its rounding margin (`atlas_bounds`). A yardstick: no degree-$d$
-    certificate does better for this $m$, up to the solver's relative gap ($10^{-4}$).
+    with its rounding margin (`atlas_bounds`). A yardstick, and always a valid bound;
+    but an upper estimate of the best degree-$d$ certificate for this $m$, not that
+    certificate: the lifted solution of the (degenerate) LP moves by up to about 12%
+    when $m$ moves by $10^{-15}$ (Example 1 at d = 20, risk $10^{-2}$: 0.034 to 0.039).
 
     **Arguments:**
 
