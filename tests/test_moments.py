@@ -217,7 +217,7 @@ def test_nodal_expectation_of_a_belief(mixing):
         np.testing.assert_allclose(g_new, g_old, rtol=0, atol=1e-13)
 
 
-@pytest.mark.parametrize("d", [0, 1, 23, 200])  # the fused reduction, and the product above _UNROLL
+@pytest.mark.parametrize("d", [0, 1, 23, 200])  # the fused reduction, and its blocks (a scan) above _UNROLL
 def test_weighted_moments_against_numpy(d):
     # The moments, their derivatives (the fused path's own jvp, in both modes) and a
     # second derivative, against numpy's Vandermonde matrix and the closed forms
