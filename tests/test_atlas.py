@@ -8,7 +8,7 @@ import numpy as np
 import pytest
 import scipy.integrate
 import scipy.stats
-from hypothesis import HealthCheck, given, settings
+from hypothesis import HealthCheck, example, given, settings
 from hypothesis import strategies as st
 from numpy.polynomial import chebyshev as C
 
@@ -165,8 +165,16 @@ def law_of(spec):
     return scipy.stats.beta(2.5, 4.0, loc=c - w / 2, scale=w)
 
 
+# What the sharp LP resolves in absolute terms. Its interior-point solve in the Chebyshev
+# basis gets E[p] only to about tol_feas * sum |c_k| (~1e-9 * 1e3): far in the tail the
+# resolution, not the relative gap, binds. Measured at N(0.125, 0.055), truth 3.5e-12:
+# sharp 5.2e-6, an atlas member 4.0e-6, a simplex solve on 2,000 points 9.3e-7 (lifted).
+SHARP_RESOLUTION = 1e-5
+
+
 @settings(max_examples=12, deadline=None, suppress_health_check=[HealthCheck.too_slow])
 @given(LAWS)
+@example(("normal", 0.125, 0.0546875))
 def test_sharp_and_atlas_bracket_the_truth(spec):
     dist = law_of(spec)
     m, truth = scipy_moments(dist, D), scipy_truth(dist, K)
@@ -176,12 +184,12 @@ def test_sharp_and_atlas_bracket_the_truth(spec):
     sharp_lo, sharp_hi = sharp_bounds(m, *K)
     for lo, hi in ((paper_lo, paper_hi), (atlas_lo, atlas_hi), (sharp_lo, sharp_hi)):
         assert lo <= truth <= hi
-    # The atlas holds the paper's certificate; no certificate beats the sharp one (up to
-    # the solver's relative gap of 1e-2).
-    # (Up to the last bit: a matrix product and a single row round differently.)
+    # The atlas holds the paper's certificate (up to the last bit: a matrix product and a
+    # single row round differently); no certificate beats the sharp one by more than the
+    # LP's relative gap of 1e-2 or its resolution.
     assert atlas_hi <= paper_hi * (1.0 + 1e-12) and atlas_lo >= paper_lo - 1e-12
-    assert sharp_hi <= atlas_hi * 1.02 + 1e-9
-    assert sharp_lo >= atlas_lo - 0.02 * (1.0 - atlas_lo) - 1e-9
+    assert sharp_hi <= atlas_hi * 1.02 + SHARP_RESOLUTION
+    assert sharp_lo >= atlas_lo - 0.02 * (1.0 - atlas_lo) - SHARP_RESOLUTION
 
 
 def test_sharp_is_far_tighter_than_the_paper_away_from_K():
