@@ -127,6 +127,16 @@ def test_runtime_does_not_import_cvxpy(tmp_path):
     assert out.stdout.strip() == "5"
 
 
+def test_offline_imported_from_the_repository_root_names_the_right_import():
+    # From the root, `import offline` finds the folder as a package of its own.
+    import subprocess
+
+    root = os.path.dirname(os.path.dirname(os.path.abspath(__file__)))
+    out = subprocess.run([sys.executable, "-c", "import offline"], capture_output=True, text=True, cwd=root, timeout=120)
+    assert out.returncode != 0
+    assert "from momrisk_jax.offline import" in out.stderr and "attempted relative import" not in out.stderr
+
+
 # --- damaged entries ----------------------------------------------------------------
 
 
