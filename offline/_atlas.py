@@ -52,10 +52,11 @@ def sharp_bounds(moments, lower: float, upper: float) -> tuple[float, float]:
     but an upper estimate of the best degree-$d$ certificate for this $m$, not that
     certificate: the lifted solution of the (degenerate) LP moves by up to about 12%
     when $m$ moves by $10^{-15}$ (Example 1 at d = 20, risk $10^{-2}$: 0.034 to 0.039).
-    Far in the tail its resolution binds, not its gap: the interior-point solve in the
-    Chebyshev basis gets $E[p]$ to about `tol_feas` $\sum_k |c_k|$, so at
+    Far in the tail its resolution binds, not its gap: Clarabel stalls
+    (`optimal_inaccurate`) short of an optimum whose coefficients are large, so at
     $N(0.125, 0.055)$, $K = [0.5, 1]$, d = 12 (truth $3.5 \cdot 10^{-12}$) it gives
-    $5.2 \cdot 10^{-6}$ where a certificate of $9.3 \cdot 10^{-7}$ exists.
+    $5.2 \cdot 10^{-6}$ at $\sum_k |c_k| \approx 200$, where a certificate of
+    $9.3 \cdot 10^{-7}$ exists at $\sum_k |c_k| \approx 7700$ (a simplex solve, lifted).
 
     **Arguments:**
 

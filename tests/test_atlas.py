@@ -165,10 +165,11 @@ def law_of(spec):
     return scipy.stats.beta(2.5, 4.0, loc=c - w / 2, scale=w)
 
 
-# What the sharp LP resolves in absolute terms. Its interior-point solve in the Chebyshev
-# basis gets E[p] only to about tol_feas * sum |c_k| (~1e-9 * 1e3): far in the tail the
-# resolution, not the relative gap, binds. Measured at N(0.125, 0.055), truth 3.5e-12:
-# sharp 5.2e-6, an atlas member 4.0e-6, a simplex solve on 2,000 points 9.3e-7 (lifted).
+# What the sharp LP resolves in absolute terms. Far in the tail Clarabel stalls
+# (optimal_inaccurate) short of an optimum with large coefficients, so the resolution,
+# not the relative gap, binds. Measured at N(0.125, 0.055), truth 3.5e-12: sharp 5.2e-6
+# (sum |c_k| ~ 200), an atlas member 4.0e-6, a simplex solve on 2,000 points 9.3e-7
+# (sum |c_k| ~ 7,700, lifted).
 SHARP_RESOLUTION = 1e-5
 
 
