@@ -4,6 +4,7 @@ import hashlib
 import json
 import multiprocessing
 import os
+import subprocess
 import sys
 import warnings
 
@@ -22,6 +23,9 @@ from momrisk_jax import (
 )
 from momrisk_jax._certificate import FORMULATION_VERSION
 from momrisk_jax._errors import MomriskError
+
+# The repository: the runtime is imported from it in subprocesses.
+ROOT = os.path.dirname(os.path.dirname(os.path.abspath(__file__)))
 
 
 K = (-0.1, 0.2)
@@ -112,16 +116,13 @@ def test_missing_offline_extra(tmp_path, monkeypatch):
 
 
 def test_runtime_does_not_import_cvxpy(tmp_path):
-    import subprocess
-
     code = (
         "import sys, momrisk_jax, momrisk_jax as m; "
         "c = m.get_certificate(-0.1, 0.2, 5, cache=m.CertificateCache(sys.argv[1]), solve=False); "
         "assert 'cvxpy' not in sys.modules and 'offline' not in sys.modules, sorted(sys.modules); print(c.degree)"
     )
     get_certificate(*K, 5, cache=CertificateCache(tmp_path))  # warm the cache here
-    root = os.path.dirname(os.path.dirname(os.path.abspath(__file__)))
-    env = {**os.environ, "PYTHONPATH": root}
+    env = {**os.environ, "PYTHONPATH": ROOT}
     out = subprocess.run([sys.executable, "-c", code, str(tmp_path)], capture_output=True, text=True, env=env, timeout=120)
     assert out.returncode == 0, out.stderr
     assert out.stdout.strip() == "5"
@@ -129,10 +130,7 @@ def test_runtime_does_not_import_cvxpy(tmp_path):
 
 def test_offline_imported_from_the_repository_root_names_the_right_import():
     # From the root, `import offline` finds the folder as a package of its own.
-    import subprocess
-
-    root = os.path.dirname(os.path.dirname(os.path.abspath(__file__)))
-    out = subprocess.run([sys.executable, "-c", "import offline"], capture_output=True, text=True, cwd=root, timeout=120)
+    out = subprocess.run([sys.executable, "-c", "import offline"], capture_output=True, text=True, cwd=ROOT, timeout=120)
     assert out.returncode != 0
     assert "from momrisk_jax.offline import" in out.stderr and "attempted relative import" not in out.stderr
 
