@@ -178,7 +178,7 @@ def main(argv=None) -> None:
             up_s = np.nan if args.quick else sharp_upper(built, s, L)
             assert up_p >= true - 1e-12 and up_a >= true - 1e-12, (noise, x, true, up_p, up_a)
             rows.append((x, true, up_p, up_a, up_s))
-        print(f"## {noise} noise, d = {d}: atlas of {atlas.members} members "
+        print(f"## {noise} noise, d = {d}: atlas of {len(built.atlases[scaling.active[0]])} members "
               f"(build {t_atlas:.1f} s; paper model {t_paper:.1f} s)\n")
         print("| s1 (m) | truth | paper | atlas | sharp | atlas/truth | atlas/sharp |")
         print("|---|---|---|---|---|---|---|")

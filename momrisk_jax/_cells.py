@@ -98,7 +98,7 @@ def cut(tensor: np.ndarray, tail: float, orders: Sequence[int] | None = None) ->
     return kept, dropped
 
 
-def _evaluation_error(tensor: np.ndarray) -> np.ndarray:
+def evaluation_error(tensor: np.ndarray) -> np.ndarray:
     # A bound on the rounding of evaluating each series (series, *n + 1) at a point of
     # [-1, 1]^a by the recurrence (T_k off by at most 2 (k + 1)^2 eps) and a sum of
     # prod(n + 1) products.
@@ -123,7 +123,7 @@ def _halve(cells: np.ndarray, counts: tuple[int, ...], tail: float) -> tuple[np.
     rules = [lobatto_compression(n) for n in degrees]
     back = [C.chebvander(nodes, n) for (nodes, _), n in zip(rules, degrees)]  # (points, coefficients)
     lebesgue = math.prod(_lebesgue(n) for n in degrees)
-    delta = _evaluation_error(cells.reshape(-1, *shape)).reshape(cells.shape[:2]).max(axis=1)  # per cell
+    delta = evaluation_error(cells.reshape(-1, *shape)).reshape(cells.shape[:2]).max(axis=1)  # per cell
     out = np.empty((len(cells), 2**a, rows, *shape))
     halves_bound = np.zeros((len(cells), 2**a))
     for h, b in enumerate(itertools.product((0, 1), repeat=a)):
@@ -140,7 +140,7 @@ def _halve(cells: np.ndarray, counts: tuple[int, ...], tail: float) -> tuple[np.
             check = _along(check, back[i], 2 + i)
         flat = coefficients.reshape(-1, *shape)
         residual = np.abs(values - check).reshape(len(cells), rows, -1).max(axis=2)
-        rho = residual + _evaluation_error(flat).reshape(len(cells), rows)
+        rho = residual + evaluation_error(flat).reshape(len(cells), rows)
         out[:, h] = coefficients
         halves_bound[:, h] = lebesgue * (delta[:, None] + rho).max(axis=1)
     # Halves to the finer grid's C order: cell (k_1..k_a), half (b_1..b_a) -> (2k_i + b_i).

@@ -40,12 +40,14 @@ import equinox as eqx
 import jax
 import jax.numpy as jnp
 import numpy as np
+import numpy.polynomial.chebyshev as np_chebyshev
 from jaxtyping import Array, ArrayLike, Float
 
 from ._atlas import Atlas, default_references, get_atlas, moment_mean_std
 from ._cache import CertificateCache, Solver
 from ._certificate import Certificate
-from ._chebyshev import chebvander
+from ._cells import evaluation_error
+from ._chebyshev import chebvander, lobatto_compression
 from ._errors import MomriskError
 from ._moments import Expectation, MomentPlan, Part, check_x64, moments_at, plan_moments, rule_for
 from ._problem import Problem, load_problem
@@ -180,8 +182,16 @@ class ModelPlan:
     - `degree`: $d$.
     - `moments`: for exactly one active constraint, the `MomentPlan` of its full
       moment vector (`moments.moments(center, halfwidth, shifts, loadings)`), else `None`.
-    - `expectation`: for one active constraint, the `Expectation` of
-      $(E[\bar p(z)], E[p(z)])$ the bounds evaluate, else `None`.
+    - `expectation`: for one active constraint, the `Expectation` the bounds
+      evaluate, else `None`: each member's $E[\bar p(z)]$, then each one's $E[p(z)]$
+      (`rows` of each per side, per cell with cells), or with `coefficients` the moment
+      vector $E[T_k(z)]$, $k \le d$.
+    - `coefficients`: `(2 M, d + 1)`, every member's $\bar p$ then every one's $p$,
+      where `expectation` is the moment vector; else `None`.
+    - `row_margins`: what each of `expectation`'s member values needs added to be
+      certified (cut and rounding): `(2 rows,)`, or `(cells, 2 rows)` where each cell
+      holds members of its own.
+    - `rows`: the members evaluated per side at a state.
     - `joint`: for several, the parts of each constraint on one tensor rule, else `None`.
     - `margin_lower`, `margin_upper`: the outward rounding margins of the final sums.
     - `supports`: for a state model, the `LocalSupport` of each active constraint
@@ -197,6 +207,9 @@ class ModelPlan:
     margin_lower: float
     margin_upper: float
     supports: tuple[LocalSupport, ...] | None = None
+    coefficients: np.ndarray | None = None
+    row_margins: np.ndarray | None = None
+    rows: int = 1
 
     @property
     def certificates(self) -> tuple[Certificate | None, ...]:
@@ -246,6 +259,7 @@ def plan(
     orders: Sequence[int] | None = None,
     cells: Sequence[int] | bool | None = None,
     local_support: bool = True,
+    selection: int = 4,
 ) -> ModelPlan:
     r"""Stage 3: the Gauss rules and the online expansion of the bounds.
 
@@ -267,6 +281,10 @@ def plan(
       state's own box (`LocalSupport`), so the bounds are exactly 0 (or 1) where
       $K$ misses (or covers) everything $P$ can be at that state. `False` leaves the
       certificate's bounds alone (for comparisons).
+    - `selection`: with an atlas of more members than `selection + 1`, how many
+      (besides the paper's) each cell of the expansion keeps: those with the least
+      bounds over the cell (`_cell_members`). Without cells every member is
+      evaluated from the moment vector. Every member is valid, so any choice is.
 
     **Returns:** a `ModelPlan`.
     """
@@ -297,17 +315,98 @@ def plan(
         # The state moves its variables over the workspace; everything else is fixed.
         moving = {v: (scaling.workspace[0][i], scaling.workspace[1][i]) for i, v in enumerate(scaling.state_variables)}
         moments = plan_moments(c.polynomial, problem.variables, d, scaling.box, scaling.mixing, moving)
-        # The bounds need E[p(z)] for the certificates only: far cheaper than the moments.
-        # With an atlas, T_1 and T_2 first: the mean and spread of z pick the members.
-        rows = [atlas.outside, atlas.inside]
-        if len(atlas) > 1:
-            rows.insert(0, np.eye(d + 1)[1:3])
-        expectation = moments.expectation(np.concatenate(rows), s.center, s.halfwidth, orders=orders, cells=cells)
-        return ModelPlan(scaling, atlases, d, moments, expectation, None, margin_lower, margin_upper, supports)
+        expectation, coefficients, row_margins, rows = _member_expectation(
+            moments, atlas, s.center, s.halfwidth, orders, cells, selection
+        )
+        return ModelPlan(
+            scaling, atlases, d, moments, expectation, None, margin_lower, margin_upper, supports,
+            coefficients, row_margins, rows,
+        )
     if orders is not None or cells:
         raise MomriskError("orders, cells: only a model with one non-trivial constraint has an expansion to order")
     joint = _joint_rule(scaling, d)
     return ModelPlan(scaling, atlases, d, None, None, joint, margin_lower, margin_upper, supports)
+
+
+def _member_expectation(moments: MomentPlan, atlas: Atlas, center, halfwidth, orders, cells, selection: int):
+    r"""How the bounds evaluate the atlas's members: `(expectation, coefficients, row_margins, rows)`.
+
+    - At most `selection + 1` members (the paper's alone, a tile's two): each is a row
+      of the expansion, $E[\bar p_j(z)]$ then $E[p_j(z)]$, cut and bounded as usual.
+    - More, where the moment vector's expansion is on cells: each cell keeps its own
+      `selection + 1` members (`_cell_members`); a state reads one short series each.
+    - More, without cells (a belief, whose $L$ changes per call; a coupled series):
+      the expansion is of the moment vector $m_k = E[T_k(z)]$ and every member is
+      $c_j \cdot m$, so all of them cost one small matrix product.
+
+    A member's value from the moment vector is off by at most $\sum_k |c_{jk}|$ times
+    the vector's cut (each $m_k$ is within it), which goes into its row margin with
+    the rounding.
+    """
+    d = moments.degree
+    members = np.concatenate([np.asarray(atlas.outside), np.asarray(atlas.inside)])  # (2M, d + 1)
+    sizes = np.abs(members).sum(axis=1)
+    keep = 1 + max(0, int(selection))
+    if len(atlas) <= keep:
+        e = moments.expectation(members, center, halfwidth, orders=orders, cells=cells)
+        return e, None, np.array([_rounding_margin(z, d) for z in sizes]), len(atlas)
+    vector = moments.expectation(np.eye(d + 1), center, halfwidth, orders=orders, cells=cells)
+    margins = sizes * float(vector.truncation) + np.array([_rounding_margin(z, d) for z in sizes])
+    if vector.cells is None:
+        return vector, members, margins, len(atlas)
+    tensor, row_margins = _cell_members(np.asarray(vector.tensor), members, margins, keep, d)
+    e = eqx.tree_at(lambda e: (e.tensor, e.truncation), vector, (jnp.asarray(tensor), jnp.zeros(())))
+    return e, None, row_margins, keep
+
+
+def _cell_members(vectors: np.ndarray, members: np.ndarray, margins: np.ndarray, keep: int, degree: int):
+    r"""Each cell's `keep` members per side, as series of their own: `(tensor, row_margins)`.
+
+    **Arguments:**
+
+    - `vectors`: the moment vector's series on cells, `(cells, d + 1, *orders + 1)`.
+    - `members`: `(2M, d + 1)`, the $\bar p_j$ then the $p_j$ (member 0 the paper's).
+    - `margins`: each member's margin from the moment vector (its cut and rounding).
+    - `keep`: members per side and cell, the paper's among them.
+
+    A member's series on a cell is $\sum_k c_{jk}$ times the cell's series of $m_k$.
+    Each side starts from the paper's member and adds, greedily, the one that most
+    lowers $\sum_t \log \min(\text{chosen})$ over a grid of points $t$ of the
+    cell (values clipped into $[10^{-12}, 1]$, where a bound says something): a choice,
+    so no part of any bound. The margins add the rounding of forming and of
+    evaluating each cell's series.
+
+    **Returns:** the series `(cells, 2 keep, *orders + 1)` (the $\bar p$ rows, then the
+    $p$ rows) and their margins `(cells, 2 keep)`.
+    """
+    count, axes = vectors.shape[0], vectors.ndim - 2
+    m = len(members) // 2
+    points = lobatto_compression({1: 16, 2: 8}.get(axes, 4))[0]
+    values = vectors
+    for i in range(axes):
+        values = np.tensordot(values, np_chebyshev.chebvander(points, vectors.shape[2 + i] - 1), axes=([2], [1]))
+    values = values.reshape(count, degree + 1, -1)  # (cells, d + 1, points)
+    chosen = []
+    for first in (0, m):
+        side = slice(first, first + m)
+        v = np.einsum("jk,ckp->cjp", members[side], values) + margins[side][None, :, None]
+        logs = np.log(np.clip(v, 1e-12, 1.0))
+        best, picks = logs[:, 0], [np.zeros(count, dtype=int)]
+        for _ in range(keep - 1):
+            gain = (best[:, None, :] - np.minimum(best[:, None, :], logs)).sum(axis=2)  # (cells, M)
+            j = gain.argmax(axis=1)
+            picks.append(j)
+            best = np.minimum(best, logs[np.arange(count), j])
+        chosen.append(np.stack(picks, axis=1) + first)
+    chosen = np.concatenate(chosen, axis=1)  # (cells, 2 keep)
+    coefficients = members[chosen]  # (cells, 2 keep, d + 1)
+    tensor = np.einsum("crk,ck...->cr...", coefficients, vectors)
+    # Forming each coefficient rounds by at most (d + 1) eps sum_k |c_k| |series_k|;
+    # evaluating the series online by `_cells`' bound on the recurrence and the sum.
+    flat = np.abs(vectors).reshape(count, degree + 1, -1)
+    forming = (degree + 1) * EPS * np.einsum("crk,ck->cr", np.abs(coefficients), flat.sum(axis=2))
+    evaluating = evaluation_error(tensor.reshape(-1, *tensor.shape[2:])).reshape(count, -1)
+    return tensor, margins[chosen] + 2.0 * (forming + evaluating)
 
 
 def state_supports(scaling: ProblemScaling) -> tuple[LocalSupport, ...]:
@@ -479,12 +578,11 @@ class RiskModel(_Bounded):
     margin_lower: Float[Array, ""]
     margin_upper: Float[Array, ""]
     expectation: Expectation | None
-    # An atlas (one active constraint): its members' rows in `expectation` follow T_1, T_2.
+    # One active constraint: the members evaluated per side (`ModelPlan.rows`), their
+    # margins, and where `expectation` is the moment vector, every member's coefficients.
     members: int = eqx.field(static=True)
-    selection: int = eqx.field(static=True)
-    reference_means: Float[Array, " M"] | None
-    reference_stds: Float[Array, " M"] | None
-    row_margins: Float[Array, "2 M+1"] | None
+    row_margins: Float[Array, "*cells 2*rows"] | None
+    coefficients: Float[Array, "2*M d+1"] | None
     joint: _Joint | None
     # The local support of each active constraint and its interval [l_j, u_j] (state models).
     supports: tuple[LocalSupport, ...] | None
@@ -520,18 +618,18 @@ class RiskModel(_Bounded):
           same structure.
         - `local_support`: see `plan` (default on).
         - `method`: `"paper"` (default) or `"atlas"`, see `certify`.
-        - `selection`: with an atlas, how many members (besides the paper's) are
-          evaluated at each state: those whose reference laws are nearest the law of
-          $z$ there (mean and spread, from $E[T_1(z)]$ and $E[T_2(z)]$). Every member
-          is valid, so any choice is; nearer ones are tighter.
+        - `selection`: with an atlas whose expansion is on cells, how many members
+          (besides the paper's) each cell keeps: those with the least bounds over
+          the cell (see `plan`). Without cells every member is evaluated. Every
+          member is valid, so any choice is.
         """
         check_x64()
         if isinstance(problem, ModelPlan):
             if (degree is not None or sqrt_cov_bound is not None or gaussian_tail or orders is not None
-                    or cells is not None or not local_support or method != "paper"):
+                    or cells is not None or not local_support or method != "paper" or selection != 4):
                 raise MomriskError(
                     "RiskModel(plan): the plan fixes degree, sqrt_cov_bound, gaussian_tail, orders, cells, "
-                    "local_support and method"
+                    "local_support, method and selection"
                 )
             p = problem
         else:
@@ -544,7 +642,7 @@ class RiskModel(_Bounded):
             degree = check_degree(degree)
             s = scale(problem, sqrt_cov_bound=sqrt_cov_bound, gaussian_tail=gaussian_tail)
             atlases = certify(s, degree, method=method, cache=cache, solve=solve)
-            p = plan(s, atlases, degree, orders=orders, cells=cells, local_support=local_support)
+            p = plan(s, atlases, degree, orders=orders, cells=cells, local_support=local_support, selection=selection)
         sc = p.scaling
         f64 = lambda x: jnp.asarray(x, dtype=jnp.float64)
         self.degree = p.degree
@@ -559,16 +657,9 @@ class RiskModel(_Bounded):
         self.margin_lower = f64(p.margin_lower)
         self.margin_upper = f64(p.margin_upper)
         self.expectation = p.expectation
-        atlas = p.atlases[sc.active[0]] if p.expectation is not None else None
-        self.members = 1 if atlas is None else len(atlas)
-        self.selection = max(0, min(int(selection), self.members - 1))
-        self.reference_means = self.reference_stds = self.row_margins = None
-        if self.members > 1:
-            means, stds = moment_mean_std(atlas.references)
-            self.reference_means, self.reference_stds = f64(means), f64(np.maximum(stds, 1e-300))
-            self.row_margins = f64(
-                [[_rounding_margin(float(np.abs(c).sum()), p.degree) for c in rows] for rows in (atlas.outside, atlas.inside)]
-            )
+        self.members = p.rows
+        self.row_margins = None if p.row_margins is None else f64(p.row_margins)
+        self.coefficients = None if p.coefficients is None else f64(p.coefficients)
         self.supports = p.supports
         self.intervals = None if p.supports is None else support_intervals(sc)
         if p.joint is None:
@@ -605,23 +696,21 @@ class RiskModel(_Bounded):
             v = jnp.asarray(self.constant, dtype=jnp.float64)
             return v, v
         if self.expectation is not None:
-            e = self.expectation
-            # Adding the bound on the expansion's dropped tail keeps both bounds certified.
-            if self.members == 1:
-                if side is not None:
-                    # One series: (outside, inside) are rows 0 and 1; the other bound is trivial.
-                    (v,) = e(shifts, loadings, rows=(int(side == "upper"),)) + e.truncation
-                    if side == "upper":
-                        return jnp.zeros(()), v + self.margin_upper
-                    return 1.0 - v - self.margin_lower, jnp.ones(())
-                outside, inside = e(shifts, loadings) + e.truncation
-                return 1.0 - outside - self.margin_lower, inside + self.margin_upper
-            vectors, cell = e.vectors(shifts, loadings), e.cell(shifts)
-            members = self._select(e.contract(vectors, jnp.arange(2), cell))
-            outside = e.contract(vectors, 2 + members, cell) + e.truncation + self.row_margins[0, members]
-            inside = e.contract(vectors, 2 + self.members + members, cell) + e.truncation + self.row_margins[1, members]
+            e, k = self.expectation, self.members
+            # Rows: each member's outside series, then each one's inside; `side` skips the other half.
+            rows = {None: np.arange(2 * k), "lower": np.arange(k), "upper": np.arange(k, 2 * k)}[side]
+            cell = e.cell(shifts)
+            if self.coefficients is None:
+                values = e(shifts, loadings, rows=rows) + e.truncation
+            else:
+                # The moment vector, then every member at once (margins hold its cut).
+                values = self.coefficients[rows] @ e.contract(e.vectors(shifts, loadings), None, cell)
+            margins = self.row_margins if cell is None or self.row_margins.ndim == 1 else self.row_margins[cell]
+            values = values + margins[rows]
             # Every member is a valid certificate: the least of their bounds is one.
-            return 1.0 - least(outside), least(inside)
+            lower = jnp.zeros(()) if side == "upper" else 1.0 - least(values[:k])
+            upper = jnp.ones(()) if side == "lower" else least(values[-k:])
+            return lower, upper
         j = self.joint
         vanders, w = [], None
         for i, part in enumerate(j.parts):
@@ -633,18 +722,6 @@ class RiskModel(_Bounded):
         outside = sum(w @ (v @ j.outside[i]) for i, v in enumerate(vanders))
         upper = jnp.minimum(w @ jnp.prod(inside, axis=0), least(inside @ w))
         return 1.0 - outside - self.margin_lower, upper + self.margin_upper
-
-    def _select(self, t12: Array) -> Array:
-        # The members whose reference laws are nearest the law of z at this state, by
-        # mean (in the reference's standard deviations) and by spread (in octaves),
-        # and always the paper's (member 0). A choice, not a bound: no gradient.
-        t12 = jax.lax.stop_gradient(t12)
-        mean = t12[0]
-        std = jnp.sqrt(jnp.maximum(0.5 * (1.0 + t12[1]) - mean**2, 1e-300))
-        score = ((mean - self.reference_means) / self.reference_stds) ** 2
-        score = score + (jnp.log(std / self.reference_stds) / math.log(2.0)) ** 2
-        _, nearest = jax.lax.top_k(-score, self.selection)
-        return jnp.concatenate([jnp.zeros(1, dtype=nearest.dtype), nearest + 1])
 
     def bounds(self, state: ArrayLike | None = None, sqrt_cov: ArrayLike | None = None, *, throw: bool = False) -> Bounds:
         r"""Certified bounds at a state: `Bounds(lower, upper, result)`.

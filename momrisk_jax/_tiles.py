@@ -442,17 +442,13 @@ def _cell_series(tiles: RiskModel, slots, known, shape, names, origin, width):
         degrees[i] += e.orders[a]
     fracs = [0.5 * (lobatto_compression(g)[0] + 1.0) for g in degrees]
     smooth = [np.asarray(_smootherstep(f)) for f in fracs]
-    # A tile's rows: (T_1, T_2 when an atlas,) each member's outside, each member's inside;
-    # its bounds 1 - outside - cut - margin and inside + cut + margin, member by member.
+    # A tile's rows: each member's outside, then each member's inside; its bounds
+    # 1 - outside - cut - margin and inside + cut + margin, member by member.
     members = tiles.members
-    first = 2 if members > 1 else 0
-    tensor = np.asarray(e.tensor)[:, first:]
+    tensor = np.asarray(e.tensor)
     cut = np.asarray(e.truncation)[:, None]
-    if members == 1:
-        margins = np.stack([np.asarray(tiles.margin_lower), np.asarray(tiles.margin_upper)], axis=1)[..., None]
-    else:
-        margins = np.asarray(tiles.row_margins)
-    offsets = np.concatenate([1.0 - cut - margins[:, 0], cut + margins[:, 1]], axis=1)  # (T, 2M)
+    margins = np.asarray(tiles.row_margins)  # (T, 2M)
+    offsets = np.concatenate([1.0 - cut - margins[:, :members], cut + margins[:, members:]], axis=1)  # (T, 2M)
     sign = np.repeat([-1.0, 1.0], members)
     centers = [np.asarray(c) for c in series.centers]
     halfwidths = [np.asarray(h) for h in series.halfwidths]

@@ -27,19 +27,26 @@ def disk(noise):
     return disk_problem(noise)[0]
 
 
-def small_atlas(problem):
+def small_atlas(problem, cells=None):
     """The model with a few members of the default family (the benchmark measures all of it)."""
     scaling = mr.scale(problem)
     refs = mr.default_references(*scaling.scalings[0].interval, D, widths=(0.03, 0.1), beta_widths=(0.05,), offsets=(1.28, 3.09, 4.75))
     atlases = mr.certify(scaling, D, method="atlas", references=refs)
-    return mr.RiskModel(mr.plan(scaling, atlases, D)), atlases
+    return mr.RiskModel(mr.plan(scaling, atlases, D, cells=cells)), atlases
 
 
-@pytest.fixture(scope="module", params=["uniform", "truncnorm"])
+# At this degree the expansion needs no cells: every member is evaluated from the
+# moment vector. On cells (forced here), each cell keeps the paper's and four more.
+@pytest.fixture(scope="module", params=[("uniform", None), ("truncnorm", None), ("uniform", (4, 4))], ids=str)
 def models(request):
-    problem = disk(request.param)
-    atlas, atlases = small_atlas(problem)
-    return request.param, atlas, mr.RiskModel(problem, D, method="paper"), atlases
+    noise, cells = request.param
+    problem = disk(noise)
+    atlas, atlases = small_atlas(problem, cells)
+    if cells is None:
+        assert atlas.cells is None and atlas.coefficients is not None
+    else:
+        assert atlas.cells == cells and atlas.coefficients is None and atlas.members == 5
+    return noise, atlas, mr.RiskModel(problem, D, method="paper"), atlases
 
 
 def test_atlas_brackets_the_truth_and_beats_the_paper(models):
@@ -47,13 +54,16 @@ def test_atlas_brackets_the_truth_and_beats_the_paper(models):
     assert atlas.members > 1
     f = jax.jit(lambda m, s: m.bounds(s))
     reach = 0.45 if noise == "uniform" else 0.47
+    # The atlas evaluates the paper's member on its own expansion (the moment vector's
+    # cells), whose cut bound differs from the paper model's: equal up to ~1e-10.
+    slack = 1e-15 if atlas.cells is None else 1e-9
     tighter = 0
     for x in np.linspace(0.2, reach, 9):
         s = np.array([x, 0.0])
         t = disk_truth(noise, s)
         a, p = f(atlas, s), f(paper, s)
         assert float(a.lower) - 1e-12 <= t <= float(a.upper) + 1e-12, (x, float(a.lower), t, float(a.upper))
-        assert float(a.upper) <= float(p.upper) + 1e-15 and float(a.lower) >= float(p.lower) - 1e-15
+        assert float(a.upper) <= float(p.upper) + slack and float(a.lower) >= float(p.lower) - slack
         tighter += float(a.upper) < 0.5 * float(p.upper) and t < 1e-2
     assert tighter >= 1  # at low risk the atlas is at least twice as tight somewhere
 
@@ -92,7 +102,7 @@ def test_atlas_bounds_are_differentiable_and_batch(models):
     batch = jax.vmap(lambda st: atlas.bounds(st))(states)
     # Batched and single evaluations round differently; members' large coefficients make
     # that visible, but never beyond the rounding margin each bound carries.
-    margin = float(atlas.row_margins.max())
+    margin = float(jnp.max(atlas.row_margins))
     np.testing.assert_allclose(batch.upper, [float(upper(st)) for st in states], rtol=0, atol=margin)
 
 
@@ -106,3 +116,20 @@ def test_a_problem_without_state_gets_its_sharp_certificate():
     assert lower - 1e-12 <= truth <= upper + 1e-12
     assert upper <= float(paper.upper()) and lower >= float(paper.lower())
     assert upper - lower < 0.8 * (float(paper.upper()) - float(paper.lower()))
+
+
+def test_cells_keep_members_close_to_the_best_of_all():
+    # Each cell keeps the members with the least bounds over a grid of its points. The
+    # least over all members (the model without cells) bounds it from below up to the
+    # margins, and at low risk it should be the member that a cell kept.
+    problem = disk("uniform")
+    every, atlases = small_atlas(problem)
+    cells = mr.RiskModel(mr.plan(mr.scale(problem), atlases, D, cells=(4, 4)))
+    states = np.stack([np.linspace(0.3, 0.47, 12), np.full(12, 0.01)], axis=1)
+    f = jax.jit(jax.vmap(lambda m, s: m.upper(s), in_axes=(None, 0)))
+    best, kept = np.asarray(f(every, states)), np.asarray(f(cells, states))
+    margin = float(jnp.max(cells.row_margins))
+    assert np.all(kept >= best - margin), (kept, best)
+    low = best < 0.1
+    assert low.sum() >= 4
+    assert np.all(kept[low] <= 1.05 * best[low] + margin), (kept[low], best[low])
