@@ -81,8 +81,8 @@ def certify(
     - `degree`: the certificates' degree $d$.
     - `method`: `"paper"` (default): the paper's certificate alone; `"atlas"`: the
       paper's certificate and one per reference law of $z$, the bound the least of
-      them (`Atlas`): far tighter at low risk, but slower to fit and, for a state
-      model, several times slower online (its expansion needs higher orders).
+      them (`Atlas`): far tighter at low risk, but slower to fit and online a few
+      times the paper's cost (see `plan` for how the members are evaluated).
       Several constraints use the paper's.
     - `references`: the atlas's reference moments, `(M, d + 1)`; by default the
       laws that matter for this model (`model_references`).
@@ -351,12 +351,24 @@ def _member_expectation(moments: MomentPlan, atlas: Atlas, center, halfwidth, or
         e = moments.expectation(members, center, halfwidth, orders=orders, cells=cells)
         return e, None, np.array([_rounding_margin(z, d) for z in sizes]), len(atlas)
     vector = moments.expectation(np.eye(d + 1), center, halfwidth, orders=orders, cells=cells)
+    grid = vector.cells
+    if cells is None and orders is None and grid is not None and len(grid) <= 2 and grid[0] < _ATLAS_CELLS:
+        # The split that reads the fewest floats of the moment vector leaves cells so
+        # wide that a few members cannot cover them (the disk at d = 40: 8 x 8 cells,
+        # up to 1.3x the least over all members; 32 x 32: 1.02x). Finer cells, shorter series.
+        vector = moments.expectation(np.eye(d + 1), center, halfwidth, cells=(_ATLAS_CELLS,) * len(grid))
     margins = sizes * float(vector.truncation) + np.array([_rounding_margin(z, d) for z in sizes])
     if vector.cells is None:
         return vector, members, margins, len(atlas)
     tensor, row_margins = _cell_members(np.asarray(vector.tensor), members, margins, keep, d)
     e = eqx.tree_at(lambda e: (e.tensor, e.truncation), vector, (jnp.asarray(tensor), jnp.zeros(())))
     return e, None, row_margins, keep
+
+
+# `_cell_members` evaluates the members at its points this many floats at a time.
+_PICK_FLOATS = 1 << 24
+# An atlas on cells (one or two state axes) gets at least this many per axis.
+_ATLAS_CELLS = 32
 
 
 def _cell_members(vectors: np.ndarray, members: np.ndarray, margins: np.ndarray, keep: int, degree: int):
@@ -381,24 +393,31 @@ def _cell_members(vectors: np.ndarray, members: np.ndarray, margins: np.ndarray,
     """
     count, axes = vectors.shape[0], vectors.ndim - 2
     m = len(members) // 2
-    points = lobatto_compression({1: 16, 2: 8}.get(axes, 4))[0]
-    values = vectors
-    for i in range(axes):
-        values = np.tensordot(values, np_chebyshev.chebvander(points, vectors.shape[2 + i] - 1), axes=([2], [1]))
-    values = values.reshape(count, degree + 1, -1)  # (cells, d + 1, points)
-    chosen = []
-    for first in (0, m):
-        side = slice(first, first + m)
-        v = np.einsum("jk,ckp->cjp", members[side], values) + margins[side][None, :, None]
-        logs = np.log(np.clip(v, 1e-12, 1.0))
-        best, picks = logs[:, 0], [np.zeros(count, dtype=int)]
-        for _ in range(keep - 1):
-            gain = (best[:, None, :] - np.minimum(best[:, None, :], logs)).sum(axis=2)  # (cells, M)
-            j = gain.argmax(axis=1)
-            picks.append(j)
-            best = np.minimum(best, logs[np.arange(count), j])
-        chosen.append(np.stack(picks, axis=1) + first)
-    chosen = np.concatenate(chosen, axis=1)  # (cells, 2 keep)
+    # Dense enough for a cell's steep stretch: near an obstacle the risk falls from 1e-1
+    # to 1e-6 within a tenth of a cell (9 x 9 points missed the best member there, 1.3x).
+    points = lobatto_compression({1: 256, 2: 32, 3: 10}.get(axes, 4))[0]
+    vanders = [np_chebyshev.chebvander(points, n - 1) for n in vectors.shape[2:]]
+    chosen = np.empty((count, 2 * keep), dtype=int)
+    step = max(1, _PICK_FLOATS // (m * len(points) ** axes))
+    for start in range(0, count, step):
+        block = slice(start, start + step)
+        values = vectors[block]
+        for vander in vanders:
+            values = np.tensordot(values, vander, axes=([2], [1]))
+        values = values.reshape(len(values), degree + 1, -1)  # (cells, d + 1, points)
+        for first in (0, m):
+            side = slice(first, first + m)
+            v = np.einsum("jk,ckp->cjp", members[side], values) + margins[side][None, :, None]
+            logs = np.log(np.clip(v, 1e-12, 1.0))
+            rows = np.arange(len(logs))
+            best, picks = logs[:, 0], [np.zeros(len(logs), dtype=int)]
+            for _ in range(keep - 1):
+                gain = (best[:, None, :] - np.minimum(best[:, None, :], logs)).sum(axis=2)  # (cells, M)
+                j = gain.argmax(axis=1)
+                picks.append(j)
+                best = np.minimum(best, logs[rows, j])
+            column = 0 if first == 0 else keep
+            chosen[block, column : column + keep] = np.stack(picks, axis=1) + first
     coefficients = members[chosen]  # (cells, 2 keep, d + 1)
     tensor = np.einsum("crk,ck...->cr...", coefficients, vectors)
     # Forming each coefficient rounds by at most (d + 1) eps sum_k |c_k| |series_k|;
