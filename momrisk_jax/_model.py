@@ -159,7 +159,7 @@ def model_references(scaling: ProblemScaling, degree: int) -> np.ndarray:
 # --- stage 3: the plan ----------------------------------------------------------------
 
 
-def _rounding_margin(size: float, degree: int) -> float:
+def _rounding_margin(size: float | np.ndarray, degree: int) -> float | np.ndarray:
     r"""An outward margin for rounding in $\sum_k c_k m_k$, so a bound is never an ulp inside.
 
     Each moment carries an error of a few $(k + 1)\,\varepsilon$ (the recurrence
@@ -349,7 +349,7 @@ def _member_expectation(moments: MomentPlan, atlas: Atlas, center, halfwidth, or
     keep = 1 + max(0, int(selection))
     if len(atlas) <= keep:
         e = moments.expectation(members, center, halfwidth, orders=orders, cells=cells)
-        return e, None, np.array([_rounding_margin(z, d) for z in sizes]), len(atlas)
+        return e, None, _rounding_margin(sizes, d), len(atlas)
     vector = moments.expectation(np.eye(d + 1), center, halfwidth, orders=orders, cells=cells)
     grid = vector.cells
     if cells is None and orders is None and grid is not None and len(grid) <= 2 and grid[0] < _ATLAS_CELLS:
@@ -357,7 +357,7 @@ def _member_expectation(moments: MomentPlan, atlas: Atlas, center, halfwidth, or
         # wide that a few members cannot cover them (the disk at d = 40: 8 x 8 cells,
         # up to 1.3x the least over all members; 32 x 32: 1.02x). Finer cells, shorter series.
         vector = moments.expectation(np.eye(d + 1), center, halfwidth, cells=(_ATLAS_CELLS,) * len(grid))
-    margins = sizes * float(vector.truncation) + np.array([_rounding_margin(z, d) for z in sizes])
+    margins = sizes * float(vector.truncation) + _rounding_margin(sizes, d)
     if vector.cells is None:
         return vector, members, margins, len(atlas)
     tensor, row_margins = _cell_members(np.asarray(vector.tensor), members, margins, keep, d)
@@ -407,12 +407,13 @@ def _cell_members(vectors: np.ndarray, members: np.ndarray, margins: np.ndarray,
         values = values.reshape(len(values), degree + 1, -1)  # (cells, d + 1, points)
         for first in (0, m):
             side = slice(first, first + m)
-            v = np.einsum("jk,ckp->cjp", members[side], values) + margins[side][None, :, None]
+            # A matrix product per cell (BLAS), not an einsum: this is most of a plan's time.
+            v = members[side] @ values + margins[side][None, :, None]  # (cells, M, points)
             logs = np.log(np.clip(v, 1e-12, 1.0))
             rows = np.arange(len(logs))
             best, picks = logs[:, 0], [np.zeros(len(logs), dtype=int)]
             for _ in range(keep - 1):
-                gain = (best[:, None, :] - np.minimum(best[:, None, :], logs)).sum(axis=2)  # (cells, M)
+                gain = np.maximum(best[:, None, :] - logs, 0.0).sum(axis=2)  # (cells, M)
                 j = gain.argmax(axis=1)
                 picks.append(j)
                 best = np.minimum(best, logs[rows, j])
