@@ -45,8 +45,10 @@ import time
 import warnings
 from importlib.metadata import PackageNotFoundError, version
 
+import clarabel
 import cvxpy as cp
 import numpy as np
+import scipy.sparse
 from numpy.polynomial import chebyshev as C
 
 from .._certificate import FORMULATION_VERSION, Certificate, check_reference, check_request
@@ -368,14 +370,61 @@ def _lp(
     cap: float | None = None,
 ) -> tuple[np.ndarray, np.ndarray]:
     """The discretised LP (plus `penalty` times sum |c_k|; p <= `cap` on the grid): its solution and multipliers."""
+    vander = _vander(grid, weights.size - 1)
+    if solver == "CLARABEL":
+        return _clarabel_lp(vander, bounds, weights, penalty, cap)
     c = cp.Variable(weights.size)
-    values = _vander(grid, weights.size - 1) @ c
+    values = vander @ c
     constraint = values >= bounds
     cost = weights @ c
     if penalty > 0.0:
         cost = cost + penalty * cp.norm1(c)
     _run(cp.Problem(cp.Minimize(cost), [constraint] + ([] if cap is None else [values <= cap])), solver)
     return np.asarray(c.value, dtype=float), np.maximum(np.asarray(constraint.dual_value, dtype=float), 0.0)
+
+
+def _clarabel_lp(
+    vander: np.ndarray, bounds: np.ndarray, weights: np.ndarray, penalty: float, cap: float | None
+) -> tuple[np.ndarray, np.ndarray]:
+    r"""`_lp` handed to Clarabel as it stands: $\min q^T x$ s.t. $A x + s = b$, $s \ge 0$.
+
+    The LP is already in that form, so the cvxpy model (whose canonicalisation cost
+    about as much as the solve at d = 20) adds nothing. The rows are those cvxpy
+    builds, in its order (the interior-point iterates depend on it: with the grid's
+    rows first a weighted LP at d = 40 stopped 16 iterations earlier, 0.3 % higher):
+    $\pm c \le t$ for the penalty's $\kappa \sum_k t_k$, then $-V c + s = -b$
+    (whose multipliers $z \ge 0$ are the $\lambda_j$ of $V^T \lambda = w$), then
+    $V c \le$ cap.
+    """
+    m, n = vander.shape
+    blocks, rhs = [], []
+    if penalty > 0.0:
+        eye, zeros = np.eye(n), np.zeros((m, n))
+        q = np.concatenate([weights, np.full(n, penalty)])
+        blocks += [np.hstack([eye, -eye]), np.hstack([-eye, -eye]), np.hstack([-vander, zeros])]
+        blocks += [np.hstack([vander, zeros])] if cap is not None else []
+        rhs.append(np.zeros(2 * n))
+    else:
+        q = np.asarray(weights, dtype=float)
+        blocks += [-vander] + ([vander] if cap is not None else [])
+    rhs += [-bounds] + ([np.full(m, cap)] if cap is not None else [])
+    a, b = scipy.sparse.csc_matrix(np.vstack(blocks)), np.concatenate(rhs)
+    settings = clarabel.DefaultSettings()
+    settings.verbose = False
+    for name, value in _CLARABEL.items():
+        setattr(settings, name, value)
+    try:
+        solution = clarabel.DefaultSolver(
+            scipy.sparse.csc_matrix((q.size, q.size)), q, a, b, [clarabel.NonnegativeConeT(b.size)], settings
+        ).solve()
+    except Exception as e:  # Clarabel raises on data it cannot factor
+        raise SolverError(f"the CLARABEL solve of the certificate failed: {e}") from None
+    status = str(solution.status)
+    if status not in ("Solved", "AlmostSolved"):
+        raise SolverError(f"the CLARABEL solve of the certificate failed with status {status!r}")
+    first = 2 * n if penalty > 0.0 else 0
+    x, z = np.asarray(solution.x, dtype=float), np.asarray(solution.z, dtype=float)
+    return x[:n], np.maximum(z[first : first + m], 0.0)
 
 
 def _shortfall(c: np.ndarray, ge1: tuple[_Interval, ...]) -> tuple[float, np.ndarray]:

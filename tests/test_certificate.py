@@ -2,6 +2,7 @@
 
 import functools
 import math
+import types
 
 import numpy as np
 import pytest
@@ -343,9 +344,30 @@ def test_numpy_integer_degree_is_fine():
 
 
 def test_solver_failure_is_a_solver_error(monkeypatch):
+    import clarabel
     import cvxpy as cp
 
     from momrisk_jax._errors import SolverError
+
+    # The LP goes to Clarabel directly; the SOS form (and any other solver) through cvxpy.
+    class Infeasible:
+        def __init__(self, *args):
+            pass
+
+        def solve(self):
+            return types.SimpleNamespace(status="PrimalInfeasible", x=None, z=None)
+
+    class Crashing(Infeasible):
+        def __init__(self, *args):
+            raise RuntimeError("factorisation failed")
+
+    with monkeypatch.context() as m:
+        m.setattr(clarabel, "DefaultSolver", Infeasible)
+        with pytest.raises(SolverError, match="PrimalInfeasible"):
+            fit_certificate(-0.1, 0.2, 6)
+        m.setattr(clarabel, "DefaultSolver", Crashing)
+        with pytest.raises(SolverError, match="factorisation failed"):
+            fit_certificate(-0.1, 0.2, 6)
 
     def infeasible(self, *args, **kwargs):
         self._status = "infeasible"
@@ -353,7 +375,7 @@ def test_solver_failure_is_a_solver_error(monkeypatch):
     monkeypatch.setattr(cp.Problem, "solve", infeasible)
     monkeypatch.setattr(cp.Problem, "status", property(lambda self: self._status))
     with pytest.raises(SolverError, match="infeasible"):
-        fit_certificate(-0.1, 0.2, 6)
+        fit_certificate(-0.1, 0.2, 6, formulation="sos")
 
     def crash(self, *args, **kwargs):
         raise cp.error.SolverError("numerical trouble")
