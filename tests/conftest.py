@@ -12,5 +12,25 @@ jax.config.update("jax_enable_x64", True)
 jax.config.update("jax_numpy_dtype_promotion", "strict")
 
 # Never read or write the user's real certificate cache from the tests. Certificates
-# solved during one session are shared by all tests of that session.
-os.environ["MOMRISK_CACHE_DIR"] = tempfile.mkdtemp(prefix="momrisk-test-cache-")
+# solved during one session are shared by all tests of that session, and by all of
+# its pytest-xdist workers (one directory per run id; entries are written atomically,
+# so two workers solving the same key at once both write a valid file).
+_RUN = os.environ.get("PYTEST_XDIST_TESTRUNUID")
+if _RUN:
+    _CACHE = os.path.join(tempfile.gettempdir(), f"momrisk-test-cache-{_RUN}")
+    os.makedirs(_CACHE, exist_ok=True)
+else:
+    _CACHE = tempfile.mkdtemp(prefix="momrisk-test-cache-")
+os.environ["MOMRISK_CACHE_DIR"] = _CACHE
+
+
+# Under pytest-xdist each file runs on one worker (`--dist loadfile`), in the order
+# collected (`--no-loadscope-reorder`): the longest files go first, so that none of them
+# starts near the end while the other worker idles (2026-12-22, one process: the
+# trajectory example's fixture 1,000 s of 2,600, the notebooks 310, the benchmarks' smoke run 140).
+_LONGEST_FIRST = ("test_trajopt.py", "test_notebooks.py", "test_benchmarks.py", "test_readme.py", "test_local.py")
+
+
+def pytest_collection_modifyitems(items):
+    rank = {name: i for i, name in enumerate(_LONGEST_FIRST)}
+    items.sort(key=lambda item: rank.get(item.path.name, len(rank)))
