@@ -124,9 +124,7 @@ def fit_certificate(
     `SolverError` when the solver fails.
     """
     lo, hi, d, form = check_request(lower, upper, degree, formulation)
-    if not isinstance(solver, str) or solver.upper() not in cp.installed_solvers():
-        raise MomriskError(f"solver must be one of the installed cvxpy solvers {cp.installed_solvers()}, got {solver!r}")
-    solver = solver.upper()
+    solver = check_solver(solver)
     ref = None if reference is None else check_reference(reference, d)
     # The solves see a probability measure: the argmin is the same, the tolerances fit.
     weights = None if ref is None else ref / ref[0]
@@ -159,14 +157,33 @@ def fit_certificate(
     )
 
 
-def _versions() -> dict[str, str]:
+# Both are asked once a process: a cold LocalModel fits thousands of certificates, and
+# the metadata lookups and cvxpy's probe of every solver took 6 % of its build.
+@functools.cache
+def _installed_solvers() -> tuple[str, ...]:
+    return tuple(cp.installed_solvers())
+
+
+def check_solver(solver) -> str:
+    """The upper-cased name of an installed cvxpy solver; `MomriskError` for anything else."""
+    if not isinstance(solver, str) or solver.upper() not in _installed_solvers():
+        raise MomriskError(f"solver must be one of the installed cvxpy solvers {list(_installed_solvers())}, got {solver!r}")
+    return solver.upper()
+
+
+@functools.cache
+def _package_versions() -> tuple[tuple[str, str], ...]:
     out = {"formulation": FORMULATION_VERSION, "python": platform.python_version()}
     for package in ("numpy", "cvxpy", "clarabel"):
         try:
             out[package] = version(package)
         except PackageNotFoundError:
             out[package] = "unknown"
-    return out
+    return tuple(out.items())
+
+
+def _versions() -> dict[str, str]:
+    return dict(_package_versions())
 
 
 def _closed_form(ge1: tuple[_Interval, ...], degree: int) -> np.ndarray | None:

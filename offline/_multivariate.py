@@ -71,6 +71,7 @@ from .._errors import MomriskError, SolverError
 from .._moments import rule_for
 from .._polynomial import Polynomial
 from .._problem import Problem
+from ._fit import check_solver
 
 _EPS = np.finfo(np.float64).eps
 OBJECTIVES = ("lebesgue", "expectation")
@@ -293,9 +294,7 @@ def _check(problem, degree, objective, solver) -> tuple[int, str, str]:
         raise MomriskError(f"degree must be an integer in [2, 40] (the SDP grows like C(d+n, n)^2), got {degree!r}")
     if objective not in OBJECTIVES:
         raise MomriskError(f"objective must be one of {OBJECTIVES}, got {objective!r}")
-    if not isinstance(solver, str) or solver.upper() not in cp.installed_solvers():
-        raise MomriskError(f"solver must be one of the installed cvxpy solvers {cp.installed_solvers()}, got {solver!r}")
-    return int(degree), objective, solver.upper()
+    return int(degree), objective, check_solver(solver)
 
 
 def _univariate_moments(name: str, dist, center: float, half: float, d: int) -> np.ndarray:
