@@ -113,7 +113,8 @@ def fit_certificate(
     - `degree`: $1 \le d \le$ `MAX_DEGREE`.
     - `formulation`: `"lp"` (semi-infinite LP, any degree) or `"sos"` (the paper's
       SOS program; an SDP, practical to $d \approx 60$).
-    - `solver`: a cvxpy solver name (the SOS form needs one for SDPs).
+    - `solver`: a cvxpy solver name (the SOS form needs one for SDPs). With `"CLARABEL"`
+      (the default) the LP goes to Clarabel directly (`_clarabel_lp`), anything else through cvxpy.
     - `reference`: `None` for the paper's objective $\int_{-1}^{1} p$, or the
       Chebyshev moments $m_k = E_\mu[T_k]$, $k = 0..d$, of a measure $\mu$ on
       $[-1, 1]$: then both polynomials minimise $E_\mu[p]$ (plus the rounding

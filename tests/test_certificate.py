@@ -383,3 +383,17 @@ def test_solver_failure_is_a_solver_error(monkeypatch):
     monkeypatch.setattr(cp.Problem, "solve", crash)
     with pytest.raises(SolverError, match="numerical trouble"):
         fit_certificate(-0.1, 0.2, 6, formulation="sos")
+
+
+def test_the_lp_through_cvxpy_agrees_with_clarabel_directly():
+    # CLARABEL takes the LP directly, any other solver through cvxpy: HiGHS (simplex)
+    # must give a valid certificate of the same optimum, which Newton's method finds
+    # exactly from either's contact points.
+    direct, through = fit_certificate(-0.1, 0.2, 8), fit_certificate(-0.1, 0.2, 8, solver="HIGHS")
+    assert through.solver == "HIGHS"
+    t = np.linspace(-1.0, 1.0, 200_001)
+    inside = (t >= -0.1) & (t <= 0.2)
+    assert C.chebval(t, through.inside).min() >= 0.0 and C.chebval(t[inside], through.inside).min() >= 1.0
+    assert C.chebval(t, through.outside).min() >= 0.0 and C.chebval(t[~inside], through.outside).min() >= 1.0
+    assert through.objective_inside == pytest.approx(direct.objective_inside, rel=1e-9)
+    assert through.objective_outside == pytest.approx(direct.objective_outside, rel=1e-9)
