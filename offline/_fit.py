@@ -415,8 +415,9 @@ def _clarabel_lp(
     $V c \le$ cap.
     """
     m, n = vander.shape
-    blocks, rhs = [], []
+    blocks, rhs, first = [], [], 0  # first: the grid's first row
     if penalty > 0.0:
+        first = 2 * n
         eye, zeros = np.eye(n), np.zeros((m, n))
         q = np.concatenate([weights, np.full(n, penalty)])
         blocks += [np.hstack([eye, -eye]), np.hstack([-eye, -eye]), np.hstack([-vander, zeros])]
@@ -440,7 +441,6 @@ def _clarabel_lp(
     status = str(solution.status)
     if status not in ("Solved", "AlmostSolved"):
         raise SolverError(f"the CLARABEL solve of the certificate failed with status {status!r}")
-    first = 2 * n if penalty > 0.0 else 0
     x, z = np.asarray(solution.x, dtype=float), np.asarray(solution.z, dtype=float)
     return x[:n], np.maximum(z[first : first + m], 0.0)
 
