@@ -214,12 +214,15 @@ def test_fitted_is_never_looser_than_paper_and_tighter_at_low_risk(uniform, loca
 
 def test_jit_vmap_and_batches_agree_with_eager(local):
     states = jnp.asarray(STATES)
-    eager = np.array([pair(local.bounds(s)) for s in states])
     mapped = jax.jit(jax.vmap(lambda m, s: m.bounds(s), in_axes=(None, 0)))(local, states)
+    mapped = np.stack([mapped.lower, mapped.upper], 1)
     batched = local.batch_bounds(states, chunk_size=3)
-    np.testing.assert_allclose(np.stack([mapped.lower, mapped.upper], 1), eager, rtol=0, atol=1e-14)
-    np.testing.assert_allclose(np.stack([batched.lower, batched.upper], 1), eager, rtol=0, atol=1e-14)
-    alone = np.array([[float(local.lower(s)), float(local.upper(s))] for s in states])
+    np.testing.assert_allclose(np.stack([batched.lower, batched.upper], 1), mapped, rtol=0, atol=1e-14)
+    # Eagerly (op by op, about a second a call) at three of them: inside the disk, at its edge, far.
+    picked = [1, 3, 6]
+    eager = np.array([pair(local.bounds(states[i])) for i in picked])
+    np.testing.assert_allclose(mapped[picked], eager, rtol=0, atol=1e-14)
+    alone = np.array([[float(local.lower(states[i])), float(local.upper(states[i]))] for i in picked])
     np.testing.assert_allclose(alone, eager, rtol=0, atol=1e-14)
 
 

@@ -191,13 +191,17 @@ def test_upper_and_lower_alone_equal_the_bounds(problem, model, belief):
     supported = build(problem, D, local_support=True)[1]
     cases = [(m, (s,)) for m in (model, supported) for s in PATH[::3]]
     cases += [(belief, (s, L0)) for s in PATH[::3]]
+    # Compiled once each (the model is an argument), not once per case.
+    both = jax.jit(lambda m, *a: pair(m.bounds(*a)))
+    alone = jax.jit(lambda m, *a: jnp.stack([m.lower(*a), m.upper(*a)]))
+    sides = ("lower", "upper")
+    grad_of_bounds = {k: jax.jit(jax.grad(lambda s, m, *a, k=k: getattr(m.bounds(s, *a), k))) for k in sides}
+    grad_alone = {k: jax.jit(jax.grad(lambda s, m, *a, k=k: getattr(m, k)(s, *a))) for k in sides}
     for m, args in cases:
-        both = jax.jit(lambda m, *a: pair(m.bounds(*a)))(m, *args)
-        alone = jax.jit(lambda m, *a: jnp.stack([m.lower(*a), m.upper(*a)]))(m, *args)
-        np.testing.assert_allclose(alone, both, rtol=0, atol=16 * EPS)
-        for side in ("lower", "upper"):
-            g = jax.jit(jax.grad(lambda s, m, *a: getattr(m.bounds(s, *a), side)))(args[0], m, *args[1:])
-            g1 = jax.jit(jax.grad(lambda s, m, *a: getattr(m, side)(s, *a)))(args[0], m, *args[1:])
+        np.testing.assert_allclose(alone(m, *args), both(m, *args), rtol=0, atol=16 * EPS)
+        for side in sides:
+            g = grad_of_bounds[side](args[0], m, *args[1:])
+            g1 = grad_alone[side](args[0], m, *args[1:])
             np.testing.assert_allclose(g1, g, rtol=1e-12, atol=1e-12)
 
 

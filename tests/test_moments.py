@@ -194,19 +194,22 @@ def test_nodal_expectation_of_a_belief(mixing):
         assert np.abs(v - exact).max() <= e.truncation + 1e-13
     # Derivatives in the state and in L: grad (reverse), jacfwd and central differences.
     s0, L0 = states[1], jnp.asarray(L0)
+    # Eagerly too (once: op by op it is slow), then compiled for the differences.
+    np.testing.assert_allclose(f(s0, L0), values[1], rtol=0, atol=50 * EPS)
+    fj = jax.jit(f)
     for i in range(2):
         gs, gL = jax.jit(jax.grad(lambda s, L: f(s, L)[i], argnums=(0, 1)))(s0, L0)
-        fs, fL = jax.jacfwd(lambda s, L: f(s, L)[i], argnums=(0, 1))(s0, L0)
+        fs, fL = jax.jit(jax.jacfwd(lambda s, L: f(s, L)[i], argnums=(0, 1)))(s0, L0)
         np.testing.assert_allclose(fs, gs, rtol=0, atol=1e-13)
         np.testing.assert_allclose(fL, gL, rtol=0, atol=1e-13)
         for k in range(2):
             step = np.sqrt(EPS) * 0.5
             ds = jnp.zeros(2).at[k].set(step)
-            fd = (f(s0 + ds, L0)[i] - f(s0 - ds, L0)[i]) / (2 * step)
+            fd = (fj(s0 + ds, L0)[i] - fj(s0 - ds, L0)[i]) / (2 * step)
             assert abs(gs[k] - fd) < 1e-7 * max(1.0, abs(gs[k]))
         step = np.sqrt(EPS) * 0.02
         dL = jnp.zeros((2, 2)).at[1, 1].set(step)
-        fd = (f(s0, L0 + dL)[i] - f(s0, L0 - dL)[i]) / (2 * step)
+        fd = (fj(s0, L0 + dL)[i] - fj(s0, L0 - dL)[i]) / (2 * step)
         assert abs(gL[1, 1] - fd) < 1e-6 * max(1.0, abs(gL[1, 1]))
     # The model's own arrays (the tensor, a rule's weights): as autodiff of the moments path.
     shifts, loadings = inputs(s0, L0)
