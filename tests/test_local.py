@@ -226,25 +226,30 @@ def test_jit_vmap_and_batches_agree_with_eager(local):
     np.testing.assert_allclose(alone, eager, rtol=0, atol=1e-14)
 
 
+# The model and its inputs are arguments: one compilation for every state.
+_UPPER = jax.jit(lambda m, x, *L: m.upper(x, *L))
+_GRAD = jax.jit(jax.grad(lambda x, m, *L: m.upper(x, *L)))
+_GRAD_L = jax.jit(jax.grad(lambda L, m, x: m.upper(x, L)))
+
+
 # Not at x2 = 0.16, the belief's box half-width at 0.8 L0 (5 x 0.032): there the box's
 # lower x2 edge is 0, the enclosure's least Bernstein coefficient changes, and the
 # bound has a kink (one-sided slopes -11.6 and -22.4; differentiable almost everywhere).
 @pytest.mark.parametrize("s", [[0.42, 0.03], [0.29, 0.15], [0.36, -0.05]])
 def test_gradients_match_central_differences(local, belief, s):
-    s = np.asarray(s)
+    s = jnp.asarray(s)
+    L = jnp.asarray(0.8 * L0)
     # A belief's moments are compressed over the range of their own nodes, which moves
     # by whole nodes: rounding noise of ~1e-12 in the bound, so a step 100x larger.
-    f = jax.jit(lambda x: local.upper(x))
-    b = jax.jit(lambda x: belief.upper(x, jnp.asarray(0.8 * L0)))
-    for fn, h, tol in ((f, np.sqrt(EPS), 1e-6), (b, 100 * np.sqrt(EPS), 1e-4)):
-        grad = np.asarray(jax.grad(fn)(jnp.asarray(s)))
-        fd = [(float(fn(s + h * e)) - float(fn(s - h * e))) / (2 * h) for e in np.eye(2)]
+    for m, extra, h, tol in ((local, (), np.sqrt(EPS), 1e-6), (belief, (L,), 100 * np.sqrt(EPS), 1e-4)):
+        grad = np.asarray(_GRAD(s, m, *extra))
+        fd = [(float(_UPPER(m, s + h * e, *extra)) - float(_UPPER(m, s - h * e, *extra))) / (2 * h) for e in np.eye(2)]
         np.testing.assert_allclose(grad, fd, rtol=tol, atol=tol)
     # and in the square-root covariance
     h = 100 * np.sqrt(EPS)
-    g = jax.jit(lambda L: belief.upper(jnp.asarray(s), L))
-    dL = np.asarray(jax.grad(g)(jnp.asarray(0.8 * L0)))
-    fd = (float(g(jnp.asarray(0.8 * L0 + h * np.diag([1.0, 0])))) - float(g(jnp.asarray(0.8 * L0 - h * np.diag([1.0, 0]))))) / (2 * h)
+    dL = np.asarray(_GRAD_L(L, belief, s))
+    step = h * np.diag([1.0, 0])
+    fd = (float(_UPPER(belief, s, L + step)) - float(_UPPER(belief, s, L - step))) / (2 * h)
     np.testing.assert_allclose(dL[0, 0], fd, rtol=1e-4, atol=1e-4)
 
 
