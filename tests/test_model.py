@@ -249,8 +249,8 @@ def _check_derivatives(f, x, scale):
 def test_derivatives_in_the_state(model, gaussian_problem):
     gaussian = mr.RiskModel(gaussian_problem, D, method="paper")
     for m in (model, gaussian):
+        f = jax.jit(lambda s, m=m: pair(m.bounds(s)))  # one compilation for both states
         for state in (np.array([-0.15, -0.58]), np.array([-0.08, -0.55])):
-            f = jax.jit(lambda s, m=m: pair(m.bounds(s)))
             assert _in_range(f(state))
             _check_derivatives(f, state, scale=1.0)
 
