@@ -30,14 +30,19 @@ this prints a markdown table of the time per state of
   once and shifted by each state (for `belief`, N(0, I) samples pushed through L,
   untruncated), value only, `jit(lax.map)` in chunks of 256 states;
 
-and `value+grad / MC`, the ratio of their medians. A correlated belief couples x1 and
+and `value+grad / MC`, the ratio of their medians. The Monte Carlo is timed in the model's own
+process, right after the model and once more after a second timing of value+grad (the ratio is
+that of the sums of the two medians each): timed in separate processes minutes apart, the same
+Monte Carlo moved by up to 1.7x between kinds of noise on the shared 2 cores, which moved
+the ratio as much. A correlated belief couples x1 and
 x2 into one two-dimensional part, whose tensor Gauss rule has about 2 d^2 nodes per
 state; the batches it would spend more than a few minutes on are not run (`LIMITS`). Every function is compiled (and
 run once) before timing; each entry is the median (min–max) of repeated
 `time.perf_counter` timings divided by the batch size.
 
 Peak memory: each (noise, degree) runs in a fresh process, and each noise kind's
-Monte Carlo in another (it does not depend on the degree); a process runs its
+Monte Carlo in another (it does not depend on the degree; the model's process records its
+peak before it times the Monte Carlo); a process runs its
 batches in increasing size and reports its peak resident set size
 (`resource.getrusage(RUSAGE_SELF).ru_maxrss`) after each one. So a row's "peak RSS"
 is the high-water mark of the whole process up to and including that batch: the
@@ -191,6 +196,7 @@ def run_model(noise: str, degree: int, batches: list[int], cache_dir: str, metho
           f"load {load()}", file=sys.stderr, flush=True)
     fns, rows = model_fns(noise), []
     problem = problems()[noise]
+    mc = jax.jit(monte_carlo_fn(problem, sqrt_cov(noise)))
     for n in sorted(batches):
         if n > LIMITS.get((noise, degree), n):
             continue
@@ -198,10 +204,16 @@ def run_model(noise: str, degree: int, batches: list[int], cache_dir: str, metho
         mode = "one" if n == 1 else "vmap" if n <= CHUNK else "chunked"
         t_value = time_per_state(fns["value"][mode], (model, states), n)
         t_grad = time_per_state(fns["grad"][mode], (model, states), n)
+        rss = peak_rss_mib()
+        # The Monte Carlo here too, alternating with value+grad: the ratio of one run.
+        t_mc = time_per_state(mc, (states,), n)
+        again = time_per_state(fns["grad"][mode], (model, states), n), time_per_state(mc, (states,), n)
+        ratio = (t_grad.median + again[0].median) / (t_mc.median + again[1].median)
         rows.append({"n": n, "value": dataclasses.astuple(t_value), "grad": dataclasses.astuple(t_grad),
-                     "rss": peak_rss_mib(), "runtime": runtime, "load": load()})
-        print(f"  {noise} d={degree} batch={n}: value {fmt(t_value)} us, value+grad {fmt(t_grad)} us, "
-              f"peak RSS {rows[-1]['rss']:.0f} MiB, load {load()}", file=sys.stderr, flush=True)
+                     "mc": dataclasses.astuple(t_mc), "ratio": ratio, "rss": rss, "runtime": runtime, "load": load()})
+        print(f"  {noise} d={degree} batch={n}: value {fmt(t_value)} us, value+grad {fmt(t_grad)} us "
+              f"(again {fmt(again[0])}), MC {fmt(t_mc)} us (again {fmt(again[1])}), ratio {ratio:.2f}, "
+              f"peak RSS {rss:.0f} MiB, load {load()}", file=sys.stderr, flush=True)
     return rows
 
 
@@ -262,8 +274,9 @@ def main(argv=None) -> None:
             done = {r["n"]: r for r in child(["model", noise, str(d), cache_dir, *common])}
             rows += [(noise, d, n, done.get(n), mc[n]) for n in sorted(batches)]
     print(f"load average at end: {load()}\n")
-    print("µs per state, median (min–max) over the repeats; ratio = value+grad / MC (medians); peak RSS of the")
-    print("process up to that batch (model: one process per noise and d; MC: one per noise), MiB:\n")
+    print("µs per state, median (min–max) over the repeats; MC timed in the model's process, ratio = value+grad")
+    print("/ MC (medians, two alternations); peak RSS of the process up to that batch (model: one process per")
+    print("noise and d, before its MC; MC: one per noise), MiB:\n")
     print("| noise | d | batch | value (µs/state) | value+grad (µs/state) | MC, 10k samples (µs/state) | "
           "value+grad / MC | peak RSS model (MiB) | peak RSS MC (MiB) | load (model) |")
     print("|---|---|---|---|---|---|---|---|---|---|")
@@ -273,8 +286,8 @@ def main(argv=None) -> None:
             print(f"| {noise} | {d} | {n} | not run (LIMITS) | not run | {fmt(t_mc)} | | | {m['rss']:.0f} | |")
             continue
         value, grad = Timing(*r["value"]), Timing(*r["grad"])
-        print(f"| {noise} | {d} | {n} | {fmt(value)} | {fmt(grad)} | {fmt(t_mc)} | "
-              f"{grad.median / t_mc.median:.2f} | {r['rss']:.0f} | {m['rss']:.0f} | {r['load'].split(',')[0]} |")
+        print(f"| {noise} | {d} | {n} | {fmt(value)} | {fmt(grad)} | {fmt(Timing(*r['mc']))} | "
+              f"{r['ratio']:.2f} | {r['rss']:.0f} | {m['rss']:.0f} | {r['load'].split(',')[0]} |")
     runtimes = sorted({round(r["runtime"]) for *_, r, _ in rows if r is not None})
     print(f"\nruntime alone (Python, JAX, the library imported, nothing built): {runtimes[0]}–{runtimes[-1]} MiB")
 
