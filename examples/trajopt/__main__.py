@@ -21,6 +21,7 @@ def main(argv=None) -> None:
     parser.add_argument("--method", choices=("fitted", "paper"), help="momrisk's TiledModel certificates (default fitted)")
     parser.add_argument("--delta", type=float, help="total risk budget Delta (default 0.05; per step 0.4 Delta)")
     parser.add_argument("--model", choices=("local", "tiled"), help="momrisk's models: LocalModel (default) or TiledModel")
+    parser.add_argument("--grid", type=int, help="the LocalModels' grid of intervals of [-1, 1] (default 64)")
     parser.add_argument("--trust", type=float, help="momrisk's initial trust radius in standard deviations (default 1)")
     parser.add_argument("--no-trust", action="store_true", help="momrisk with plain SLSQP (and its retries), no trust region")
     parser.add_argument("--no-local-support", action="store_true", help="momrisk's TiledModels without local support")
@@ -36,6 +37,7 @@ def main(argv=None) -> None:
         "momrisk_start": args.momrisk_start,
         "model": args.model,
         "trust": args.trust,
+        "grid": args.grid,
     }
     config = dataclasses.replace(config, **{k: v for k, v in overrides.items() if v is not None})
     if args.no_trust:

@@ -36,6 +36,8 @@ class Config:
     - `method`: the momrisk `TiledModel`s' certificates, `"fitted"` (default) or `"paper"`.
     - `local_support`: the momrisk `TiledModel`s' local support (default on).
     - `model`: momrisk's models, `"local"` (`LocalModel`, default) or `"tiled"` (`TiledModel`).
+    - `grid`: the `LocalModel`s' grid of intervals (`None`: the library's default, 64).
+        Coarser solves fewer certificates and rounds `K(s)` out by a wider step.
     - `momrisk_start`: momrisk's SLSQP start, `"cantelli"` (default: Cantelli's plan,
         a feasible point) or `"warm"` (the risk-unaware warm start, as the baselines).
     - `trust`: momrisk's initial trust radius in standard deviations (default 1;
@@ -54,6 +56,7 @@ class Config:
     method: str = "fitted"
     local_support: bool = True
     model: str = "local"
+    grid: int | None = None
     momrisk_start: str = "cantelli"
     trust: float | None = 1.0
     delta: float = 0.05
@@ -78,6 +81,7 @@ def _method(name: str, scenario: Scenario, config: Config) -> RiskMethod:
             local_support=config.local_support,
             method=config.method,
             model=config.model,
+            grid=config.grid,
         )
     if name == "cantelli":
         return cantelli_method(scenario)

@@ -172,6 +172,7 @@ def momrisk_models(
     width=None,
     method: str = "fitted",
     model: str = "tiled",
+    grid: int | None = None,
 ) -> tuple[mr.TiledModel | mr.LocalModel, ...]:
     """One model per obstacle for the steps of `window`, over the whole map.
 
@@ -187,8 +188,10 @@ def momrisk_models(
       box cannot reach the obstacle. `local_support`, `width`, `method`: passed on.
     - `model="local"`: a `LocalModel`, which scales the obstacle polynomial over each
       step's own box $s_t + L_t[-k, k]^2$: tighter still, and blind to the larger
-      noise of later steps (`method` passed on).
+      noise of later steps (`method` passed on, and `grid` where given).
     """
+    if grid is not None and model != "local":
+        raise ValueError("momrisk_models: grid is a LocalModel's; pass it with model='local'")
     a, b = window
     lmax = sqrt_cov_bound(scenario.sqrt_covs()[a:b])
     noise = mr.truncated_normal(0.0, 1.0, -scenario.sigmas, scenario.sigmas)
@@ -199,7 +202,8 @@ def momrisk_models(
         problem = o.problem(noise, low, high)
         kwargs = {"sqrt_cov_bound": lmax, "gaussian_tail": True, "method": method}
         if model == "local":
-            models.append(mr.LocalModel(problem, scenario.degree, **kwargs))
+            grids = {} if grid is None else {"grid": grid}
+            models.append(mr.LocalModel(problem, scenario.degree, **kwargs, **grids))
         else:
             models.append(mr.TiledModel(problem, scenario.degree, width=width, local_support=local_support, **kwargs))
     return tuple(models)
@@ -213,6 +217,7 @@ def momrisk_method(
     width=None,
     method: str = "fitted",
     model: str = "tiled",
+    grid: int | None = None,
 ) -> RiskMethod:
     """The certified chance constraint: `model.bounds(s - c(t), sqrt_cov=L_t)` per obstacle and window.
 
@@ -223,7 +228,7 @@ def momrisk_method(
     if model not in ("tiled", "local"):
         raise ValueError(f"momrisk_method: model must be 'tiled' or 'local', got {model!r}")
     spans = windows(scenario.steps, n_windows)
-    kwargs = {"local_support": local_support, "width": width, "method": method, "model": model}
+    kwargs = {"local_support": local_support, "width": width, "method": method, "model": model, "grid": grid}
     models = [momrisk_models(scenario, span, **kwargs) for span in spans]
     pair = lambda m: lambda p, L: (lambda b: (b.lower, b.upper))(m.bounds(p, L))
     return RiskMethod("momrisk", spans, tuple(tuple(pair(m) for m in ms) for ms in models), None, True)
