@@ -6,7 +6,6 @@ by scipy, the polynomials evaluated from their coefficients. None of the example
 or the library's samplers or evaluators is involved.
 """
 
-import dataclasses
 import json
 
 import jax
@@ -21,18 +20,13 @@ from examples.trajopt.scenario import STATE, make_scenario
 MC_SAMPLES = 40_000
 
 
-# The quick instance with LocalModel grids of 32 intervals, not the default 64: into the
-# tests' fresh cache the default's certificates were the largest part of the suite (the three
-# models, 2026-12-22, 2 cores, another build beside it: 5,305 certificates in 911 s at 64,
-# 2,021 in 366 s at 32; this fixture 1,002 s before, 485 s after). The same code, a coarser
-# grid: K(s) is rounded out to wider steps, the bounds are looser and as certified.
-GRID = 32
-
-
+# The quick instance as `--quick` runs it (its LocalModels on grids of 32 intervals: into
+# the tests' fresh cache the default 64's certificates were the largest part of the suite,
+# this fixture 1,002 s, against 485 s at 32; 2026-12-22, 2 cores).
 @pytest.fixture(scope="module")
 def quick(tmp_path_factory):
     out = tmp_path_factory.mktemp("trajopt")
-    return run(dataclasses.replace(Config.quick(), grid=GRID), out, verbose=False), out
+    return run(Config.quick(), out, verbose=False), out
 
 
 def _scipy_law(dist):

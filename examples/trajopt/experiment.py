@@ -70,7 +70,10 @@ class Config:
 
     @classmethod
     def quick(cls) -> "Config":
-        return cls(steps=20, degree=20)
+        # Grids of 32 intervals: the same plan as 64 (cost 12.348 against 12.347, MC risk
+        # 9.0e-3 against 9.2e-3, 2026-12-22) from 2,021 certificates instead of 5,305, so a
+        # first run into an empty cache takes 6 minutes of models instead of 15.
+        return cls(steps=20, degree=20, grid=32)
 
 
 def _method(name: str, scenario: Scenario, config: Config) -> RiskMethod:
