@@ -2,6 +2,7 @@
 
 import os
 import tempfile
+import uuid
 
 import jax
 
@@ -15,12 +16,10 @@ jax.config.update("jax_numpy_dtype_promotion", "strict")
 # solved during one session are shared by all tests of that session, and by all of
 # its pytest-xdist workers (one directory per run id; entries are written atomically,
 # so two workers solving the same key at once both write a valid file).
-_RUN = os.environ.get("PYTEST_XDIST_TESTRUNUID")
-if _RUN:
-    _CACHE = os.path.join(tempfile.gettempdir(), f"momrisk-test-cache-{_RUN}")
-    os.makedirs(_CACHE, exist_ok=True)
-else:
-    _CACHE = tempfile.mkdtemp(prefix="momrisk-test-cache-")
+# The path only: the cache makes the directory at its first write, so a process that
+# solves nothing (pytest-xdist's controller) leaves nothing behind.
+_RUN = os.environ.get("PYTEST_XDIST_TESTRUNUID") or f"{os.getpid()}-{uuid.uuid4().hex[:12]}"
+_CACHE = os.path.join(tempfile.gettempdir(), f"momrisk-test-cache-{_RUN}")
 os.environ["MOMRISK_CACHE_DIR"] = _CACHE
 
 
