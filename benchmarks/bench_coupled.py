@@ -133,7 +133,7 @@ def main(argv=None) -> None:
     rows, checks = [], []
     for d in degrees:
         t = time.perf_counter()
-        atlases = mr.certify(scaling, d, cache=cache)
+        atlases = mr.certify(scaling, d, cache=cache, method="paper")
         t_cert = time.perf_counter() - t
         SERIES_SECONDS.clear()
         tracemalloc.start()

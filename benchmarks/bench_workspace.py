@@ -6,7 +6,7 @@ The disk obstacle of `bench_tightness.py` (x1^2 + x2^2 <= r^2, r ~ U(0.25, 0.35)
 with uniform, truncated-normal or Gaussian-belief position noise, in a 2 m x 2 m
 and in a 10 m x 10 m workspace. For states on two rays moving away from the
 obstacle (along x1, and at 30 degrees, which crosses the tiles off their grid),
-each model's upper bound (RiskModel; TiledModel with the paper's certificate per
+each model's upper bound (RiskModel with the paper's certificate; TiledModel with the paper's certificate per
 tile, 2 m only; TiledModel with its default fitted certificates; LocalModel, z scaled
 over each state's own range, fitted grid certificates; TiledModel(method="local"),
 tiles an eighth of the state's box wide whose certificates are composed from
@@ -47,7 +47,7 @@ from bench_tightness import BANDS, SIGMA, arguments, disk_problem, sharp_at, tru
 WORKSPACES = {"2 m": 1.0, "10 m": 5.0}
 # The models compared; the paper's tiles in the 2 m workspace only (they too are the same in both).
 KINDS = (
-    ("RiskModel", mr.RiskModel),
+    ("RiskModel", lambda *a, **k: mr.RiskModel(*a, method="paper", **k)),
     ("TiledModel (paper)", lambda *a, **k: mr.TiledModel(*a, method="paper", **k)),
     ("TiledModel", mr.TiledModel),
     ("LocalModel", mr.LocalModel),

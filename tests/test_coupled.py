@@ -31,7 +31,7 @@ def problem():
 @pytest.fixture(scope="module")
 def plans(problem):
     scaling = mr.scale(problem)
-    built = mr.plan(scaling, mr.certify(scaling, D), D, local_support=False)
+    built = mr.plan(scaling, mr.certify(scaling, D, method="paper"), D, local_support=False)
     (j,) = scaling.active
     s, atlas = scaling.scalings[j], built.atlases[j]
     rows = np.concatenate([atlas.outside, atlas.inside])
@@ -142,13 +142,13 @@ def test_two_coupled_shifts_with_skewed_noise_agree_with_the_tensor_rule():
 def test_orders_fix_the_structure_and_models_stack(problem, models):
     model, _ = models
     lower = dataclasses.replace(problem.constraints[0], lower=0.86)
-    other = mr.RiskModel(dataclasses.replace(problem, constraints=(lower,)), D, orders=model.orders, cells=model.cells, local_support=False)
+    other = mr.RiskModel(dataclasses.replace(problem, constraints=(lower,)), D, orders=model.orders, cells=model.cells, local_support=False, method="paper")
     assert other.orders == model.orders and other.cells == model.cells
     both = mr.stack_models([model, other])
     s = jnp.asarray(STATES[1])
     uppers = jax.vmap(lambda m: m.upper(s))(both)
     np.testing.assert_allclose(uppers, [model.upper(s), other.upper(s)], rtol=0, atol=1e-14)
     # Fewer orders cut more: the larger tail is bounded and added all the same.
-    short = mr.RiskModel(problem, D, orders=tuple(max(1, o - 6) for o in model.orders), cells=False, local_support=False)
+    short = mr.RiskModel(problem, D, orders=tuple(max(1, o - 6) for o in model.orders), cells=False, local_support=False, method="paper")
     assert float(short.expectation.truncation) > float(model.expectation.truncation)
     assert float(short.upper(s)) >= float(model.upper(s)) - float(short.expectation.truncation) - 1e-13

@@ -184,7 +184,7 @@ def test_the_workspace_size_does_not_change_the_bounds(uniform, fns):
     for s in STATES[1:6]:
         np.testing.assert_allclose(pair(fns[0](large, s)), pair(fns[0](small, s)), rtol=0, atol=1e-13)
     s = jnp.asarray([0.42, 0.0])
-    plain = [float(mr.RiskModel(within(uniform, h), D).upper(s)) for h in (1.0, 3.0)]
+    plain = [float(mr.RiskModel(within(uniform, h), D, method="paper").upper(s)) for h in (1.0, 3.0)]
     assert float(fns[0](small, s).upper) < plain[0] < plain[1]
 
 
@@ -208,7 +208,7 @@ def test_fitted_is_never_looser_than_paper_and_tighter_at_low_risk(uniform, loca
     s = np.array([0.435, 0.0])
     t = truth("uniform", s)
     assert 1e-6 < t < 1e-2
-    plain = float(mr.RiskModel(within(uniform, 1.0), D).upper(jnp.asarray(s)))
+    plain = float(mr.RiskModel(within(uniform, 1.0), D, method="paper").upper(jnp.asarray(s)))
     assert t <= float(fns[0](local, s).upper) <= plain / 2
 
 

@@ -83,7 +83,7 @@ def test_the_workspace_size_does_not_change_the_bounds(uniform, tiled, tiled_lar
         np.testing.assert_allclose(pair(f(tiled_large, s)), pair(f(tiled, s)), rtol=0, atol=cut + 1e-13)
     # ... where one scaling for the whole workspace loosens as the workspace grows.
     s = jnp.asarray([0.42, 0.0])
-    plain = [float(mr.RiskModel(within(uniform, h), D).upper(s)) for h in (1.0, 2.0)]
+    plain = [float(mr.RiskModel(within(uniform, h), D, method="paper").upper(s)) for h in (1.0, 2.0)]
     assert float(f(tiled, s).upper) < plain[0] < plain[1]
 
 
