@@ -261,8 +261,9 @@ def _parser() -> argparse.ArgumentParser:
     bounds.add_argument(
         "--method",
         choices=("atlas", "paper", "sharp"),
-        default="paper",
-        help="certificates: the paper's (default), an atlas, or sharp (an LP for this problem's own moments)",
+        default="atlas",
+        help="certificates: an atlas (default: the paper's certificate and ones fitted to the laws z takes, "
+        "never looser), the paper's alone, or sharp (an LP for this problem's own moments)",
     )
     bounds.set_defaults(run=_run_bounds)
 

@@ -68,7 +68,7 @@ def certify(
     scaling: ProblemScaling,
     degree: int,
     *,
-    method: str = "paper",
+    method: str = "atlas",
     references: np.ndarray | None = None,
     cache: CertificateCache | None | bool = None,
     solve: bool | Solver = True,
@@ -79,11 +79,13 @@ def certify(
 
     - `scaling`: the result of `scale`.
     - `degree`: the certificates' degree $d$.
-    - `method`: `"paper"` (default): the paper's certificate alone; `"atlas"`: the
-      paper's certificate and one per reference law of $z$, the bound the least of
-      them (`Atlas`): far tighter at low risk, but slower to fit and online a few
-      times the paper's cost (see `plan` for how the members are evaluated).
-      Several constraints use the paper's.
+    - `method`: `"atlas"` (default): the paper's certificate and one per reference
+      law of $z$, the bound the least of them (`Atlas`): at risks of 1e-2 ... 1e-6
+      10-100x tighter than the paper's alone, never looser, but slower to fit (a
+      first use fits tens of certificates, then they are cached) and online a few
+      times the paper's cost (see `plan` for how the members are evaluated);
+      `"paper"`: the paper's certificate alone (cheapest, and the paper's
+      bounds). Several constraints use the paper's.
     - `references`: the atlas's reference moments, `(M, d + 1)`; by default the
       laws that matter for this model (`model_references`).
     - `cache`, `solve`: as for `get_certificate`.
@@ -620,7 +622,7 @@ class RiskModel(_Bounded):
         orders: Sequence[int] | None = None,
         cells: Sequence[int] | bool | None = None,
         local_support: bool = True,
-        method: str = "paper",
+        method: str | None = None,
         selection: int = 4,
     ):
         r"""**Arguments:**
@@ -637,7 +639,7 @@ class RiskModel(_Bounded):
           `orders=like.orders, cells=like.cells` of another model gives this one the
           same structure.
         - `local_support`: see `plan` (default on).
-        - `method`: `"paper"` (default) or `"atlas"`, see `certify`.
+        - `method`: `"atlas"` (`None`, the default) or `"paper"`, see `certify`.
         - `selection`: with an atlas whose expansion is on cells, how many members
           (besides the paper's) each cell keeps: those with the least bounds over
           the cell (see `plan`). Without cells every member is evaluated. Every
@@ -646,7 +648,7 @@ class RiskModel(_Bounded):
         check_x64()
         if isinstance(problem, ModelPlan):
             if (degree is not None or sqrt_cov_bound is not None or gaussian_tail or orders is not None
-                    or cells is not None or not local_support or method != "paper" or selection != 4):
+                    or cells is not None or not local_support or method is not None or selection != 4):
                 raise MomriskError(
                     "RiskModel(plan): the plan fixes degree, sqrt_cov_bound, gaussian_tail, orders, cells, "
                     "local_support, method and selection"
@@ -661,7 +663,7 @@ class RiskModel(_Bounded):
             # Checked here too: a problem whose constraints are all trivial asks for no certificate.
             degree = check_degree(degree)
             s = scale(problem, sqrt_cov_bound=sqrt_cov_bound, gaussian_tail=gaussian_tail)
-            atlases = certify(s, degree, method=method, cache=cache, solve=solve)
+            atlases = certify(s, degree, method="atlas" if method is None else method, cache=cache, solve=solve)
             p = plan(s, atlases, degree, orders=orders, cells=cells, local_support=local_support, selection=selection)
         sc = p.scaling
         f64 = lambda x: jnp.asarray(x, dtype=jnp.float64)

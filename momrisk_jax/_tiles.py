@@ -259,7 +259,7 @@ class TiledModel(_Bounded):
             if source is not None:
                 atlases = _grid_atlases(source, sc, d)
             else:
-                atlases = certify(sc, d, cache=cache, solve=solve)
+                atlases = certify(sc, d, method="paper", cache=cache, solve=solve)
             if method == "fitted" and len(sc.active) == 1:
                 reference = _tile_reference(sc, d, atlases[sc.active[0]].paper.inside)
                 atlases = certify(sc, d, method="atlas", references=reference[None], cache=cache, solve=solve)
