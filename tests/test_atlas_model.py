@@ -110,7 +110,7 @@ def test_a_problem_without_state_gets_its_sharp_certificate():
     # x ~ Beta(2, 5) on [0, 1], K = [0.6, 0.7]: the truth is a Beta CDF difference.
     problem = mr.Problem(variables={"x": mr.beta(2.0, 5.0)}, constraints=(mr.Constraint(mr.parse_polynomial("x"), 0.6, 0.7),))
     truth = scipy.stats.beta(2.0, 5.0).cdf(0.7) - scipy.stats.beta(2.0, 5.0).cdf(0.6)
-    atlas, paper = mr.RiskModel(problem, 12, method="atlas"), mr.RiskModel(problem, 12)
+    atlas, paper = mr.RiskModel(problem, 12, method="atlas"), mr.RiskModel(problem, 12, method="paper")
     assert atlas.members == 2  # the paper's and the sharp one for this law
     lower, upper = float(atlas.lower()), float(atlas.upper())
     assert lower - 1e-12 <= truth <= upper + 1e-12
