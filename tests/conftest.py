@@ -25,8 +25,9 @@ os.environ["MOMRISK_CACHE_DIR"] = _CACHE
 
 # Under pytest-xdist each file runs on one worker (`--dist loadfile`), in the order
 # collected (`--no-loadscope-reorder`): the longest files go first, so that none of them
-# starts near the end while the other worker idles (2026-12-22, one process: the
-# trajectory example's fixture 1,000 s of 2,600, the notebooks 310, the benchmarks' smoke run 140).
+# starts near the end while the other worker idles (2026-12-22: the trajectory example's
+# fixture 485 s of a suite of 1,100 s on 2 workers; the notebooks about 300, the benchmarks'
+# smoke run about 140, the README's blocks about 150 now that they fit atlases).
 _LONGEST_FIRST = ("test_trajopt.py", "test_notebooks.py", "test_benchmarks.py", "test_readme.py", "test_local.py")
 
 
