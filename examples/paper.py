@@ -26,20 +26,28 @@ import momrisk_jax as mr  # noqa: E402
 PROBLEMS = Path(__file__).parent / "problems"
 
 
-def main() -> None:
-    print(f"{'problem':<13} {'d':>3}  {'the paper':>18}  {'defaults':>18}  {'Monte Carlo (1e7)':>19}  time")
+def rows(n_samples: int = 10_000_000, seed: int = 0) -> list[dict]:
+    """For each problem: its degree, both models' bounds, a Monte Carlo estimate and its error, the models' time."""
+    out = []
     for name in ("illustrative", "example1", "example2"):
         problem = mr.load_problem(PROBLEMS / f"{name}.toml")
         t = time.perf_counter()
         paper = mr.RiskModel(problem, method="paper")
-        auto = mr.RiskModel(dataclasses.replace(problem, scaling="auto"))
-        lo, hi = paper.lower(), paper.upper()
-        alo, ahi = auto.lower(), auto.upper()
+        defaults = mr.RiskModel(dataclasses.replace(problem, scaling="auto"))
+        bounds = {k: (float(m.lower()), float(m.upper())) for k, m in (("paper", paper), ("defaults", defaults))}
         elapsed = time.perf_counter() - t
-        est, se = mr.monte_carlo(problem, n_samples=10_000_000, seed=0)
+        est, se = mr.monte_carlo(problem, n_samples=n_samples, seed=seed)
+        out.append({"problem": name, "degree": problem.degree, **bounds, "mc": est, "mc_se": se, "seconds": elapsed})
+    return out
+
+
+def main() -> None:
+    print(f"{'problem':<13} {'d':>3}  {'the paper':>18}  {'defaults':>18}  {'Monte Carlo (1e7)':>19}  time")
+    for r in rows():
+        (lo, hi), (alo, ahi) = r["paper"], r["defaults"]
         print(
-            f"{name:<13} {problem.degree:>3}  [{float(lo):.4f}, {float(hi):.4f}]  "
-            f"[{float(alo):.4f}, {float(ahi):.4f}]  {est:.5f} ± {se:.5f}  {elapsed:.1f} s"
+            f"{r['problem']:<13} {r['degree']:>3}  [{lo:.4f}, {hi:.4f}]  [{alo:.4f}, {ahi:.4f}]  "
+            f"{r['mc']:.5f} ± {r['mc_se']:.5f}  {r['seconds']:.1f} s"
         )
 
 

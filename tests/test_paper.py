@@ -84,3 +84,23 @@ def test_example2_degree_48():
     assert abs(est - 0.51919) < 5 * se + 5e-5
     assert lower <= est + 5 * se and est - 5 * se <= upper
     assert lower >= 0.25 - 0.01 and upper <= 0.77 + 0.01
+
+
+def test_the_quick_start_demo_brackets_the_truth():
+    # `python -m examples.paper`, the quick start's first job, with a smaller Monte Carlo.
+    from examples.paper import rows
+
+    truths = {"illustrative": true_risk_illustrative(), "example1": true_risk_example1()}
+    out = rows(n_samples=200_000, seed=1)
+    assert [r["problem"] for r in out] == ["illustrative", "example1", "example2"]
+    for r in out:
+        truth = truths.get(r["problem"])
+        # Example 2 has no closed form: its Monte Carlo, within 5 standard errors, stands in.
+        lo_truth, hi_truth = (truth, truth) if truth is not None else (r["mc"] - 5 * r["mc_se"], r["mc"] + 5 * r["mc_se"])
+        if truth is not None:
+            assert abs(r["mc"] - truth) < 5 * r["mc_se"], r
+        for key in ("paper", "defaults"):
+            lower, upper = r[key]
+            assert lower - 1e-12 <= lo_truth and hi_truth <= upper + 1e-12, (key, r)
+        # The defaults (rigorous scaling, the atlas) are far tighter (2026-12-22: 0.48, 0.20 and 0.34 of the width).
+        assert r["defaults"][1] - r["defaults"][0] < 0.6 * (r["paper"][1] - r["paper"][0]), r
