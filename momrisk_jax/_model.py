@@ -340,6 +340,9 @@ def _member_expectation(moments: MomentPlan, atlas: Atlas, center, halfwidth, or
     - More, without cells (a belief, whose $L$ changes per call; a coupled series):
       the expansion is of the moment vector $m_k = E[T_k(z)]$ and every member is
       $c_j \cdot m$, so all of them cost one small matrix product.
+    - The paper's alone where the moment vector's expansion in several coupled
+      shifts does not fit but the paper's members' does (`MomentPlan.couples_shifts`):
+      the per-state tensor rule instead costs some $10^5$ times more.
 
     A member's value from the moment vector is off by at most $\sum_k |c_{jk}|$ times
     the vector's cut (each $m_k$ is within it), which goes into its row margin with
@@ -353,6 +356,15 @@ def _member_expectation(moments: MomentPlan, atlas: Atlas, center, halfwidth, or
         e = moments.expectation(members, center, halfwidth, orders=orders, cells=cells)
         return e, None, _rounding_margin(sizes, d), len(atlas)
     vector = moments.expectation(np.eye(d + 1), center, halfwidth, orders=orders, cells=cells)
+    if vector.series is None and moments.couples_shifts:
+        # The moment vector's expansion in the coupled shifts did not fit where two
+        # members' does: it has d + 1 rows, which decay more slowly in z (Example 2 at
+        # d = 48: 49 rows of order 31, 1.9e8 coefficients, against 2 of order 29). The
+        # per-state tensor rule it would fall back to costs 420 ms per state there
+        # (and 115 GB under a vmap of 1,000), so the paper's member alone keeps the series.
+        paper = np.array([0, len(atlas)])
+        e = moments.expectation(members[paper], center, halfwidth, orders=orders, cells=cells)
+        return e, None, _rounding_margin(sizes[paper], d), 1
     grid = vector.cells
     if cells is None and orders is None and grid is not None and len(grid) <= 2 and grid[0] < _ATLAS_CELLS:
         # The split that reads the fewest floats of the moment vector leaves cells so

@@ -699,6 +699,11 @@ class MomentPlan(eqx.Module):
         tensor, truncation = _truncated_coefficients(values, degrees, orders)
         return tensor, truncation, Series(tuple(names), tuple(c for c, _ in scalings), tuple(h for _, h in scalings))
 
+    @property
+    def couples_shifts(self) -> bool:
+        """Whether `expectation` may expand in several shifts at once: one moving group in shifted state variables only."""
+        return self._coupled_names(self._groups()) is not None
+
     def _coupled_names(self, groups) -> list[str] | None:
         # One group whose every variable is a shifted state variable (no mixing), in
         # two or more of them: E[p(z)] is then a polynomial in all those shifts together.

@@ -152,3 +152,38 @@ def test_orders_fix_the_structure_and_models_stack(problem, models):
     short = mr.RiskModel(problem, D, orders=tuple(max(1, o - 6) for o in model.orders), cells=False, local_support=False, method="paper")
     assert float(short.expectation.truncation) > float(model.expectation.truncation)
     assert float(short.upper(s)) >= float(model.upper(s)) - float(short.expectation.truncation) - 1e-13
+
+
+def test_the_default_atlas_brackets_monte_carlo_and_is_never_looser(problem, models):
+    # At D = 10 the moment vector's coupled series fits: every cell keeps its own members.
+    paper, _ = models
+    atlas = mr.RiskModel(problem, D, local_support=False)
+    assert atlas.cells is not None and atlas.members > 1
+    n = 200_000
+    for s in STATES[:3]:
+        b, ref = atlas.bounds(jnp.asarray(s)), paper.bounds(jnp.asarray(s))
+        p, se = mr.monte_carlo(problem, n, seed=4, state=s)
+        assert float(b.lower) - 4 * se <= p <= float(b.upper) + 4 * se, (s, b, p, se)
+        assert float(b.upper) <= float(ref.upper) + 1e-12 and float(b.lower) >= float(ref.lower) - 1e-12
+
+
+def test_the_default_keeps_the_coupled_series_where_only_the_papers_members_fit(problem, models, monkeypatch):
+    # Where the moment vector's coupled expansion does not fit but the paper's members'
+    # does (Example 2 at d = 48), the atlas falls back to the paper's member, not to the
+    # per-state tensor rule (~1e5 times slower there).
+    paper, _ = models
+    sizes = []
+    size = _moments.MomentPlan._coupled_size
+    monkeypatch.setattr(
+        _moments.MomentPlan, "_coupled_size", lambda self, *a: sizes.append((a[-1], size(self, *a))) or sizes[-1][1]
+    )
+    mr.RiskModel(problem, D, local_support=False, method="paper")
+    (needed,) = {n for rows, n in sizes if rows == 2}
+    monkeypatch.setattr(_moments, "_COUPLED_FLOATS", needed)
+    model = mr.RiskModel(problem, D, local_support=False)
+    assert any(rows == D + 1 and n > needed for rows, n in sizes)  # the moment vector did not fit
+    assert model.expectation.series is not None and model.members == 1
+    assert (model.orders, model.cells) == (paper.orders, paper.cells)
+    for s in STATES:
+        b, ref = model.bounds(jnp.asarray(s)), paper.bounds(jnp.asarray(s))
+        np.testing.assert_allclose([b.lower, b.upper], [ref.lower, ref.upper], rtol=0, atol=1e-14)
