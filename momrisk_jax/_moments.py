@@ -999,12 +999,15 @@ class Expectation(eqx.Module):
         """$E[p_i(z)]$ for the series `rows` (all by default) from `vectors` (and the `cell`, with cells)."""
         out = self.tensor if cell is None else self.tensor[cell]
         out = out if rows is None else out[rows]
-        # The first contractions are with the fixed tensor (a plain matrix product even
-        # under vmap); the last is a multiply-and-sum, as a product of two batched
-        # operands is slow on CPU.
-        for v in vectors[:0:-1]:
-            out = out @ v
-        return jnp.sum(out * vectors[0], axis=-1) if vectors else out
+        if not vectors:
+            return out
+        # One einsum, not a chain of products with a multiply-and-sum at the end: XLA
+        # then picks the contraction order and batches it as one dot per step, with and
+        # without vmap. The moment vector of a diagonal belief's atlas (41 x 41 x 26,
+        # value and gradient, 10,000 states in chunks of 1,000) took 19.6 against 8.1
+        # µs per state; the bounded kinds' cells 1.4-2.2 against 1.0-1.8.
+        axes = "abcdefghijklmnopqrstuvwxyz"[: len(vectors)]
+        return jnp.einsum(f"...{axes},{','.join(axes)}->...", out, *vectors)
 
     def __call__(
         self,
