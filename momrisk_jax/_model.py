@@ -250,6 +250,8 @@ class ModelPlan:
             cells = self.expectation.cells
             out["cells"] = None if cells is None else list(cells)
             out["truncation"] = float(self.expectation.truncation)
+            # Of each atlas's members, how many a state evaluates per side (per cell with cells).
+            out["members_evaluated"] = self.rows
         return out
 
 

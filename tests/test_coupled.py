@@ -183,6 +183,8 @@ def test_the_default_keeps_the_coupled_series_where_only_the_papers_members_fit(
     model = mr.RiskModel(problem, D, local_support=False)
     assert any(rows == D + 1 and n > needed for rows, n in sizes)  # the moment vector did not fit
     assert model.expectation.series is not None and model.members == 1
+    scaling = mr.scale(problem)
+    assert mr.plan(scaling, mr.certify(scaling, D), D, local_support=False).describe()["members_evaluated"] == 1
     assert (model.orders, model.cells) == (paper.orders, paper.cells)
     for s in STATES:
         b, ref = model.bounds(jnp.asarray(s)), paper.bounds(jnp.asarray(s))
