@@ -154,9 +154,9 @@ def test_jit_vmap_and_grad_of_shifted_moments():
 
 
 @pytest.mark.parametrize("mixing", ["full", "diag"])
-def test_nodal_expectation_of_a_belief(mixing):
+def test_expectation_of_a_belief(mixing):
     # x = s + L xi: a full L makes one mixed part in (xi1, xi2), a diagonal one two
-    # parts, so `Expectation` runs its nodal path with one group or with two.
+    # parts, so `Expectation` runs its nodal path (one group) or its moments (two).
     # Truth: the moments at the groups' own Gauss nodes by numpy's chebvander,
     # contracted with the tensor; and the plain moments of the whole plan.
     d = 24
@@ -170,7 +170,7 @@ def test_nodal_expectation_of_a_belief(mixing):
     rng = np.random.default_rng(5)
     coeffs = rng.normal(size=(2, d + 1)) / (1 + np.arange(d + 1)) ** 2
     e = plan.expectation(coeffs, c, h)
-    assert e.nodal and len(e.groups) == (1 if mixing == "full" else 2)
+    assert e.nodal == (mixing == "full") and len(e.groups) == (1 if mixing == "full" else 2)
 
     def inputs(s, L):
         loadings = {"x1": L[0, :1], "x2": L[1] if mixing == "full" else L[1, 1:]}
