@@ -41,9 +41,10 @@ a grid of shifts: the values of $p(z)$ on a Lobatto grid of the box the variable
 range over, turned into coefficients and averaged over the (independent) noise by
 one matrix per axis (`MomentPlan._coupled_series`). Otherwise (a Gaussian
 belief, whose loadings change with every state) the groups' rules are evaluated
-per state; where that is one group of one part (a correlated belief's one 2-D part),
-$E[p(z)]$ is summed at its nodes by Clenshaw's recurrence and differentiated the
-same way (`_nodal_expectation`); with two groups, their moments are contracted with
+per state; where each group is one part and there is one group (or the orders
+are above `_UNROLL`), $E[p(z)]$ is summed at the nodes of one group by Clenshaw's
+recurrence, with the other group's moments contracted into $C$, and differentiated
+the same way (`_nodal_expectation`); else the groups' moments are contracted with
 $C$ (`Expectation.contract`). The bound on
 everything cut is reported (`Expectation.truncation`) for the caller to add.
 """
@@ -201,20 +202,44 @@ def _clenshaw(x: Float[Array, "*n"], coeffs: Float[Array, "*r e+1"], second_kind
     return (y if second_kind else x) * b[0] - b[1] + expand(coeffs[..., 0])
 
 
-@jax.custom_jvp
-def _nodal_expectation(x: Array, w: Array, tensor: Array) -> Float[Array, " r"]:
-    r"""$E_i = \sum_n w_n q_i(x_n)$, $q_i = \sum_j C_{ij} T_j$: one group's series summed at its nodes.
+def _partner(tensor: Array, moments: Sequence[Array | None], g: int) -> Array:
+    """`tensor` (shape `(r, e_1 + 1, ...)`) contracted with every group's moments but group g's: `(r, e_g + 1)`."""
+    out = jnp.moveaxis(tensor, 1 + g, 1)
+    for mu in [m for h, m in enumerate(moments) if h != g][::-1]:
+        out = out @ mu
+    return out
 
-    Clenshaw's recurrence at every node (`_clenshaw`) and one product with the
-    weights, in place of $e$ reductions over the nodes (the moments: on CPU, XLA
-    runs each as a pass of its own over memory). Its derivative is written out
-    (`_nodal_jvp`): $\partial E_i / \partial x_n = w_n q_i'(x_n)$ with
-    $q' = \sum_{j \ge 1} j C_{ij} U_{j-1}$, one more recurrence; reverse mode then
-    keeps these $r$ numbers per node, where autodiff of the recurrence would keep
-    every $b_j$ (or $T_j$) at every node. $E$ is linear in the tensor and in the
-    weights, so their tangents are $E$ itself at the tangent.
+
+def _series_sum(xs: Sequence[Array], ws: Sequence[Array], tensor: Array) -> Float[Array, " r"]:
+    r"""$E_i = \sum_{jk} C_{ijk} \mu^A_j \mu^B_k$ from each group's scaled values $x_g$ at its nodes and weights.
+
+    With the moments of every group but one ($a$, the one whose moments cost most:
+    nodes times order) contracted into $C$, this is
+    $E_i = \sum_n w^a_n q_i(x^a_n)$ with $q_i = \sum_j P_{ij} T_j$: Clenshaw's
+    recurrence at every node of $a$ (`_clenshaw`) and one product with the weights,
+    in place of $e_a$ reductions over the nodes (the moments: on CPU, XLA runs each
+    as a pass of its own over memory). With one group $P = C$: no moments at all.
     """
-    return _clenshaw(x, tensor) @ w
+    moments = [None] * len(xs)
+    a = max(range(len(xs)), key=lambda g: xs[g].size * (tensor.shape[1 + g] - 1))
+    for g, (x, w) in enumerate(zip(xs, ws)):
+        if g != a:
+            moments[g] = _weighted_moments(x, w, tensor.shape[1 + g] - 1)
+    return _clenshaw(xs[a], _partner(tensor, moments, a)) @ ws[a]
+
+
+@jax.custom_jvp
+def _nodal_expectation(xs: tuple[Array, ...], ws: tuple[Array, ...], tensor: Array) -> Float[Array, " r"]:
+    r"""`_series_sum`, with its derivative in the scaled values written out (`_nodal_jvp`).
+
+    $\partial E_i / \partial x^g_n = w^g_n q_i^{g\prime}(x^g_n)$, with $q^g$ the series
+    in $x^g$ with the other groups' moments contracted in ($P$ of `_series_sum`), and
+    $q' = \sum_{j \ge 1} j P_{ij} U_{j-1}$: one more recurrence per group. Reverse
+    mode then keeps these $r$ numbers per node, where autodiff of the recurrence
+    would keep every $b_j$ (or $T_j$) at every node. $E$ is linear in the tensor and
+    in the weights, so their tangents are $E$ itself at the tangent.
+    """
+    return _series_sum(xs, ws, tensor)
 
 
 def _is_zero(t) -> bool:
@@ -223,22 +248,34 @@ def _is_zero(t) -> bool:
 
 @functools.partial(_nodal_expectation.defjvp, symbolic_zeros=True)
 def _nodal_jvp(primals, tangents):
-    x, w, tensor = primals
-    dx, dw, dtensor = tangents
-    k = tensor.shape[1] - 1
-    value = _nodal_expectation(x, w, tensor)
+    xs, ws, tensor = primals
+    dxs, dws, dtensor = tangents
+    orders = [n - 1 for n in tensor.shape[1:]]
+    if len(xs) == 1:
+        moments = [None]
+        value = _series_sum(xs, ws, tensor)
+    else:
+        # Each group's slope needs the other's moments, so here every group's are
+        # formed, and the value is their contraction (a multiply-and-sum: a product
+        # of two batched operands is slow on CPU).
+        moments = [_weighted_moments(x, w, k) for x, w, k in zip(xs, ws, orders)]
+        value = jnp.sum(_partner(tensor, moments, 0) * moments[0], axis=-1)
     tangent = jnp.zeros_like(value)
-    if not _is_zero(dx) and k > 0:
-        slope = _clenshaw(x, tensor[:, 1:] * np.arange(1.0, k + 1.0), second_kind=True)
+    for g, (x, w, dx, k) in enumerate(zip(xs, ws, dxs, orders)):
+        if _is_zero(dx) or k == 0:
+            continue
+        partner = _partner(tensor, moments, g)
+        slope = _clenshaw(x, partner[:, 1:] * np.arange(1.0, k + 1.0), second_kind=True)
         # A product, not a multiply-and-sum: XLA on CPU then forms `slope` in one
         # loop and keeps it, where it would otherwise fuse the whole recurrence into
         # the reverse pass's sums over the nodes, which run it several times slower.
         tangent = tangent + slope @ (w * dx)
-    # E is linear in the tensor and in the weights (rarely differentiated).
+    # E is linear in the tensor and in each group's weights (rarely differentiated).
     if not _is_zero(dtensor):
-        tangent = tangent + _nodal_expectation(x, w, dtensor)
-    if not _is_zero(dw):
-        tangent = tangent + _nodal_expectation(x, dw, tensor)
+        tangent = tangent + _nodal_expectation(xs, ws, dtensor)
+    for g, dw in enumerate(dws):
+        if not _is_zero(dw):
+            tangent = tangent + _nodal_expectation(xs, ws[:g] + (dw,) + ws[g + 1 :], tensor)
     return value, tangent
 
 
@@ -906,13 +943,10 @@ class Expectation(eqx.Module):
     its cell's. The same holds for one group moving with several shifts (no mixing): `tensor` then
     has one axis per shift (`MomentPlan._coupled_series`).
 
-    Without `series`, when there is one group of one part (`nodal`), the same sum
-    is formed at its nodes instead, without its moments (`_nodal_expectation`);
-    the moments path (`vectors`, `contract`) serves the rest and callers that
-    contract selected rows. With two groups the moments path is as fast for a
-    fixed tensor and 3x faster for one picked per state (a belief's tiles, d = 40:
-    4.4 against 13.7 µs a tile with the gradient), as the nodal sum then needs the
-    other group's moments contracted into a per-state tensor.
+    Without `series`, when every group is one part and there is one group or the
+    orders are high (`nodal`), the same sum is formed at the nodes instead, without
+    the moments of the costliest group (`_nodal_expectation`); the moments path
+    (`vectors`, `contract`) serves the rest and callers that contract selected rows.
 
     `truncation` bounds the error of every cut: the sum of the dropped $|C|$, since
     every $|\mu_j| \le 1$ and every $|T_j| \le 1$ on the ranges. With one group the
@@ -998,16 +1032,29 @@ class Expectation(eqx.Module):
         check_x64()
         shifts = {} if shifts is None else dict(shifts)
         loadings = {} if loadings is None else dict(loadings)
-        (x,), (w,) = self.points(shifts, loadings)
-        out = _nodal_expectation(x, w, self.rows if picked is None else self.rows[picked])
+        xs, ws = self.points(shifts, loadings)
+        if picked is None or len(self.groups) > 1:
+            # With two groups, one row is slower on CPU than all (measured: belief-diag at
+            # d = 20, 2.3 against 1.7 µs per state with its gradient): pick after.
+            out = _nodal_expectation(tuple(xs), tuple(ws), self.rows)
+            out = out if picked is None else out[picked]
+        else:
+            out = _nodal_expectation(tuple(xs), tuple(ws), self.rows[picked])
         return out[0] if self.tensor.ndim == len(self.groups) else out
 
     @property
     def nodal(self) -> bool:
-        """Whether there is one group of one part (a correlated belief's case): then `__call__` is `_nodal_expectation`."""
-        return self.series is None and len(self.groups) == 1 and len(self.groups[0].parts) == 1 and (
-            self.groups[0].fixed is None
-        )
+        """Whether `__call__` is `_nodal_expectation`: every group one part (a belief), and one group or a high order.
+
+        With two groups the moments and `contract` are as fast for a fixed tensor and
+        3x faster for one picked per state (a belief's tiles at d = 40: 4.4 against
+        13.7 µs a tile with the gradient), up to `_UNROLL` orders; above, a group's
+        moments are differentiated through a matrix product and the nodal sum wins
+        (a diagonal belief at d = 200: 136 against 758 µs per state).
+        """
+        return self.series is None and bool(self.groups) and all(
+            len(g.parts) == 1 and g.fixed is None for g in self.groups
+        ) and (len(self.groups) == 1 or max(g.degree for g in self.groups) > _UNROLL)
 
     @property
     def rows(self) -> Array:

@@ -9,6 +9,7 @@ import scipy.special
 from numpy.polynomial import chebyshev as C
 
 import momrisk_jax as mr
+from momrisk_jax import _moments
 from momrisk_jax._moments import _clenshaw, _weighted_moments
 
 EPS = np.finfo(np.float64).eps
@@ -153,10 +154,13 @@ def test_jit_vmap_and_grad_of_shifted_moments():
     assert abs(g - fd) < 1e-6 * max(1.0, abs(g))
 
 
-@pytest.mark.parametrize("mixing", ["full", "diag"])
-def test_expectation_of_a_belief(mixing):
+@pytest.mark.parametrize(("mixing", "unroll"), [("full", None), ("diag", None), ("diag", 16)])
+def test_expectation_of_a_belief(mixing, unroll, monkeypatch):
     # x = s + L xi: a full L makes one mixed part in (xi1, xi2), a diagonal one two
-    # parts, so `Expectation` runs its nodal path (one group) or its moments (two).
+    # parts, so `Expectation` runs its nodal path (one group) or its moments (two);
+    # with two above `_UNROLL` orders (here lowered to 16) the nodal path again.
+    if unroll is not None:
+        monkeypatch.setattr(_moments, "_UNROLL", unroll)
     # Truth: the moments at the groups' own Gauss nodes by numpy's chebvander,
     # contracted with the tensor; and the plain moments of the whole plan.
     d = 24
@@ -170,7 +174,7 @@ def test_expectation_of_a_belief(mixing):
     rng = np.random.default_rng(5)
     coeffs = rng.normal(size=(2, d + 1)) / (1 + np.arange(d + 1)) ** 2
     e = plan.expectation(coeffs, c, h)
-    assert e.nodal == (mixing == "full") and len(e.groups) == (1 if mixing == "full" else 2)
+    assert e.nodal == (mixing == "full" or unroll is not None) and len(e.groups) == (1 if mixing == "full" else 2)
 
     def inputs(s, L):
         loadings = {"x1": L[0, :1], "x2": L[1] if mixing == "full" else L[1, 1:]}
