@@ -354,9 +354,14 @@ def _member_expectation(moments: MomentPlan, atlas: Atlas, center, halfwidth, or
     members = np.concatenate([np.asarray(atlas.outside), np.asarray(atlas.inside)])  # (2M, d + 1)
     sizes = np.abs(members).sum(axis=1)
     keep = 1 + max(0, int(selection))
+
+    def direct(picked: np.ndarray):
+        # The picked members (outside ones, then the same members' inside ones), each a row.
+        e = moments.expectation(members[picked], center, halfwidth, orders=orders, cells=cells)
+        return e, None, _rounding_margin(sizes[picked], d), len(picked) // 2
+
     if len(atlas) <= keep:
-        e = moments.expectation(members, center, halfwidth, orders=orders, cells=cells)
-        return e, None, _rounding_margin(sizes, d), len(atlas)
+        return direct(np.arange(len(members)))
     vector = moments.expectation(np.eye(d + 1), center, halfwidth, orders=orders, cells=cells)
     if vector.series is None and moments.couples_shifts:
         # The moment vector's expansion in the coupled shifts did not fit where two
@@ -364,9 +369,7 @@ def _member_expectation(moments: MomentPlan, atlas: Atlas, center, halfwidth, or
         # d = 48: 49 rows of order 31, 1.9e8 coefficients, against 2 of order 29). The
         # per-state tensor rule it would fall back to costs 420 ms per state there
         # (and 115 GB under a vmap of 1,000), so the paper's member alone keeps the series.
-        paper = np.array([0, len(atlas)])
-        e = moments.expectation(members[paper], center, halfwidth, orders=orders, cells=cells)
-        return e, None, _rounding_margin(sizes[paper], d), 1
+        return direct(np.array([0, len(atlas)]))
     grid = vector.cells
     if cells is None and orders is None and grid is not None and len(grid) <= 2 and grid[0] < _ATLAS_CELLS:
         # The split that reads the fewest floats of the moment vector leaves cells so

@@ -172,11 +172,14 @@ def test_the_default_keeps_the_coupled_series_where_only_the_papers_members_fit(
     # does (Example 2 at d = 48), the atlas falls back to the paper's member, not to the
     # per-state tensor rule (~1e5 times slower there).
     paper, _ = models
-    sizes = []
+    sizes = []  # (rows, coefficients) of every coupled expansion asked for
     size = _moments.MomentPlan._coupled_size
-    monkeypatch.setattr(
-        _moments.MomentPlan, "_coupled_size", lambda self, *a: sizes.append((a[-1], size(self, *a))) or sizes[-1][1]
-    )
+
+    def recorded(self, names, group, order, rows):
+        sizes.append((rows, size(self, names, group, order, rows)))
+        return sizes[-1][1]
+
+    monkeypatch.setattr(_moments.MomentPlan, "_coupled_size", recorded)
     mr.RiskModel(problem, D, local_support=False, method="paper")
     (needed,) = {n for rows, n in sizes if rows == 2}
     monkeypatch.setattr(_moments, "_COUPLED_FLOATS", needed)
