@@ -128,6 +128,10 @@ def model_references(scaling: ProblemScaling, degree: int) -> np.ndarray:
       a factor 2 of the least and greatest standard deviation of $z$ over a grid of
       states, and of $L$'s for a belief), so no member is fitted that no state
       would select.
+    - None where the polynomial couples several shifts and the moment vector's
+      expansion in all of them does not fit (`MomentPlan.coupled_fits`): `plan`
+      would evaluate the paper's member alone there, so the atlas is just that one
+      (Example 2 at d = 48: 3 s to build, not 24 s for members never read).
 
     **Returns:** `(M, d + 1)` moment vectors.
     """
@@ -140,6 +144,9 @@ def model_references(scaling: ProblemScaling, degree: int) -> np.ndarray:
     names = scaling.state_variables
     lo, hi = scaling.workspace
     moving = {v: (lo[i], hi[i]) for i, v in enumerate(names)}
+    full = plan_moments(poly, problem.variables, degree, scaling.box, scaling.mixing, moving)
+    if full.coupled_fits(np.eye(degree + 1), s.center, s.halfwidth) is False:
+        return np.zeros((0, degree + 1))
     # Mean and spread need T_1 and T_2 only: a plan of degree 2.
     spread = plan_moments(poly, problem.variables, 2, scaling.box, scaling.mixing, moving)
     axes = [np.linspace(a, b, _GRID.get(len(names), 2)) for a, b in zip(lo, hi)]
@@ -342,9 +349,10 @@ def _member_expectation(moments: MomentPlan, atlas: Atlas, center, halfwidth, or
     - More, without cells (a belief, whose $L$ changes per call; a coupled series):
       the expansion is of the moment vector $m_k = E[T_k(z)]$ and every member is
       $c_j \cdot m$, so all of them cost one small matrix product.
-    - The paper's alone where the moment vector's expansion in several coupled
-      shifts does not fit but the paper's members' does (`MomentPlan.couples_shifts`):
-      the per-state tensor rule instead costs some $10^5$ times more.
+    - The paper's alone where the expansion in several coupled shifts of the moment
+      vector (or of a small atlas's rows) does not fit but the paper's members' does
+      (`MomentPlan.coupled_fits`): the per-state tensor rule instead costs some $10^5$
+      times more.
 
     A member's value from the moment vector is off by at most $\sum_k |c_{jk}|$ times
     the vector's cut (each $m_k$ is within it), which goes into its row margin with
@@ -360,16 +368,18 @@ def _member_expectation(moments: MomentPlan, atlas: Atlas, center, halfwidth, or
         e = moments.expectation(members[picked], center, halfwidth, orders=orders, cells=cells)
         return e, None, _rounding_margin(sizes[picked], d), len(picked) // 2
 
-    if len(atlas) <= keep:
+    if len(atlas) <= keep and moments.coupled_fits(members, center, halfwidth) is not False:
         return direct(np.arange(len(members)))
-    vector = moments.expectation(np.eye(d + 1), center, halfwidth, orders=orders, cells=cells)
-    if vector.series is None and moments.couples_shifts:
-        # The moment vector's expansion in the coupled shifts did not fit where two
+    if moments.coupled_fits(np.eye(d + 1), center, halfwidth) is False:
+        # The moment vector's expansion in the coupled shifts does not fit where two
         # members' does: it has d + 1 rows, which decay more slowly in z (Example 2 at
         # d = 48: 49 rows of order 31, 1.9e8 coefficients, against 2 of order 29). The
         # per-state tensor rule it would fall back to costs 420 ms per state there
-        # (and 115 GB under a vmap of 1,000), so the paper's member alone keeps the series.
+        # (and 115 GB under a vmap of 1,000), so the paper's member alone keeps the
+        # series (`model_references` fits no other then; given references can, and
+        # a few members' rows may not fit either).
         return direct(np.array([0, len(atlas)]))
+    vector = moments.expectation(np.eye(d + 1), center, halfwidth, orders=orders, cells=cells)
     grid = vector.cells
     if cells is None and orders is None and grid is not None and len(grid) <= 2 and grid[0] < _ATLAS_CELLS:
         # The split that reads the fewest floats of the moment vector leaves cells so

@@ -611,20 +611,7 @@ class MomentPlan(eqx.Module):
         if coeffs.shape[1] != d + 1:
             raise MomriskError(f"coeffs must have {d + 1} columns (degree {d}), got shape {coeffs.shape}")
         center, halfwidth = float(center), float(halfwidth)
-        u, om = (np.zeros(1), np.ones(1)) if self.fixed is None else tuple(map(np.asarray, self.fixed))
-        u = u + float(self.constant)
-        groups = self._groups()
-        scalings = [_center_halfwidth(float(sum(p.low for p in g)), float(sum(p.high for p in g))) for g in groups]
-        scalings = [(float(c), float(h)) for c, h in scalings]
-        # The series with the fixed parts integrated out, at the tensor grid of the
-        # groups' d + 1 Lobatto points: a polynomial of degree <= d in each group's
-        # scaled value, so these values determine its Chebyshev coefficients exactly.
-        nodes = lobatto_compression(d)[0]
-        y = np.zeros(())
-        for c, h in scalings:
-            y = np.add.outer(y, c + h * nodes)
-        z = (y[..., None] + u - center) / halfwidth
-        values = np.moveaxis(np_chebyshev.chebval(z, coeffs.T) @ om, 0, -1)  # (*grid, r)
+        groups, scalings, values = self._grid_values(coeffs, center, halfwidth)
         names = self._series_names(groups)
         several = None if names is not None or coupled is False else self._coupled_names(groups)
         if coupled and several is None:
@@ -661,6 +648,36 @@ class MomentPlan(eqx.Module):
             tensor, extra, shifts = series
             return _celled(tensor, truncation + extra, shifts, cells, orders, squeeze)
         return result if not squeeze else eqx.tree_at(lambda e: e.tensor, result, result.tensor[0])
+
+    def _grid_values(self, coeffs: np.ndarray, center: float, halfwidth: float):
+        # The series with the fixed parts integrated out, at the tensor grid of the
+        # groups' d + 1 Lobatto points: a polynomial of degree <= d in each group's
+        # scaled value, so these values determine its Chebyshev coefficients exactly.
+        u, om = (np.zeros(1), np.ones(1)) if self.fixed is None else tuple(map(np.asarray, self.fixed))
+        u = u + float(self.constant)
+        groups = self._groups()
+        scalings = [_center_halfwidth(float(sum(p.low for p in g)), float(sum(p.high for p in g))) for g in groups]
+        scalings = [(float(c), float(h)) for c, h in scalings]
+        nodes = lobatto_compression(self.degree)[0]
+        y = np.zeros(())
+        for c, h in scalings:
+            y = np.add.outer(y, c + h * nodes)
+        z = (y[..., None] + u - center) / halfwidth
+        values = np.moveaxis(np_chebyshev.chebval(z, coeffs.T) @ om, 0, -1)  # (*grid, r)
+        return groups, scalings, values
+
+    def coupled_fits(self, coeffs, center: float = 0.0, halfwidth: float = 1.0) -> bool | None:
+        """Whether `expectation(coeffs, center, halfwidth)` can expand in the coupled shifts (within `_COUPLED_FLOATS`).
+
+        `None` where the plan does not couple shifts (`couples_shifts`): then it never does.
+        """
+        if not self.couples_shifts:
+            return None
+        coeffs = np.atleast_2d(np.asarray(coeffs, dtype=np.float64))
+        groups, _, values = self._grid_values(coeffs, float(center), float(halfwidth))
+        tensor, _ = _truncated_coefficients(values, [self.degree] * len(groups))
+        size = self._coupled_size(self._coupled_names(groups), groups[0], tensor.shape[1] - 1, coeffs.shape[0])
+        return size <= _COUPLED_FLOATS
 
     def _series_names(self, groups) -> list[str] | None:
         # When every group moves with one shift only (no mixing), its moments up to

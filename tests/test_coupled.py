@@ -16,6 +16,7 @@ import pytest
 
 import momrisk_jax as mr
 from momrisk_jax import _moments
+from momrisk_jax._atlas import default_references
 from momrisk_jax._moments import plan_moments
 
 ROOT = Path(__file__).resolve().parents[1]
@@ -187,7 +188,14 @@ def test_the_default_keeps_the_coupled_series_where_only_the_papers_members_fit(
     assert any(rows == D + 1 and n > needed for rows, n in sizes)  # the moment vector did not fit
     assert model.expectation.series is not None and model.members == 1
     scaling = mr.scale(problem)
-    assert mr.plan(scaling, mr.certify(scaling, D), D, local_support=False).describe()["members_evaluated"] == 1
+    (j,) = scaling.active
+    default = mr.plan(scaling, mr.certify(scaling, D), D, local_support=False).describe()
+    # The default fits no member that no state would read (Example 2 at d = 48: 3 s, not 24 s) ...
+    assert default["constraints"][j]["atlas_size"] == 1 and default["members_evaluated"] == 1
+    # ... and with references given, their members are fitted but the plan still reads the paper's alone.
+    refs = default_references(*scaling.scalings[j].interval, D)[:3]
+    given = mr.plan(scaling, mr.certify(scaling, D, references=refs), D, local_support=False).describe()
+    assert given["constraints"][j]["atlas_size"] > 1 and given["members_evaluated"] == 1
     assert (model.orders, model.cells) == (paper.orders, paper.cells)
     for s in STATES:
         b, ref = model.bounds(jnp.asarray(s)), paper.bounds(jnp.asarray(s))
