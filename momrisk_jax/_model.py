@@ -131,7 +131,7 @@ def model_references(scaling: ProblemScaling, degree: int) -> np.ndarray:
     - None where the polynomial couples several shifts and the moment vector's
       expansion in all of them does not fit (`MomentPlan.coupled_fits`): `plan`
       would evaluate the paper's member alone there, so the atlas is just that one
-      (Example 2 at d = 48: 3 s to build, not 24 s for members never read).
+      (Example 2 at d = 48: 1.2 s to build fresh, not 24 s for members never read).
 
     **Returns:** `(M, d + 1)` moment vectors.
     """

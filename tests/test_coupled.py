@@ -190,7 +190,7 @@ def test_the_default_keeps_the_coupled_series_where_only_the_papers_members_fit(
     scaling = mr.scale(problem)
     (j,) = scaling.active
     default = mr.plan(scaling, mr.certify(scaling, D), D, local_support=False).describe()
-    # The default fits no member that no state would read (Example 2 at d = 48: 3 s, not 24 s) ...
+    # The default fits no member that no state would read (Example 2 at d = 48: 1.2 s, not 24 s) ...
     assert default["constraints"][j]["atlas_size"] == 1 and default["members_evaluated"] == 1
     # ... and with references given, their members are fitted but the plan still reads the paper's alone.
     refs = default_references(*scaling.scalings[j].interval, D)[:3]
