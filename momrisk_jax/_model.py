@@ -144,11 +144,13 @@ def model_references(scaling: ProblemScaling, degree: int) -> np.ndarray:
     names = scaling.state_variables
     lo, hi = scaling.workspace
     moving = {v: (lo[i], hi[i]) for i, v in enumerate(names)}
-    full = plan_moments(poly, problem.variables, degree, scaling.box, scaling.mixing, moving)
-    if full.coupled_fits(np.eye(degree + 1), s.center, s.halfwidth) is False:
-        return np.zeros((0, degree + 1))
     # Mean and spread need T_1 and T_2 only: a plan of degree 2.
     spread = plan_moments(poly, problem.variables, 2, scaling.box, scaling.mixing, moving)
+    # Whether the shifts couple is structure, the same at every degree; only then the size check at d.
+    if spread.couples_shifts:
+        full = plan_moments(poly, problem.variables, degree, scaling.box, scaling.mixing, moving)
+        if full.coupled_fits(np.eye(degree + 1), s.center, s.halfwidth) is False:
+            return np.zeros((0, degree + 1))
     axes = [np.linspace(a, b, _GRID.get(len(names), 2)) for a, b in zip(lo, hi)]
     states = np.stack(np.meshgrid(*axes, indexing="ij"), axis=-1).reshape(-1, len(names))
     loadings = [{}] if scaling.sqrt_cov_bound is None else [bound_loadings(scaling, f) for f in _BELIEF_FRACTIONS]
