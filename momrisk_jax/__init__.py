@@ -4,79 +4,86 @@ The unsafe set is ``{l_j <= P_j(x, q) <= u_j}``; the risk bounds are
 ``1 - c̄·m <= P(unsafe) <= c·m`` with certificates ``c, c̄`` solved offline and
 Chebyshev moments ``m_k = E[T_k(z)]`` computed exactly in JAX.
 
+Build a model with ``risk_model(problem, degree)``; how it covers the state
+(``Global``, ``Tiles``, ``PerState``, ``AutoCover``) and which certificates it uses
+(``Paper``, ``Fitted``) are small objects. The stages underneath are in
+``momrisk_jax.advanced``.
+
 Bounds are float64 only: enable ``jax.config.update("jax_enable_x64", True)``
 before building a model (the library checks and says so; it never flips it).
 """
 
 from importlib.metadata import PackageNotFoundError as _PackageNotFoundError, version as _version
 
-from ._atlas import Atlas as Atlas, default_references as default_references, get_atlas as get_atlas
-from ._cache import (
-    CertificateCache as CertificateCache,
-    CertificateCacheWarning as CertificateCacheWarning,
-    get_certificate as get_certificate,
+from . import advanced as advanced
+from ._build import (
+    AutoCover as AutoCover,
+    Fitted as Fitted,
+    Global as Global,
+    Paper as Paper,
+    PerState as PerState,
+    Tiles as Tiles,
+    risk_model as risk_model,
 )
-from ._certificate import (
-    Certificate as Certificate,
-    load_certificate as load_certificate,
-    save_certificate as save_certificate,
-    verify as verify_certificate,
-)
-from ._verification import exact_minimum as exact_minimum, verify_and_lift as verify_and_lift
-from ._chebyshev import chebvander as chebvander, chebyshev_moments as chebyshev_moments
+from ._cache import CertificateCache as CertificateCache
 from ._distributions import (
-    Distribution as Distribution,
-    gaussian_tail_mass as gaussian_tail_mass,
     beta as beta,
     discrete as discrete,
-    moments as moments,
+    from_moments as from_moments,
     truncated_normal as truncated_normal,
     uniform as uniform,
 )
-from ._enclosure import enclosure as enclosure
-from ._errors import MomriskError as MomriskError, SolverError as SolverError
-from ._validation import MAX_DEGREE as MAX_DEGREE
-from ._moments import (
-    Expectation as Expectation,
-    MomentPlan as MomentPlan,
-    plan_moments as plan_moments,
-    z_moments as z_moments,
-)
-from ._montecarlo import monte_carlo as monte_carlo
-from ._polynomial import (
-    Polynomial as Polynomial,
-    PolynomialFunction as PolynomialFunction,
-    parse_polynomial as parse_polynomial,
-)
-from ._problem import (
-    Constraint as Constraint,
-    Problem as Problem,
-    StateSpec as StateSpec,
-    load_problem as load_problem,
-    parse_problem as parse_problem,
-)
+from ._errors import MomriskError as MomriskError, MomriskWarning as MomriskWarning, SolverError as SolverError
 from ._model import (
     RESULTS as RESULTS,
+    AbstractRiskModel as AbstractRiskModel,
     Bounds as Bounds,
-    ModelPlan as ModelPlan,
-    RiskModel as RiskModel,
-    certify as certify,
-    model_references as model_references,
-    plan as plan,
     stack_models as stack_models,
     union_bounds as union_bounds,
 )
-from ._scaling import ProblemScaling as ProblemScaling, Scaling as Scaling, scale as scale
-from ._support import (
-    LocalSupport as LocalSupport,
-    local_support as local_support,
-    support_weights as support_weights,
-)
-from ._local import LocalModel as LocalModel
-from ._tiles import MAX_TILES as MAX_TILES, TiledModel as TiledModel, tile_width as tile_width
+from ._montecarlo import monte_carlo as monte_carlo
+from ._polynomial import Polynomial as Polynomial, parse_polynomial as parse_polynomial
+from ._problem import Constraint as Constraint, Problem as Problem, StateSpec as StateSpec, load_problem as load_problem
 from ._trajectory import per_step_bounds as per_step_bounds
 
 try:
     __version__ = _version("momrisk-jax")
 except _PackageNotFoundError:  # running from a source tree that was never installed
     __version__ = "0.0.0"
+
+# The names of the release before, each now in `advanced` (or renamed): still reachable
+# here for one release, with a DeprecationWarning, and not listed by `dir()`.
+_MOVED = {
+    "moments": ("momrisk_jax", "from_moments"),
+    **{
+        name: ("momrisk_jax.advanced", name)
+        for name in (
+            "Atlas", "default_references", "get_atlas", "CertificateCacheWarning", "get_certificate",
+            "Certificate", "load_certificate", "save_certificate", "verify_certificate", "chebvander",
+            "chebyshev_moments", "Distribution", "gaussian_tail_mass", "enclosure", "LocalModel", "ModelPlan",
+            "RiskModel", "certify", "model_references", "plan", "Expectation", "MomentPlan", "plan_moments",
+            "z_moments", "PolynomialFunction", "parse_problem", "ProblemScaling", "Scaling", "scale",
+            "LocalSupport", "local_support", "support_weights", "MAX_TILES", "TiledModel", "tile_width",
+            "MAX_DEGREE", "exact_minimum", "verify_and_lift",
+        )
+    },
+}
+
+
+def __getattr__(name: str):
+    if name in _MOVED:
+        import importlib
+        import warnings
+
+        module, new = _MOVED[name]
+        warnings.warn(
+            f"momrisk_jax.{name} is now {module}.{new}; the old name goes in the next release",
+            DeprecationWarning,
+            stacklevel=2,
+        )
+        return getattr(importlib.import_module(module), new)
+    raise AttributeError(f"module 'momrisk_jax' has no attribute {name!r}")
+
+
+def __dir__():
+    return sorted(n for n in globals() if not n.startswith("_") or n.startswith("__"))

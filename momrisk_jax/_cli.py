@@ -164,24 +164,34 @@ def _run_bounds(args) -> str:
         raise MomriskError("degree: not given; set `degree` in the problem file or pass degree=/--degree")
     degree = check_degree(problem.degree if args.degree is None else args.degree)
     scaling = scale(problem)
-    method = "paper" if args.method == "paper" else "atlas"
-    built = plan(scaling, certify(scaling, degree, method=method), degree)
+    certificates = _certificates(args)
+    built = plan(scaling, certify(scaling, degree, method="paper" if certificates == "paper" else "fitted"), degree)
     # The state was checked above, so the bounds are for it: throw=True only guards that.
     bounds = RiskModel(built).bounds(state, throw=True)
     lower, upper = float(bounds.lower), float(bounds.upper)
-    if args.method == "sharp":
+    if certificates == "sharp":
         lower, upper = _sharp(built, state, lower, upper)
     info = built.describe()
-    result = {"problem": args.file, **info, "method": args.method, "lower": lower, "upper": upper}
+    result = {"problem": args.file, **info, "certificates": certificates, "lower": lower, "upper": upper}
     if state is not None:
         result["state_value"] = state.tolist()
     if args.json:
         return _print_json(result)
     return _table(
-        [("problem", args.file), ("degree", str(result["degree"])), ("method", args.method)]
+        [("problem", args.file), ("degree", str(result["degree"])), ("certificates", certificates)]
         + _state_row(problem, state)
         + [("lower", f"{result['lower']:.6f}"), ("upper", f"{result['upper']:.6f}")]
     )
+
+
+def _certificates(args) -> str:
+    """`--certificates`, or the deprecated `--method` (with a warning on stderr)."""
+    if args.method is None:
+        return args.certificates or "fitted"
+    if args.certificates is not None and args.certificates != {"atlas": "fitted"}.get(args.method, args.method):
+        raise MomriskError("--method is the old name of --certificates; give one of them")
+    print("warning: --method is now --certificates (atlas is now fitted)", file=sys.stderr)
+    return {"atlas": "fitted"}.get(args.method, args.method)
 
 
 def _sharp(built, state, lower: float, upper: float) -> tuple[float, float]:
@@ -193,7 +203,7 @@ def _sharp(built, state, lower: float, upper: float) -> tuple[float, float]:
     scaling = built.scaling
     if built.moments is None:
         if scaling.active:
-            raise MomriskError("--method sharp: defined for a problem with one non-trivial constraint; use atlas")
+            raise MomriskError("--certificates sharp: defined for a problem with one non-trivial constraint; use fitted")
         return lower, upper  # the risk is known exactly
     (j,) = scaling.active
     s = scaling.scalings[j]
@@ -259,12 +269,14 @@ def _parser() -> argparse.ArgumentParser:
     bounds.add_argument("--state", metavar="S1,S2,...", help="the state, one number per [state] variable")
     bounds.add_argument("--json", action="store_true", help="print one JSON object")
     bounds.add_argument(
-        "--method",
-        choices=("atlas", "paper", "sharp"),
-        default="atlas",
-        help="certificates: an atlas (default: the paper's certificate and ones fitted to the laws z takes, "
-        "never looser), the paper's alone, or sharp (an LP for this problem's own moments)",
+        "--certificates",
+        choices=("fitted", "paper", "sharp"),
+        default=None,
+        help="fitted (default: the paper's certificate and ones fitted to the laws z takes, never looser), "
+        "the paper's alone, or sharp (an LP for this problem's own moments, the yardstick)",
     )
+    # The flag of the release before ("atlas" was "fitted"'s name), kept for one release.
+    bounds.add_argument("--method", choices=("atlas", "fitted", "paper", "sharp"), default=None, help=argparse.SUPPRESS)
     bounds.set_defaults(run=_run_bounds)
 
     mc = commands.add_parser("mc", help="Monte Carlo estimate of the risk (not certified)")

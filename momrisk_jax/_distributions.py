@@ -355,7 +355,7 @@ def discrete(values, weights=None) -> Discrete:
     return Discrete(uniq, np.bincount(inv, weights=w))
 
 
-def moments(moments, low, high) -> Moments:
+def from_moments(moments, low, high) -> Moments:
     """A distribution on `[low, high]` given by its raw moments `[m_0 = 1, m_1, ..., m_k]`.
 
     The moments must be those of some probability distribution on `[low, high]`:
@@ -422,3 +422,7 @@ def gaussian_tail_mass(k: ArrayLike) -> float:
     if k.ndim != 1 or not np.all(np.isfinite(k)) or np.any(k < 0):
         raise MomriskError("gaussian_tail_mass: k must be finite and >= 0, a scalar or a 1-D array")
     return float(-np.expm1(np.sum(np.log1p(-scipy.special.erfc(k / np.sqrt(2.0))))))
+
+
+# The name of the release before (`momrisk_jax.moments` read as if it computed moments).
+moments = from_moments

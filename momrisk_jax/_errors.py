@@ -32,3 +32,19 @@ def show(value) -> str:
         return v
 
     return repr(plain(value))
+
+
+class MomriskWarning(UserWarning):
+    """A build chose something less than what was asked (a fallback, a coarsened grid, a wider tile).
+
+    The bounds stay valid; they are looser than they would be otherwise. Each one is
+    also recorded in the model's `notes` and shown by its `describe()`.
+    """
+
+
+def degrade(message: str, stacklevel: int = 3) -> str:
+    """Warn that a build chose less than what was asked (`MomriskWarning`); return the note it records."""
+    import warnings
+
+    warnings.warn(message, MomriskWarning, stacklevel=stacklevel)
+    return message

@@ -38,7 +38,7 @@ the trivial ones (upper 1, lower 0): valid too (`_fill`).
 
 **Fitted certificates** (`method="fitted"`, the default). Each grid interval has the
 paper's certificate and, per group of sample states (a grid over the workspace; for a
-belief at each of `_BELIEF_FRACTIONS` of $\bar L$), two fitted ones
+belief at each of `BELIEF_FRACTIONS` of $\bar L$), two fitted ones
 (`get_certificate(reference=...)`): one to the mixture of the laws of $z$ at the
 states whose bounds use it, each law weighted by one over the paper's bound there (so
 states at risk $10^{-5}$ count as much as states at $10^{-1}$), and one to the law at
@@ -58,7 +58,6 @@ from __future__ import annotations
 
 import functools
 import math
-import warnings
 
 import equinox as eqx
 import jax
@@ -67,10 +66,10 @@ import numpy as np
 from jaxtyping import Array, ArrayLike, Float
 
 from ._cache import CertificateCache, Solver, get_certificate
-from ._errors import MomriskError, SolverError
+from ._errors import MomriskError, SolverError, degrade
 from ._model import (
     Bounds,
-    _Bounded,
+    AbstractRiskModel,
     _finish,
     _inputs,
     _rounding_margin,
@@ -83,9 +82,8 @@ from ._chebyshev import lobatto_points
 from ._moments import MomentPlan, _weighted_moments, check_x64, local_scaling, plan_moments
 from ._problem import Problem
 from ._reduce import least
-from ._scaling import _noise_half_widths, scale
+from ._scaling import BELIEF_FRACTIONS, WEIGHT_FLOOR, _noise_half_widths, prepare
 from ._support import BLEND, LocalSupport, _smootherstep
-from ._validation import check_degree
 
 METHODS = ("fitted", "paper")
 # Intervals of the default grid (G + 1 Chebyshev-Lobatto points of [-1, 1]).
@@ -109,9 +107,6 @@ _REACH_SLICE = 1 << 15
 # was still running after 15 minutes in 5+ GB.
 # (The trajectory example's star and dumbbell at d = 30: 115,000 nodes x 11,000 samples.)
 _MAX_NODES = 1 << 32
-_BELIEF_FRACTIONS = (0.25, 0.5, 1.0)
-# Below this the paper's bound at a sample state no longer raises that state's weight.
-_FLOOR = 1e-8
 # The fraction of a grid step over which an end's weight passes to the next grid
 # point (`_pick_up`): smaller is tighter on average, and steeper in between.
 _HANDOVER = 0.25
@@ -327,7 +322,7 @@ def _fill(inside: np.ndarray, outside: np.ndarray, solved: set, g: np.ndarray) -
                 outside[i, k] = outside[sub[i, k]]
 
 
-class LocalModel(_Bounded):
+class LocalModel(AbstractRiskModel):
     r"""Certified bounds with $z$ scaled over each state's own range of $P$ (see the module docs).
 
     The bounds at a state do not depend on the size of the workspace (only on the
@@ -369,6 +364,7 @@ class LocalModel(_Bounded):
         solve: bool | Solver = True,
         sqrt_cov_bound: ArrayLike | None = None,
         gaussian_tail: bool = False,
+        on_failure: str = "raise",
     ):
         r"""**Arguments:**
 
@@ -381,21 +377,15 @@ class LocalModel(_Bounded):
           $K(s)$) and solves more certificates, once, then cached.
         - `method`: `"fitted"` (default) or `"paper"`, see the module docs.
         - `cache`, `solve`, `sqrt_cov_bound`, `gaussian_tail`: as for `RiskModel`.
+        - `on_failure`: a grid interval's certificate that fails to solve raises
+          `SolverError` (`"raise"`, the default, as everywhere), or (`"warn"`) its bounds
+          use the nearest solved interval holding it (upper) or inside it (lower):
+          valid, less tight, warned and recorded in `notes`.
         """
-        check_x64()
-        if not isinstance(problem, Problem):
-            raise MomriskError(f"problem must be a Problem, got {type(problem).__name__}")
-        if problem.state is None:
-            raise MomriskError("LocalModel: the problem has no [state] table; use RiskModel")
-        degree = problem.degree if degree is None else degree
-        if degree is None:
-            raise MomriskError("degree: not given; set `degree` in the problem file or pass degree=")
-        d = check_degree(degree)
-        if method not in METHODS:
-            raise MomriskError(f"method must be one of {', '.join(map(repr, METHODS))}, got {method!r}")
+        d, sc = prepare(problem, degree, who="LocalModel", sqrt_cov_bound=sqrt_cov_bound,
+                        gaussian_tail=gaussian_tail, method=method, methods=METHODS, needs_state=True)
         if isinstance(grid, bool) or not isinstance(grid, (int, np.integer)) or grid < 2:
             raise MomriskError(f"grid must be an integer >= 2 (intervals of [-1, 1]), got {grid!r}")
-        sc = scale(problem, sqrt_cov_bound=sqrt_cov_bound, gaussian_tail=gaussian_tail)
         if len(sc.active) > 1:
             raise MomriskError(
                 f"LocalModel: {len(sc.active)} constraints need certificates here; it takes one. Build one "
@@ -425,7 +415,10 @@ class LocalModel(_Bounded):
         g = lobatto_points(grid)
         self.grid = f64(g)
 
-        groups, pairs = self._samples(sc, laws=method == "fitted")
+        if on_failure not in ("raise", "warn"):
+            raise MomriskError(f"LocalModel: on_failure must be 'raise' or 'warn', got {on_failure!r}")
+        notes = []
+        groups, pairs = self._samples(sc, notes, laws=method == "fitted")
         e0 = np.eye(d + 1)[0]
         # The paper's, then (fitted) per group of sample laws (a fraction of L's bound)
         # one for their mixture, and after all those one for the group's faintest law.
@@ -444,6 +437,8 @@ class LocalModel(_Bounded):
             try:
                 return get_certificate(g[ik[0]], g[ik[1]], d, cache=cache, solve=solve, reference=reference)
             except SolverError as e:
+                if on_failure == "raise":
+                    raise
                 failed.append((ik, reference is not None, e))
                 return None
 
@@ -457,7 +452,7 @@ class LocalModel(_Bounded):
             # The paper's bounds at the samples weigh their laws (relative fit).
             paper_at = lambda laws: np.einsum("skd,skd->sk", inside[ui, uj, 0], laws)
             upper = np.asarray(_least_family(uw, np.minimum(paper_at(m[:, None, :]), paper_at(squeezed))))
-            weight = 1.0 / np.maximum(upper, _FLOOR)
+            weight = 1.0 / np.maximum(upper, WEIGHT_FLOOR)
             mixture, faintest = {}, {}
             # Each interval is fitted to the laws it is applied to: squeezed (upper), as they are (lower).
             for rows, cols, ws, laws in ((ui, uj, uw, squeezed), (li, lj, lw, np.repeat(m[:, None], 4, axis=1))):
@@ -483,14 +478,14 @@ class LocalModel(_Bounded):
         if failed:
             fits = sum(fit for _, fit, _ in failed)
             where = ", ".join(f"[{g[i]:.6g}, {g[k]:.6g}]" for (i, k), _, _ in failed[:3])
-            warnings.warn(
+            notes.append(degrade(
                 f"LocalModel: {len(failed) - fits} of {len(solved)} grid intervals' certificates and {fits} fitted "
                 f"members failed to solve at degree {d} (e.g. {where}: {failed[0][2]}); those bounds use the "
                 "nearest solved intervals instead (still valid, less tight). A lower degree or a coarser grid "
-                "avoids the narrowest intervals",
-                stacklevel=2,
-            )
+                "avoids the narrowest intervals"
+            ))
         margin = lambda c: _rounding_margin(float(np.abs(c).sum()), d)
+        self.notes = tuple(notes)
         self.inside, self.outside = f64(inside), f64(outside)
         self.margin_inside = f64(np.apply_along_axis(margin, -1, inside))
         self.margin_outside = f64(np.apply_along_axis(margin, -1, outside))
@@ -505,7 +500,7 @@ class LocalModel(_Bounded):
         """$[l, u]$ of the one constraint, in $P$'s own units."""
         return self.intervals[0]
 
-    def _samples(self, sc, laws: bool = True):
+    def _samples(self, sc, notes: list, laws: bool = True):
         """The laws of z at the sample states (identity and, per upper grid interval, squeezed) and the grid intervals their bounds use, in numpy.
 
         Without `laws` (the paper's certificates only: nothing to fit) the grid
@@ -517,7 +512,7 @@ class LocalModel(_Bounded):
         lo, hi = sc.workspace
         half = _noise_half_widths(sc)
         step = _SPACING * np.where(half > 0, half, 0.5 * (hi - lo))
-        fractions = (None,) if sc.sqrt_cov_bound is None else _BELIEF_FRACTIONS
+        fractions = (None,) if sc.sqrt_cov_bound is None else BELIEF_FRACTIONS
         nodes = _nodes_per_state(self.moments)
         while True:
             axes = [_sample_axis(l, h, w) for l, h, w in zip(lo, hi, step)]
@@ -534,6 +529,14 @@ class LocalModel(_Bounded):
                 if work <= _MAX_NODES or max(map(len, axes)) <= 2:
                     break
             step = 2.0 * step
+        base = _SPACING * np.where(half > 0, half, 0.5 * (hi - lo))
+        if not np.array_equal(step, base):
+            notes.append(degrade(
+                f"LocalModel: sample states every {(step / np.where(half > 0, half, 1.0)).max():.3g} of the noise "
+                f"box's half-width, not {_SPACING} (more than {_MAX_SAMPLES} states or {_MAX_NODES} quadrature "
+                "points otherwise): the fitted certificates see fewer laws (looser between samples). A smaller "
+                "workspace keeps the spacing"
+            ))
         out, pairs = [], set()
         for L, near in nears:
             if not len(near):

@@ -48,11 +48,11 @@ from ._cache import CertificateCache, Solver
 from ._certificate import Certificate
 from ._cells import evaluation_error
 from ._chebyshev import chebvander, lobatto_compression
-from ._errors import MomriskError
+from ._errors import MomriskError, degrade
 from ._moments import Expectation, MomentPlan, Part, check_x64, moments_at, plan_moments, rule_for
 from ._problem import Problem, load_problem
 from ._reduce import greatest, least
-from ._scaling import ProblemScaling, scale
+from ._scaling import BELIEF_FRACTIONS, SAMPLE_GRID, ProblemScaling, prepare, scale
 from ._support import LocalSupport, support_weights
 from ._support import local_support as build_support
 from ._validation import EPS, check_degree
@@ -61,7 +61,8 @@ from ._validation import EPS, check_degree
 # --- stage 2: certificates ------------------------------------------------------------
 
 
-METHODS = ("paper", "atlas")
+# "fitted" is the library's one word for certificates fitted to laws of z; "atlas" its older name here.
+METHODS = ("paper", "fitted", "atlas")
 
 
 def certify(
@@ -95,7 +96,7 @@ def certify(
     d = check_degree(degree)
     if method not in METHODS:
         raise MomriskError(f"method must be one of {', '.join(map(repr, METHODS))}, got {method!r}")
-    if method == "paper" or len(scaling.active) != 1:
+    if method == "paper" or len(scaling.active) != 1:  # (RiskModel notes the second)
         references = np.zeros((0, d + 1))
     elif references is None:
         references = model_references(scaling, d)
@@ -103,12 +104,6 @@ def certify(
         None if s.trivial is not None else get_atlas(*s.interval, d, references, cache=cache, solve=solve)
         for s in scaling.scalings
     )
-
-
-# Representative states per state dimension (a grid over the workspace), and the
-# fractions of sqrt_cov_bound tried for a belief, when choosing an atlas's references.
-_GRID = {1: 9, 2: 5, 3: 3}
-_BELIEF_FRACTIONS = (0.25, 0.5, 1.0)
 
 
 def bound_loadings(scaling: ProblemScaling, fraction: float = 1.0) -> dict[str, np.ndarray]:
@@ -151,9 +146,9 @@ def model_references(scaling: ProblemScaling, degree: int) -> np.ndarray:
         full = plan_moments(poly, problem.variables, degree, scaling.box, scaling.mixing, moving)
         if full.coupled_fits(np.eye(degree + 1), s.center, s.halfwidth) is False:
             return np.zeros((0, degree + 1))
-    axes = [np.linspace(a, b, _GRID.get(len(names), 2)) for a, b in zip(lo, hi)]
+    axes = [np.linspace(a, b, SAMPLE_GRID.get(len(names), 2)) for a, b in zip(lo, hi)]
     states = np.stack(np.meshgrid(*axes, indexing="ij"), axis=-1).reshape(-1, len(names))
-    loadings = [{}] if scaling.sqrt_cov_bound is None else [bound_loadings(scaling, f) for f in _BELIEF_FRACTIONS]
+    loadings = [{}] if scaling.sqrt_cov_bound is None else [bound_loadings(scaling, f) for f in BELIEF_FRACTIONS]
     moments = np.concatenate(
         [np.asarray(moments_at(spread, s.center, s.halfwidth, states, ld, names)) for ld in loadings]
     )
@@ -221,6 +216,8 @@ class ModelPlan:
     coefficients: np.ndarray | None = None
     row_margins: np.ndarray | None = None
     rows: int = 1
+    # Each degradation the plan chose (also warned, `MomriskWarning`).
+    notes: tuple[str, ...] = ()
 
     @property
     def certificates(self) -> tuple[Certificate | None, ...]:
@@ -261,6 +258,7 @@ class ModelPlan:
             out["truncation"] = float(self.expectation.truncation)
             # Of each atlas's members, how many a state evaluates per side (per cell with cells).
             out["members_evaluated"] = self.rows
+        out["notes"] = list(self.notes)
         return out
 
 
@@ -331,9 +329,16 @@ def plan(
         expectation, coefficients, row_margins, rows = _member_expectation(
             moments, atlas, s.center, s.halfwidth, orders, cells, selection
         )
+        notes = ()
+        if rows == 1 and len(atlas) > 1:
+            notes = (degrade(
+                f"the expansion of the moment vector in the coupled shifts does not fit in memory at degree {d}; "
+                f"each state reads the paper's certificate alone, not the {len(atlas)} fitted members "
+                "(a lower degree keeps them)"
+            ),)
         return ModelPlan(
             scaling, atlases, d, moments, expectation, None, margin_lower, margin_upper, supports,
-            coefficients, row_margins, rows,
+            coefficients, row_margins, rows, notes,
         )
     if orders is not None or cells:
         raise MomriskError("orders, cells: only a model with one non-trivial constraint has an expansion to order")
@@ -533,6 +538,10 @@ class Bounds(eqx.Module):
     upper: Float[Array, "*batch"]
     result: RESULTS
 
+    def __iter__(self):
+        # `lower, upper = model.bounds(s)`: the two numbers a caller wants; `result` by name.
+        return iter((self.lower, self.upper))
+
 
 class _Joint(eqx.Module):
     # Several constraints on one tensor rule: the parts, their maps and certificates.
@@ -543,8 +552,25 @@ class _Joint(eqx.Module):
     outside: Float[Array, "l d+1"]
 
 
-class _Bounded(eqx.Module):
-    # What every model offers on top of its `bounds`: one copy for RiskModel and TiledModel.
+class AbstractRiskModel(eqx.Module):
+    r"""What every model is: certified bounds at a state, under `jit`, `vmap` and `grad`.
+
+    `RiskModel` (one scaling), `TiledModel` (tiles) and `LocalModel` (per state) are
+    built by `risk_model` and all offer `bounds`, `upper`, `lower`, `batch_bounds` and
+    `describe`. A model is an `equinox.Module`: pass it into a jitted function as an
+    argument, and a model of the same structure runs the same compiled program.
+
+    **Fields (static):**
+
+    - `strategy`: `(cover, certificates)` as `risk_model` resolved them, or `None` for
+      a model built through a class directly.
+    - `notes`: each degradation the build chose (a fallback, a coarsened grid, a
+      doubled width), each also warned with `MomriskWarning`.
+    """
+
+    strategy: tuple | None = eqx.field(static=True, default=None, kw_only=True)
+    reason: str | None = eqx.field(static=True, default=None, kw_only=True)
+    notes: tuple[str, ...] = eqx.field(static=True, default=(), kw_only=True)
 
     # `batch_bounds`' default slice: an expansion's few floats per state vectorise best
     # over large slices; see `LocalModel` for a model whose states need slices small
@@ -553,6 +579,19 @@ class _Bounded(eqx.Module):
 
     def bounds(self, state=None, sqrt_cov=None, *, throw: bool = False) -> Bounds:
         return self._bounds(state, sqrt_cov, throw, None)
+
+    def describe(self) -> dict:
+        """A JSON-serialisable summary: the model, its strategy and why, and every degradation (`notes`)."""
+        cover, certificates = (None, None) if self.strategy is None else self.strategy
+        return {
+            "model": type(self).__name__,
+            "degree": self.degree,
+            "state_variables": list(self.state_variables),
+            "cover": None if cover is None else repr(cover),
+            "certificates": None if certificates is None else repr(certificates),
+            "reason": self.reason,
+            "notes": list(self.notes),
+        }
 
     def _bounds(self, state, sqrt_cov, throw: bool, side: str | None) -> Bounds:
         # `side`: "upper" or "lower" computes that bound only (the other is the trivial
@@ -605,7 +644,7 @@ class _Bounded(eqx.Module):
         return jax.lax.map(lambda a: self.bounds(*a), (states, jnp.asarray(sqrt_covs)), batch_size=chunk_size)
 
 
-class RiskModel(_Bounded):
+class RiskModel(AbstractRiskModel):
     r"""Certified bounds on $P(l_j \le P_j(x, q) \le u_j \ \forall j)$ as JAX functions of the state.
 
     An `equinox.Module`: arrays are leaves and the structure (degree, state names,
@@ -686,16 +725,23 @@ class RiskModel(_Bounded):
         else:
             if not isinstance(problem, Problem):
                 raise MomriskError(f"problem must be a Problem or a ModelPlan, got {type(problem).__name__}")
-            degree = problem.degree if degree is None else degree
-            if degree is None:
-                raise MomriskError("degree: not given; set `degree` in the problem file or pass degree=/--degree")
-            # Checked here too: a problem whose constraints are all trivial asks for no certificate.
-            degree = check_degree(degree)
-            s = scale(problem, sqrt_cov_bound=sqrt_cov_bound, gaussian_tail=gaussian_tail)
-            atlases = certify(s, degree, method="atlas" if method is None else method, cache=cache, solve=solve)
+            method = "atlas" if method is None else method
+            # The degree is checked here too: a problem whose constraints are all trivial asks for no certificate.
+            degree, s = prepare(problem, degree, who="RiskModel", sqrt_cov_bound=sqrt_cov_bound,
+                                gaussian_tail=gaussian_tail, method=method, methods=METHODS)
+            notes = ()
+            if method in ("atlas", "fitted") and len(s.active) > 1:
+                notes = (degrade(
+                    f"{len(s.active)} constraints need certificates: fitted members are fitted for one constraint's "
+                    "law of z, so each constraint uses the paper's certificate (one model per constraint and "
+                    "union_bounds keep them)"
+                ),)
+            atlases = certify(s, degree, method=method, cache=cache, solve=solve)
             p = plan(s, atlases, degree, orders=orders, cells=cells, local_support=local_support, selection=selection)
+            p = dataclasses.replace(p, notes=notes + p.notes)
         sc = p.scaling
         f64 = lambda x: jnp.asarray(x, dtype=jnp.float64)
+        self.notes = p.notes
         self.degree = p.degree
         self.state_variables = sc.state_variables
         lmax = sc.sqrt_cov_bound

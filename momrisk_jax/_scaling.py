@@ -186,3 +186,49 @@ def _noise_half_widths(sc: ProblemScaling) -> np.ndarray:
     spread = np.array([sc.box[v][1] - sc.box[v][0] for v in sc.state_variables]) - (hi - lo)
     half = 0.5 * spread
     return np.where(half > 0, half, np.maximum(0.5 * (hi - lo), 1.0))
+
+
+# --- the preamble every model's build shares --------------------------------------------
+
+# Representative states per state dimension (a grid over a box) where a build samples
+# the laws of z (an atlas's references, a tile's fitted law), and the fractions of
+# `sqrt_cov_bound` a belief's laws are taken at.
+SAMPLE_GRID = {1: 9, 2: 5, 3: 3}
+BELIEF_FRACTIONS = (0.25, 0.5, 1.0)
+# Below this a sample state's paper bound no longer raises the weight of its law in a fit.
+WEIGHT_FLOOR = 1e-8
+
+
+def prepare(
+    problem: Problem,
+    degree,
+    *,
+    who: str,
+    sqrt_cov_bound: ArrayLike | None = None,
+    gaussian_tail: bool = False,
+    method: str | None = None,
+    methods: tuple[str, ...] = (),
+    needs_state: bool = False,
+) -> tuple[int, "ProblemScaling"]:
+    """Stage 1 for a model: check the x64 flag, the problem, the degree and the method, then `scale`.
+
+    **Arguments:** the model's own (`who` names it in the errors; `needs_state`: the
+    model covers a workspace).
+
+    **Returns:** `(degree, scaling)`.
+    """
+    from ._moments import check_x64
+    from ._validation import check_degree
+
+    check_x64()
+    if not isinstance(problem, Problem):
+        raise MomriskError(f"{who}: problem must be a Problem, got {type(problem).__name__}")
+    if needs_state and problem.state is None:
+        raise MomriskError(f"{who}: the problem has no [state] table; it covers a workspace. Use cover=Global()")
+    degree = problem.degree if degree is None else degree
+    if degree is None:
+        raise MomriskError("degree: not given; set `degree` in the problem file or pass degree=/--degree")
+    d = check_degree(degree)
+    if methods and method not in methods:
+        raise MomriskError(f"{who}: method must be one of {', '.join(map(repr, methods))}, got {method!r}")
+    return d, scale(problem, sqrt_cov_bound=sqrt_cov_bound, gaussian_tail=gaussian_tail)

@@ -69,12 +69,12 @@ from jaxtyping import Array, ArrayLike, Float, Int
 from ._atlas import Atlas
 from ._cache import CertificateCache, Solver
 from ._certificate import Certificate, verify
-from ._errors import MomriskError
+from ._errors import MomriskError, degrade
 from ._local import LocalModel, _grid_intervals, _squeezed
 from ._model import (
     Bounds,
     RiskModel,
-    _Bounded,
+    AbstractRiskModel,
     _finish,
     _inputs,
     bound_loadings,
@@ -89,21 +89,15 @@ from ._chebyshev import lobatto_compression
 from ._moments import _chebyshev_vector, _truncated_coefficients, check_x64, moments_at, plan_moments
 from ._problem import Problem, StateSpec
 from ._reduce import greatest, least
-from ._scaling import ProblemScaling, _noise_half_widths, scale
+from ._scaling import BELIEF_FRACTIONS, SAMPLE_GRID, WEIGHT_FLOOR, ProblemScaling, _noise_half_widths, prepare, scale
 from ._support import LocalSupport, _smootherstep
-from ._validation import EPS, check_degree
+from ._validation import EPS
 from ._verification import ge1_pieces, integral, lift
 
 # Past this many tiles the grid is coarsened (by whole factors): each non-trivial tile
 # costs a certificate and a plan (~0.1 s at d = 40), the others a share of the scaling
 # of a block the enclosure decides (`_decide_tiles`) and a few slots of memory.
 MAX_TILES = 1 << 20
-# Sample states per axis of a tile (by state dimension) for its fitted certificate's law,
-# and the fractions of sqrt_cov_bound a belief's laws are taken at.
-_SAMPLES = {1: 9, 2: 5, 3: 3}
-_BELIEF_FRACTIONS = (0.5, 1.0)
-# Below this the paper's bound at a sample state no longer raises that state's weight.
-_FLOOR = 1e-8
 # A floor on the blend weight of the tile's edge states in that law: at weight 0 the
 # fitted certificate may grow large there, and the cells' series of its blend then need
 # 2-3x the orders (at d = 40, 78 x 80 against 35 x 35) with a 1e3x larger rounding bound.
@@ -129,7 +123,7 @@ def tile_width(problem: Problem, *, sqrt_cov_bound: ArrayLike | None = None, gau
     return _noise_half_widths(scale(problem, sqrt_cov_bound=sqrt_cov_bound, gaussian_tail=gaussian_tail))
 
 
-class TiledModel(_Bounded):
+class TiledModel(AbstractRiskModel):
     r"""Certified bounds as `RiskModel`'s, from overlapping tiles of the workspace (see the module docs).
 
     The same interface as `RiskModel` (`bounds`, `upper`, `lower`, `batch_bounds`),
@@ -211,21 +205,11 @@ class TiledModel(_Bounded):
           tiles at every state instead: the same bounds to rounding, several times
           slower.
         """
-        check_x64()
-        if not isinstance(problem, Problem):
-            raise MomriskError(f"problem must be a Problem, got {type(problem).__name__}")
-        if problem.state is None:
-            raise MomriskError("TiledModel: the problem has no [state] table; tiles cover a workspace, use RiskModel")
-        degree = problem.degree if degree is None else degree
-        if degree is None:
-            raise MomriskError("degree: not given; set `degree` in the problem file or pass degree=")
-        d = check_degree(degree)
-        if method not in METHODS:
-            raise MomriskError(f"method must be one of {', '.join(map(repr, METHODS))}, got {method!r}")
+        d, whole = prepare(problem, degree, who="TiledModel", sqrt_cov_bound=sqrt_cov_bound,
+                           gaussian_tail=gaussian_tail, method=method, methods=METHODS, needs_state=True)
         names = tuple(problem.state.variables)
         n = len(names)
         kwargs = {"sqrt_cov_bound": sqrt_cov_bound, "gaussian_tail": gaussian_tail}
-        whole = scale(problem, **kwargs)
         lo, hi = whole.workspace
         if width is None:
             w = _noise_half_widths(whole) * (LOCAL_WIDTH if method == "local" else 1.0)
@@ -236,6 +220,7 @@ class TiledModel(_Bounded):
                 raise MomriskError(f"width must be a number or {n} numbers (one per state axis), got {width!r}") from None
             if not np.all(np.isfinite(w) & (w > 0)):
                 raise MomriskError(f"width must be finite and > 0 along every state axis, got {w.tolist()}")
+        asked, notes = w.copy(), []
         while True:
             first, last = np.floor(lo / w), np.ceil(hi / w)
             last = np.maximum(last, first + 1)  # at least one cell per axis
@@ -243,6 +228,12 @@ class TiledModel(_Bounded):
             if math.prod(shape) <= MAX_TILES:
                 break
             w = 2.0 * w
+        if not np.array_equal(w, asked):
+            notes.append(degrade(
+                f"TiledModel: tiles of half-width {asked.tolist()} would be more than MAX_TILES = {MAX_TILES} over "
+                f"this workspace; their width is doubled to {w.tolist()} (looser at low risk). A smaller "
+                "workspace keeps them"
+            ))
         origin = first * w
 
         # method="local": no solve per tile; each tile composes its certificates from
@@ -266,7 +257,10 @@ class TiledModel(_Bounded):
             slots.append(len(models))
             known.append((0.0, 1.0))
             # One series per tile, no cells: the blend over a grid cell is interpolated from it.
-            models.append(plan(sc, atlases, d, cells=False, local_support=False))
+            # A tile's notes are the model's (its tiles must share one static structure to stack).
+            tile = plan(sc, atlases, d, cells=False, local_support=False)
+            notes.extend(n for n in tile.notes if n not in notes)
+            models.append(dataclasses.replace(tile, notes=()))
         tiles = None
         if models:
             built = [RiskModel(p) for p in models]
@@ -284,6 +278,7 @@ class TiledModel(_Bounded):
                 ) from err
 
         f64 = lambda x: jnp.asarray(x, dtype=jnp.float64)
+        self.notes = (() if source is None else source.notes) + tuple(notes)
         self.degree = d
         self.state_variables = names
         lmax = whole.sqrt_cov_bound
@@ -515,7 +510,7 @@ def _tile_reference(sc: ProblemScaling, degree: int, inside: np.ndarray) -> np.n
     r"""The law of $z$ a tile's fitted certificate is sharp for: a mixture of its states' laws.
 
     Over a grid of sample states $s$ of the tile $x_k + [-w, w]$ (for a belief, with
-    $L$ at `_BELIEF_FRACTIONS` of its bound), the law of $z$ at $s$ gets the weight
+    $L$ at `BELIEF_FRACTIONS` of its bound), the law of $z$ at $s$ gets the weight
     $\max(\phi_k(s), 0.03) / \max(U(s), 10^{-8})$: its blend weight (kept off 0 at
     the tile's edge) over the paper's bound $U$ there. Minimising $E[p]$ under the mixture then minimises
     $\sum_s \max(\phi_k(s), 0.03)\,U_p(s) / U(s)$, the tile's bounds relative to the
@@ -531,8 +526,8 @@ def _tile_reference(sc: ProblemScaling, degree: int, inside: np.ndarray) -> np.n
 
 
 def _mixture(laws: np.ndarray, weights: np.ndarray, bound: np.ndarray) -> np.ndarray:
-    """The laws' mixture, each weighted by its blend weight over the bound there (floored at `_FLOOR`)."""
-    weights = weights / np.maximum(bound, _FLOOR)
+    """The laws' mixture, each weighted by its blend weight over the bound there (floored at `WEIGHT_FLOOR`)."""
+    weights = weights / np.maximum(bound, WEIGHT_FLOOR)
     return weights @ laws / weights.sum()
 
 
@@ -546,10 +541,10 @@ def _tile_laws(sc: ProblemScaling, degree: int) -> tuple[np.ndarray, np.ndarray]
     node, w = 0.5 * (lo + hi), 0.5 * (hi - lo)
     # Moving by name only: shift ranges would be static fields, one compilation per tile.
     plan_ = plan_moments(sc.problem.constraints[j].polynomial, sc.problem.variables, degree, sc.box, sc.mixing, names)
-    axis = np.linspace(-1.0, 1.0, _SAMPLES.get(n, 2))
+    axis = np.linspace(-1.0, 1.0, SAMPLE_GRID.get(n, 2))
     grid = np.stack(np.meshgrid(*([axis] * n), indexing="ij"), axis=-1).reshape(-1, n)
     weights = np.maximum(np.prod(np.asarray(_smootherstep(1.0 - np.abs(grid))), axis=1), _EDGE)
-    fractions = (None,) if sc.sqrt_cov_bound is None else _BELIEF_FRACTIONS
+    fractions = (None,) if sc.sqrt_cov_bound is None else BELIEF_FRACTIONS
     states = node + w * grid
     loadings = [{} if f is None else bound_loadings(sc, f) for f in fractions]
     laws = np.concatenate([np.asarray(moments_at(plan_, s.center, s.halfwidth, states, ld, names)) for ld in loadings])
@@ -618,7 +613,7 @@ def _grid_atlases(source: LocalModel, sc: ProblemScaling, d: int) -> tuple[Atlas
     # Upper: minimax, the candidate whose worst ratio to the best candidate over the
     # tile's inner sample states is least (at the noise's support edge the mixture's
     # choice was 1.6x looser: 41.6 against 26.5x the truth, uniform, d = 40).
-    ratios = np.where((weights > _EDGE)[:, None], values / np.maximum(least_bound, _FLOOR)[:, None], 0.0)
+    ratios = np.where((weights > _EDGE)[:, None], values / np.maximum(least_bound, WEIGHT_FLOOR)[:, None], 0.0)
     # Lower: the least on the mixture of the laws, each weighted by one over its least bound.
     mixture = _mixture(laws, weights, least_bound)
     picks = {"inside": int(np.argmin(ratios.max(axis=0))), "outside": int(np.argmin(outside @ mixture))}

@@ -1,6 +1,7 @@
 """The `momrisk` command line: outputs, exit statuses, and one-line errors that name the field."""
 
 import json
+import re
 import os
 import pathlib
 import subprocess
@@ -187,7 +188,8 @@ def test_bounds_json_and_table(capsys, write):
     assert result["degree"] == 6
     assert 0.0 <= result["lower"] <= 0.125 <= result["upper"] <= 1.0
     rc, out, _ = cli(capsys, "bounds", path, "--degree", "8")
-    assert rc == 0 and "degree   8" in out and "lower" in out and "upper" in out
+    assert rc == 0 and re.search(r"^degree +8$", out, re.M) and "lower" in out and "upper" in out
+    assert re.search(r"^certificates +fitted$", out, re.M)
 
 
 def test_bounds_with_state(capsys):
@@ -230,3 +232,15 @@ def test_python_dash_m(tmp_path):
     bad = run("bounds", "missing.toml")
     assert bad.returncode == 2
     assert bad.stderr.splitlines() == ["error: problem file 'missing.toml' not found"]
+
+
+def test_bounds_certificates_flag_and_its_old_name(capsys, write):
+    path = write(SIMPLE)
+    rc, out, err = cli(capsys, "bounds", path, "--certificates", "paper", "--json")
+    assert (rc, err) == (0, []) and json.loads(out)["certificates"] == "paper"
+    paper = json.loads(out)
+    rc, out, err = cli(capsys, "bounds", path, "--method", "atlas", "--json")
+    assert rc == 0 and json.loads(out)["certificates"] == "fitted" and "now --certificates" in " ".join(err)
+    fitted = json.loads(out)
+    # The fitted family holds the paper's certificate, so it is never looser (the truth is 0.125).
+    assert paper["lower"] <= fitted["lower"] <= 0.125 <= fitted["upper"] <= paper["upper"]

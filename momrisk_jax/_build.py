@@ -1,0 +1,283 @@
+r"""One entry point: `risk_model(problem, degree, cover=..., certificates=...)`.
+
+A model is two choices, each a small object, in the style of lineax's solvers and
+diffrax's controllers:
+
+- **how the state is covered** (`cover=`): `Global` (one scaling of $z$ over the whole
+  workspace, `RiskModel`), `Tiles` (overlapping tiles each with its own scaling,
+  `TiledModel`), `PerState` ($z$ scaled over each state's own range, `LocalModel`), or
+  `AutoCover`, which picks one by a written rule (`AutoCover.select`);
+- **which certificates** (`certificates=`): `Paper` (the paper's, $\min \int p$) or
+  `Fitted` (the paper's and ones fitted to laws of $z$, the least bound of all; every
+  one is verified, so every choice is valid).
+
+Every model returned is an `AbstractRiskModel`: `bounds`, `upper`, `lower`,
+`batch_bounds`, one `Bounds` (which unpacks to `(lower, upper)`), under `jit`, `vmap`
+and `grad`. `like=model` builds a second model with the first one's structure (its
+degree, cover, certificates, orders and cells), so that it runs the same compiled
+program.
+
+Data flows one way: this module reads the problem, picks the strategy and hands it
+to the model's own module (`_model`, `_tiles`, `_local`), which owns its stage.
+"""
+
+from __future__ import annotations
+
+import os
+import warnings
+from collections.abc import Sequence
+
+import equinox as eqx
+import numpy as np
+from jaxtyping import ArrayLike
+
+from ._cache import CertificateCache, Solver
+from ._errors import MomriskError, MomriskWarning
+from ._model import AbstractRiskModel, RiskModel
+from ._problem import Problem, load_problem
+
+
+# --- certificate families ---------------------------------------------------------------
+
+
+class AbstractCertificates(eqx.Module):
+    """Which indicator certificates a model uses. Every one is verified, so each choice is valid."""
+
+
+class Paper(AbstractCertificates):
+    r"""The paper's certificate alone: $\min \int_{-1}^{1} p$ (Jasour et al., eq. (Ind2)).
+
+    The cheapest to build and to evaluate, and the paper's bounds: loose where the law
+    of $z$ is concentrated (far from the obstacle, at low risk).
+    """
+
+
+class Fitted(AbstractCertificates):
+    r"""The paper's certificate and ones fitted to laws of $z$; the bound is the least of them.
+
+    Each fitted member minimises $E_\mu[p]$ for a reference law $\mu$ of $z$ (with
+    `Global`, the laws that the workspace's states give; with `PerState` and `Tiles`,
+    the laws at sample states of each grid interval), is verified and lifted like every
+    certificate, and is cached. The paper's is always a member, so it is never looser.
+
+    **Fields:**
+
+    - `selection`: with `Global` on cells, how many members (besides the paper's) each
+      cell keeps, those least over the cell (default 4).
+    """
+
+    selection: int = eqx.field(static=True, default=4)
+
+    def __check_init__(self):
+        if isinstance(self.selection, bool) or not isinstance(self.selection, (int, np.integer)) or self.selection < 0:
+            raise MomriskError(f"Fitted(selection=...) must be an integer >= 0, got {self.selection!r}")
+
+
+# --- covers ------------------------------------------------------------------------------
+
+
+class AbstractCover(eqx.Module):
+    """How a model covers the state: the scaling(s) $z$ is mapped into $[-1, 1]$ over."""
+
+
+class Global(AbstractCover):
+    r"""One scaling of $z$ over the whole workspace (widened by the noise): `RiskModel`.
+
+    Built in seconds; every state shares one series. The bigger the workspace next to
+    the noise, the thinner the sliver of $[-1, 1]$ that $z$ fills at one state, and the
+    looser the bound at low risk.
+
+    **Fields:**
+
+    - `orders`, `cells`: the online expansion's orders and cells (`None`: chosen
+      automatically; `cells=False`: one series). Usually given through `like=`.
+    - `local_support`: exact 0 (1) where the state's own box misses (is inside) the
+      unsafe set (default on).
+    """
+
+    orders: tuple[int, ...] | None = eqx.field(static=True, default=None)
+    cells: tuple[int, ...] | bool | None = eqx.field(static=True, default=None)
+    local_support: bool = eqx.field(static=True, default=True)
+
+    def __check_init__(self):
+        for name in ("orders", "cells"):
+            v = getattr(self, name)
+            if v is None or isinstance(v, bool):
+                continue
+            if not isinstance(v, tuple) or not all(isinstance(k, (int, np.integer)) and not isinstance(k, bool) for k in v):
+                raise MomriskError(f"Global({name}=...) must be a tuple of integers, got {v!r}")
+
+
+class Tiles(AbstractCover):
+    r"""Overlapping tiles of the workspace, each with its own scaling, blended $C^2$: `TiledModel`.
+
+    With `Fitted` each tile takes the least of a per-state grid's certificates on its
+    laws of $z$ (`TiledModel(method="local")`); with `Paper` the paper's certificate per
+    tile. Tight at any map size; the tiles the enclosure decides hold no certificate.
+
+    **Fields:**
+
+    - `width`: the tiles' half-width (a number or one per state axis); default an
+      eighth of the state's own noise box (`Fitted`) or the box itself (`Paper`).
+    - `local_support`: as for `Global`.
+    """
+
+    width: tuple[float, ...] | None = eqx.field(static=True, default=None)
+    local_support: bool = eqx.field(static=True, default=True)
+
+
+class PerState(AbstractCover):
+    r"""$z$ scaled over each state's own range of $P$, certificates for a grid of intervals: `LocalModel`.
+
+    The tightest, at any map size, and the bound at a state does not depend on the
+    workspace; online it computes the law of $z$ at each state (hundreds of µs).
+
+    **Fields:**
+
+    - `grid`: the intervals of the Chebyshev–Lobatto grid of $[-1, 1]$ (default 64).
+    """
+
+    grid: int = eqx.field(static=True, default=64)
+
+    def __check_init__(self):
+        if isinstance(self.grid, bool) or not isinstance(self.grid, (int, np.integer)) or self.grid < 2:
+            raise MomriskError(f"PerState(grid=...) must be an integer >= 2 (intervals of [-1, 1]), got {self.grid!r}")
+
+
+class AutoCover(AbstractCover):
+    r"""Picks the cover by a written rule (`select`); the model's `strategy` says which, and why."""
+
+    def select(self, problem: Problem, certificates: AbstractCertificates) -> tuple[AbstractCover, str]:
+        r"""The rule, in order:
+
+        1. No state: `Global`. $z$ has one law, and `Fitted`'s member for it is the sharp
+           certificate, so no other cover is tighter.
+        2. A state and several constraints: `Global` (a per-state scaling takes one
+           constraint; one model per constraint and `union_bounds` is the other way).
+        3. A state and one constraint: `PerState`. $z$ fills $[-1, 1]$ at every state, so
+           the bound does not depend on the map's size, is exactly 0 where the state's
+           box misses the unsafe set, and with `Fitted` is within a few times the truth
+           down to risks of 1e-5 on the project's benchmarks (`Global` is 30x-1000x
+           there, more on larger maps). Its cost: the law of $z$ at each state online.
+
+        **Returns:** `(cover, reason)`.
+        """
+        if problem.state is None:
+            return Global(), "no state: one law of z, and its fitted member is the sharp certificate"
+        if len(problem.constraints) != 1:
+            return Global(), (
+                f"{len(problem.constraints)} constraints: a per-state scaling takes one "
+                "(one model per constraint and union_bounds is the other way)"
+            )
+        return PerState(), "a state and one constraint: z scaled over each state's own range, tight on any map"
+
+
+# --- the entry point ---------------------------------------------------------------------
+
+
+def _strategy_of(model: AbstractRiskModel) -> tuple[AbstractCover, AbstractCertificates]:
+    strategy = getattr(model, "strategy", None)
+    if strategy is None:
+        raise MomriskError(
+            f"like: a {type(model).__name__} built without risk_model() records no strategy; "
+            "build the first model with risk_model(...) and pass it as like="
+        )
+    return strategy
+
+
+def risk_model(
+    problem: Problem | str | os.PathLike,
+    degree: int | None = None,
+    *,
+    cover: AbstractCover | None = None,
+    certificates: AbstractCertificates | None = None,
+    like: AbstractRiskModel | None = None,
+    sqrt_cov_bound: ArrayLike | None = None,
+    gaussian_tail: bool = False,
+    cache: CertificateCache | None | bool = None,
+    solve: bool | Solver = True,
+) -> AbstractRiskModel:
+    r"""Certified bounds on $P(l_j \le P_j(x, q) \le u_j \ \forall j)$ as JAX functions of the state.
+
+    $1 - \bar c \cdot m \le \text{risk} \le c \cdot m$ with $m_k = E[T_k(z)]$, $z$ the
+    scaled $P$, and $c$, $\bar c$ verified indicator certificates of degree $d$.
+
+    **Arguments:**
+
+    - `problem`: a `Problem`, or the path of a problem file (`load_problem`).
+    - `degree`: the certificates' degree $d$; default `like.degree`, else `problem.degree`.
+    - `cover`: `Global()`, `Tiles()`, `PerState()` or `AutoCover()` (the default: see
+      `AutoCover.select`).
+    - `certificates`: `Fitted()` (the default) or `Paper()`.
+    - `like`: a model from `risk_model` whose structure (degree, cover, certificates,
+      orders and cells) this one takes, so that both run one compiled program; then
+      `cover` and `certificates` must not be given.
+    - `sqrt_cov_bound`: a Gaussian belief $x = s + L\xi$: a bound $\bar L$ (scalar or
+      `(n, n)`) on $|L_{ij}|$; zeros fix the sparsity of $L$. Pass $L$ at evaluation
+      (`model.bounds(s, sqrt_cov=L)`).
+    - `gaussian_tail`: the $\xi_i$ are `truncated_normal(0, 1, -k, k)` stand-ins for
+      standard normals; the truncated mass is added to the upper bound.
+    - `cache`, `solve`: where certificates come from: a `CertificateCache` (default the
+      user's cache directory; `False` none) and whether a miss is solved offline
+      (`True`, needs the `offline` extra), raises (`False`), or a solver function.
+
+    **Returns:** an `AbstractRiskModel` (`RiskModel`, `TiledModel` or `LocalModel`),
+    whose `strategy` is the `(cover, certificates)` it was built with (the automatic
+    choice resolved) and whose `description` says what was chosen and why.
+    """
+    if isinstance(problem, (str, os.PathLike)):
+        problem = load_problem(problem)
+    if not isinstance(problem, Problem):
+        raise MomriskError(f"problem must be a Problem or a problem file's path, got {type(problem).__name__}")
+    reason = None
+    if like is not None:
+        if cover is not None or certificates is not None:
+            raise MomriskError("risk_model: like= fixes cover and certificates; pass either like= or them, not both")
+        cover, certificates = _strategy_of(like)
+        degree = like.degree if degree is None else degree
+        reason = "like="
+    certificates = Fitted() if certificates is None else certificates
+    if not isinstance(certificates, AbstractCertificates):
+        raise MomriskError(
+            f"certificates must be Paper() or Fitted(), got {type(certificates).__name__}; "
+            "e.g. risk_model(problem, 40, certificates=mr.Paper())"
+        )
+    cover = AutoCover() if cover is None else cover
+    if not isinstance(cover, AbstractCover):
+        raise MomriskError(
+            f"cover must be Global(), Tiles(), PerState() or AutoCover(), got {type(cover).__name__}; "
+            "e.g. risk_model(problem, 40, cover=mr.Global())"
+        )
+    if isinstance(cover, AutoCover):
+        cover, reason = cover.select(problem, certificates)
+    common = dict(sqrt_cov_bound=sqrt_cov_bound, gaussian_tail=gaussian_tail, cache=cache, solve=solve)
+    fitted = isinstance(certificates, Fitted)
+    if isinstance(cover, Global):
+        model = RiskModel(
+            problem, degree, orders=cover.orders, cells=cover.cells, local_support=cover.local_support,
+            method="atlas" if fitted else "paper", selection=certificates.selection if fitted else 4, **common,
+        )
+        # Resolved, so that like= gives the next model the same orders and cells.
+        resolved = Global(orders=model.orders, cells=False if model.cells is None else model.cells,
+                          local_support=cover.local_support)
+    elif isinstance(cover, Tiles):
+        from ._tiles import TiledModel
+
+        model = TiledModel(problem, degree, width=cover.width, local_support=cover.local_support,
+                           method="local" if fitted else "paper", **common)
+        resolved = Tiles(width=tuple(float(w) for w in np.asarray(model.width)), local_support=cover.local_support)
+    elif isinstance(cover, PerState):
+        from ._local import LocalModel
+
+        model = LocalModel(problem, degree, grid=cover.grid, method="fitted" if fitted else "paper", **common)
+        resolved = cover
+    else:
+        raise MomriskError(f"cover: {type(cover).__name__} is not a cover this version knows")
+    return _with_strategy(model, (resolved, certificates), reason)
+
+
+def _with_strategy(model, strategy, reason):
+    # The strategy is static (part of the structure), set once after the build.
+    object.__setattr__(model, "strategy", strategy)
+    object.__setattr__(model, "strategy_reason", reason)
+    return model
