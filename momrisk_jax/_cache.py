@@ -9,6 +9,7 @@ from __future__ import annotations
 
 import hashlib
 import os
+import tempfile
 import warnings
 from collections.abc import Callable
 from pathlib import Path
@@ -17,17 +18,19 @@ from typing import Any
 import numpy as np
 
 from ._certificate import (
+    CONVERGED,
     FORMULATION_VERSION,
     Certificate,
     _encode,
     _write_atomically,
+    canonical_reference,
     check_reference,
     check_request,
     load_certificate,
     reference_digest,
     verify,
 )
-from ._errors import MomriskError
+from ._errors import MomriskError, SolverError
 
 
 class CertificateCacheWarning(UserWarning):
@@ -48,12 +51,23 @@ _UNWRITABLE: set[str] = set()
 class CertificateCache:
     r"""A directory of certificate files keyed by interval, degree and formulation.
 
-    The key is $(l, u, d, $ `FORMULATION_VERSION`, formulation$)$; the file name
-    carries a sha256 of the exact bits of $l$ and $u$ (`float.hex`), so intervals
-    that differ in the last bit do not share a file. Entries are written atomically;
-    a read re-verifies the certificate, and an entry that fails (truncated, edited,
-    for another key) is reported with a `CertificateCacheWarning` and treated as a
-    miss. A cache that cannot be written is reported once and otherwise ignored.
+    The key is the text `"{l.hex()}|{u.hex()}|{d}|{FORMULATION_VERSION}|{formulation}"`,
+    and for a fitted member `"|reference={reference_digest(m)}"` after it; the file
+    name is `d{d}-{formulation}-` and the first 32 hex digits of its sha256. The
+    interval ends are exact (`float.hex`: the same float64 on any machine is the
+    same key; they cannot be rounded, since a certificate for a wider or a narrower
+    $K$ is no certificate for $K$ on one side or the other). The reference enters in
+    canonical form (`canonical_reference`: 34 significant bits, about 10 digits, noise below
+    $10^{-13} m_0$ as 0), which is also what the member is solved for and records,
+    so moments that differ only in their last bits (another XLA or BLAS build) hit.
+
+    Entries are written atomically, each with a stamp (`_certificate._stamp`: an HMAC
+    of its content under a random key kept in the directory, `.stamp-key`, made on the
+    first write) put on after it was verified. A read whose stamp matches skips the
+    exact re-check; any other read re-verifies in full, and an entry that fails
+    (truncated, edited, for another key, or not converged) is reported with a
+    `CertificateCacheWarning` and treated as a miss. A cache that cannot be written is
+    reported once and otherwise ignored.
     """
 
     def __init__(self, directory: str | os.PathLike | None = None):
@@ -64,6 +78,36 @@ class CertificateCache:
           `~/.cache/momrisk-jax/certificates`.
         """
         self.directory = Path(directory) if directory is not None else _default_cache_directory()
+        self._key: bytes | None = None
+
+    def _stamp_key(self, create: bool = False) -> bytes | None:
+        """The directory's stamp key (32 random bytes), made if `create`; `None` if there is none to use."""
+        if self._key is not None:
+            return self._key
+        path = self.directory / _KEY_NAME
+        if create and not path.exists():
+            try:
+                fd, tmp = tempfile.mkstemp(dir=self.directory, prefix=f"{_KEY_NAME}.", suffix=".tmp")
+                try:
+                    with os.fdopen(fd, "wb") as f:
+                        f.write(os.urandom(_KEY_BYTES))
+                        f.flush()
+                        os.fsync(f.fileno())
+                    os.link(tmp, path)  # never replaces a key another process made first
+                except FileExistsError:
+                    pass
+                finally:
+                    os.unlink(tmp)
+            except OSError:
+                return None
+        try:
+            key = path.read_bytes()
+        except OSError:
+            return None
+        if len(key) != _KEY_BYTES:  # damaged: no stamp is trusted, every read verifies
+            return None
+        self._key = key
+        return key
 
     def __repr__(self) -> str:
         return f"CertificateCache({str(self.directory)!r})"
@@ -72,7 +116,7 @@ class CertificateCache:
         """The file that holds (or would hold) the certificate for this key (`reference`: see `get_certificate`)."""
         lo, hi, d, form = check_request(lower, upper, degree, formulation)
         key = f"{lo.hex()}|{hi.hex()}|{d}|{FORMULATION_VERSION}|{form}"
-        if reference is not None:  # paper certificates keep their keys
+        if reference is not None:
             key += f"|reference={reference_digest(check_reference(reference, d))}"
         digest = hashlib.sha256(key.encode()).hexdigest()[:32]
         return self.directory / f"d{d}-{form}-{digest}.json"
@@ -82,23 +126,22 @@ class CertificateCache:
     ) -> Certificate | None:
         """The cached, re-verified certificate for this key, or `None` on a miss.
 
-        An entry that is unreadable or fails verification, or that holds a
-        certificate for another key, warns that it will be re-solved and is a miss.
+        An entry that is unreadable or fails verification, that holds a certificate
+        for another key, or one whose solve did not converge, warns that it will be
+        re-solved and is a miss.
         """
         lo, hi, d, form = check_request(lower, upper, degree, formulation)
-        ref = None if reference is None else check_reference(reference, d)
+        ref = None if reference is None else canonical_reference(check_reference(reference, d))
         path = self.path(lo, hi, d, form, ref)
         if not path.exists():
             return None
         try:
-            cert = load_certificate(path)
+            cert = load_certificate(path, _stamp_key=self._stamp_key())
         except MomriskError as e:
             warnings.warn(f"ignoring cache entry: {e}; it will be re-solved", CertificateCacheWarning, stacklevel=2)
             return None
         found = (cert.lower, cert.upper, cert.degree, cert.formulation, cert.versions.get("formulation"))
-        same_reference = (cert.reference is None and ref is None) or (
-            cert.reference is not None and ref is not None and np.array_equal(cert.reference, ref)
-        )
+        same_reference = _same_reference(cert, ref)
         if found != (lo, hi, d, form, FORMULATION_VERSION) or not same_reference:
             warnings.warn(
                 f"ignoring cache entry '{path}': it holds lower={cert.lower!r}, upper={cert.upper!r}, "
@@ -109,14 +152,32 @@ class CertificateCache:
                 stacklevel=2,
             )
             return None
+        if cert.status not in CONVERGED:
+            warnings.warn(
+                f"ignoring cache entry '{path}': its solve did not converge (status {cert.status!r}); it will be re-solved",
+                CertificateCacheWarning,
+                stacklevel=2,
+            )
+            return None
         return cert
 
-    def put(self, cert: Certificate) -> None:
-        """Store a certificate (verified first); an unwritable cache only warns, once."""
+    def put(self, cert: Certificate, *, verified: bool = False) -> None:
+        """Store a certificate (verified first, unless the caller just did: `verified`); an unwritable cache only warns, once.
+
+        A certificate whose solve did not converge (`status` not in `CONVERGED`) is
+        refused with `MomriskError`: the cache holds fits, not fallbacks.
+        """
+        if cert.status not in CONVERGED:
+            raise MomriskError(
+                f"refusing to cache a certificate whose solve did not converge (status {cert.status!r}): "
+                f"{_describe(cert.lower, cert.upper, cert.degree, cert.formulation, cert.reference)}"
+            )
         path = self.path(cert.lower, cert.upper, cert.degree, cert.formulation, cert.reference)
-        text = _encode(cert)
+        if not verified:
+            verify(cert)
         try:
             self.directory.mkdir(parents=True, exist_ok=True)
+            text = _encode(cert, verified=True, stamp_key=self._stamp_key(create=True))
             # Unlike `save_certificate`, this replaces whatever is there: a name made
             # of the key's hash in the cache's own directory is the cache's file, and
             # a damaged entry must be repaired, not warned about forever.
@@ -131,6 +192,23 @@ class CertificateCache:
                     CertificateCacheWarning,
                     stacklevel=2,
                 )
+
+
+_KEY_NAME = ".stamp-key"
+_KEY_BYTES = 32
+
+
+def _same_reference(cert: Certificate, ref: np.ndarray | None) -> bool:
+    """Whether `cert` is the member for the canonical reference `ref` (`None`: the paper's)."""
+    if cert.reference is None or ref is None:
+        return cert.reference is None and ref is None
+    return np.array_equal(canonical_reference(cert.reference), ref)
+
+
+def _describe(lower: float, upper: float, degree: int, formulation: str, reference) -> str:
+    """The key of a certificate, for messages: interval, degree, formulation and reference digest."""
+    ref = "the paper's objective" if reference is None else f"reference sha256 {reference_digest(reference)}"
+    return f"lower={lower!r}, upper={upper!r}, degree={degree}, formulation={formulation!r}, {ref}"
 
 
 def _resolve_cache(cache: Any) -> CertificateCache | None:
@@ -172,6 +250,7 @@ def get_certificate(
     cache: CertificateCache | None | bool = None,
     solve: bool | Solver = True,
     reference=None,
+    on_failure: str = "raise",
 ) -> Certificate:
     r"""The certificate for $K = [l, u]$ and degree $d$: from the cache, else solved.
 
@@ -186,15 +265,24 @@ def get_certificate(
     - `solve`: what to do on a miss. `True`: solve with `default_solver` (needs
       ``pip install 'momrisk-jax[offline]'``); a function
       `(lower, upper, degree, formulation, reference) -> Certificate`: solve with it;
-      `False`: raise `MomriskError`. A solved certificate is verified before it is cached.
+      `False`: raise `MomriskError`. A solved certificate is verified (once) before it is cached.
     - `reference`: `None` for the paper's certificate, or the Chebyshev moments
       $E_\mu[T_k]$, $k = 0..d$, of a reference measure: the certificate minimising
-      $E_\mu[p]$ (an atlas member), cached under a key that includes their sha256.
+      $E_\mu[p]$ for their canonical form (`canonical_reference`; an atlas member),
+      cached under a key that includes its digest (see `CertificateCache`).
+    - `on_failure`: what to do when the solve did not converge (its `status` is not in
+      `CONVERGED`, e.g. `"best_iterate"`: an LP failed and the best polynomial so far,
+      at worst $p = 1$, was kept). `"raise"` (default): `SolverError` naming the key
+      (interval, degree, reference digest) and the status. `"warn"`: a
+      `CertificateCacheWarning`, and that still valid (verified) fallback is returned;
+      either way it is never cached.
 
     **Returns:** a verified `Certificate`.
     """
+    if on_failure not in ("raise", "warn"):
+        raise MomriskError(f"on_failure must be 'raise' or 'warn', got {on_failure!r}")
     lo, hi, d, form = check_request(lower, upper, degree, formulation)
-    ref = None if reference is None else check_reference(reference, d)
+    ref = None if reference is None else canonical_reference(check_reference(reference, d))
     store = _resolve_cache(cache)
     if store is not None:
         cert = store.get(lo, hi, d, form, ref)
@@ -213,12 +301,20 @@ def get_certificate(
     if not isinstance(cert, Certificate):
         raise MomriskError(f"solve: the solver returned {type(cert).__name__}, not a Certificate")
     verify(cert)
-    same_reference = (ref is None) == (cert.reference is None) and (ref is None or np.array_equal(cert.reference, ref))
-    if (cert.lower, cert.upper, cert.degree) != (lo, hi, d) or not same_reference:
+    if (cert.lower, cert.upper, cert.degree) != (lo, hi, d) or not _same_reference(cert, ref):
         raise MomriskError(
             f"solve: the solver returned a certificate for lower={cert.lower!r}, upper={cert.upper!r}, "
             f"degree={cert.degree}, not the one requested"
         )
+    if cert.status not in CONVERGED:
+        message = (
+            f"the {cert.solver} fit of the certificate for {_describe(lo, hi, d, form, ref)} did not converge "
+            f"(status {cert.status!r}); not cached"
+        )
+        if on_failure == "raise":
+            raise SolverError(message + "; pass on_failure='warn' to use its valid but unfitted fallback")
+        warnings.warn(message + "; using its valid but unfitted fallback", CertificateCacheWarning, stacklevel=2)
+        return cert
     if store is not None:
-        store.put(cert)
+        store.put(cert, verified=True)
     return cert

@@ -12,10 +12,13 @@ eq. (risk_bound3) of the paper,
 $$1 - \int p_{\bar K}\, d\mu \;\le\; \mu(K) \;\le\; \int p_K\, d\mu .$$
 
 Those inequalities only need *feasibility*, not optimality, so no solver is
-trusted: every certificate built, loaded or read from a cache is re-checked by
-`verify` (exact minima, `_verification.py`). Files are JSON with a sha256 of the
-payload, written atomically, and never written over anything that is not a
-certificate. The cache (`_cache.py`) builds on these files; the solves live in
+trusted: every certificate built or loaded is checked by `verify` (exact minima,
+`_verification.py`). Files are JSON with a sha256 of the payload, written atomically,
+and never written over anything that is not a certificate. A cache entry also carries
+a stamp, an HMAC of that sha256 under a secret key of the cache's own, written only
+after the check passed: a read whose stamp matches skips the (costly) re-check, and
+any other read, a file edited even with its checksum recomputed included, is checked
+in full. The cache (`_cache.py`) builds on these files; the solves live in
 `momrisk_jax.offline`.
 """
 
@@ -23,6 +26,7 @@ from __future__ import annotations
 
 import dataclasses
 import hashlib
+import hmac
 import json
 import os
 import tempfile
@@ -35,9 +39,31 @@ from ._errors import MomriskError
 from ._validation import check_degree, finite_number, float_vector
 from ._verification import check_interval, critical_points, deficit, ge1_pieces, integral
 
-FORMULATION_VERSION = "4"
+FORMULATION_VERSION = "5"
 """Version of the offline solve. Bump it whenever the solve changes, so cached
-certificates from the old solve are no longer found."""
+certificates from the old solve are no longer found. (5: fitted members solve for
+their reference in canonical form, `canonical_reference`, and record a `status`.)"""
+
+STATUSES = ("optimal", "inaccurate", "best_iterate")
+"""How a solve ended (`Certificate.status`), every one verified and lifted exactly:
+
+- `"optimal"`: the solver converged (the exchange met its target or gap; the SOS solver
+  reported an optimum).
+- `"inaccurate"`: every solve succeeded but the exchange ran out of rounds short of its
+  gap (or the SOS solver reported `optimal_inaccurate`): a usable fit, less sharp than it
+  could be.
+- `"best_iterate"`: a solve failed and the best polynomial found before it (at worst
+  $p = 1$) was kept: valid, but no fit; the cache never stores one (`get_certificate`).
+"""
+
+CONVERGED = ("optimal", "inaccurate")
+"""The statuses the cache stores: the solver itself converged."""
+
+# Canonical form of a reference (`canonical_reference`): significant bits kept (34, about
+# 10 decimal digits), and the size (relative to m_0) below which a moment is rounding
+# noise and counts as 0.
+REFERENCE_BITS = 34
+_REFERENCE_FLOOR = 1e-13
 
 FORMULATIONS = ("lp", "sos")
 
@@ -71,9 +97,28 @@ def check_reference(reference: Any, degree: int) -> np.ndarray:
     return m
 
 
+def canonical_reference(reference: np.ndarray) -> np.ndarray:
+    r"""A reference moment vector in the form that defines a fitted certificate: what it is solved for and keyed by.
+
+    Each moment rounded (to nearest, ties to even) to `REFERENCE_BITS` = 34 significant
+    bits, about 10 decimal digits, and those of at most $10^{-13} m_0$ (rounding noise:
+    the odd moments of a symmetric law) set to 0, so that the same law computed by
+    another XLA or BLAS build (which differs in the last bits) names the same
+    certificate. Binary, not decimal, digits: the moments of a law with round
+    parameters are often short decimals, exactly on a decimal rounding boundary,
+    where the last bit would decide. Exact and idempotent. Validity never depends
+    on the reference: it only weighs the objective, and every certificate is
+    verified exactly.
+    """
+    m = np.array(reference, dtype=np.float64)
+    m[np.abs(m) <= _REFERENCE_FLOOR * abs(m[0])] = 0.0
+    mantissa, exponent = np.frexp(m)
+    return np.ldexp(np.round(np.ldexp(mantissa, REFERENCE_BITS)), exponent - REFERENCE_BITS)
+
+
 def reference_digest(reference: np.ndarray) -> str:
-    """A sha256 of the exact bits of a reference moment vector (little-endian float64)."""
-    return hashlib.sha256(np.ascontiguousarray(reference, dtype="<f8").tobytes()).hexdigest()
+    """A sha256 of a reference moment vector in canonical form (`canonical_reference`), each moment as `float.hex`."""
+    return hashlib.sha256(",".join(float(x).hex() for x in canonical_reference(reference)).encode()).hexdigest()
 
 
 def check_request(lower: Any, upper: Any, degree: Any, formulation: Any) -> tuple[float, float, int, str]:
@@ -100,7 +145,12 @@ class Certificate:
     - `solve_seconds`: wall time of the solve.
     - `reference`: `None` for the paper's certificate ($\min \int p$), or the
       Chebyshev moments of the reference measure whose $E[p]$ the polynomials
-      minimise (an atlas member). Absent from the JSON when `None`.
+      minimise (an atlas member), in canonical form (`canonical_reference`) when
+      `fit_certificate` made it. Absent from the JSON when `None`.
+    - `status`: how the solve ended, one of `STATUSES`. Files written before it
+      existed (no `status` key) read as `"optimal"`: solves then raised on failure, but
+      for fitted members, which kept their best iterate unmarked (formulation 4; the
+      cache no longer finds those).
 
     Arrays are read-only copies. Two certificates compare equal when all their
     fields are equal (see `to_json`).
@@ -120,6 +170,7 @@ class Certificate:
     versions: dict[str, str]
     solve_seconds: float
     reference: np.ndarray | None = None
+    status: str = "optimal"
 
     def __post_init__(self):
         set_ = lambda name, value: object.__setattr__(self, name, value)
@@ -147,6 +198,8 @@ class Certificate:
         ):
             raise MomriskError(f"versions must be a dict of strings to strings, got {self.versions!r}")
         set_("versions", dict(self.versions))
+        if self.status not in STATUSES:
+            raise MomriskError(f"status must be one of {', '.join(map(repr, STATUSES))}, got {self.status!r}")
         if self.reference is not None:
             ref = check_reference(self.reference, d).copy()
             ref.setflags(write=False)
@@ -175,11 +228,15 @@ class Certificate:
 
     @classmethod
     def from_json(cls, data: Any) -> "Certificate":
-        """The certificate from a `to_json` dict; a missing or extra field raises `MomriskError`."""
+        """The certificate from a `to_json` dict; a missing or extra field raises `MomriskError`.
+
+        `reference` may be absent (a paper certificate), and `status` (a file from before
+        it existed: `"optimal"`, see `Certificate`).
+        """
         if not isinstance(data, dict):
             raise MomriskError(f"a certificate must be a JSON object, got {type(data).__name__}")
         names = {f.name for f in dataclasses.fields(cls)}
-        missing, extra = names - set(data) - {"reference"}, set(data) - names
+        missing, extra = names - set(data) - {"reference", "status"}, set(data) - names
         if missing:
             raise MomriskError(f"certificate is missing field(s) {', '.join(sorted(missing))}")
         if extra:
@@ -235,19 +292,41 @@ def _canonical(payload: dict[str, Any]) -> bytes:
     return json.dumps(payload, sort_keys=True, separators=(",", ":"), allow_nan=False).encode()
 
 
-def _encode(cert: Certificate) -> str:
-    verify(cert)
+# Bump when `verify` changes: stamps made by an older check are then no longer trusted.
+_VERIFICATION_VERSION = "1"
+
+
+def _stamp(key: bytes, digest: str) -> str:
+    """The `verified` stamp of a payload with this sha256: an HMAC under the cache's own key (`CertificateCache`)."""
+    message = f"{_FORMAT_VERSION}|{_VERIFICATION_VERSION}|{digest}".encode()
+    return hmac.new(key, message, hashlib.sha256).hexdigest()
+
+
+def _encode(cert: Certificate, *, verified: bool = False, stamp_key: bytes | None = None) -> str:
+    """The file's text. `verify`s first unless the caller just did (`verified`).
+
+    With a `stamp_key` the envelope also holds `verified`, an HMAC of the payload's sha256
+    under that key: a later `_decode` with the same key that finds it intact may skip the
+    exact re-check, since this very content passed it here.
+    """
+    if not verified:
+        verify(cert)
     payload = cert.to_json()
-    envelope = {
-        "format": _FORMAT,
-        "format_version": _FORMAT_VERSION,
-        "sha256": hashlib.sha256(_canonical(payload)).hexdigest(),
-        "payload": payload,
-    }
+    digest = hashlib.sha256(_canonical(payload)).hexdigest()
+    envelope = {"format": _FORMAT, "format_version": _FORMAT_VERSION, "sha256": digest, "payload": payload}
+    if stamp_key is not None:
+        envelope["verified"] = _stamp(stamp_key, digest)
     return json.dumps(envelope, allow_nan=False) + "\n"
 
 
-def _decode(text: str) -> Certificate:
+def _decode(text: str, stamp_key: bytes | None = None) -> Certificate:
+    """The certificate in a file's text, checked: format, schema, checksum, and `verify`.
+
+    `verify` (the exact minima) is skipped only when `stamp_key` is given and the file's
+    `verified` stamp is that key's HMAC of this payload's sha256 (`_encode`); a file
+    without it, or whose stamp does not match (edited, even with a recomputed checksum,
+    or stamped under another key), is verified in full.
+    """
     try:
         envelope = json.loads(text)
     except json.JSONDecodeError as e:
@@ -258,7 +337,9 @@ def _decode(text: str) -> Certificate:
         raise MomriskError(
             f"certificate format version {envelope.get('format_version')!r}, this momrisk-jax reads {_FORMAT_VERSION}"
         )
-    if set(envelope) != {"format", "format_version", "sha256", "payload"}:
+    if not {"format", "format_version", "sha256", "payload"} <= set(envelope) <= {
+        "format", "format_version", "sha256", "payload", "verified"
+    }:
         raise MomriskError("certificate file has unexpected top-level fields")
     payload = envelope["payload"]
     if not isinstance(payload, dict):
@@ -270,7 +351,9 @@ def _decode(text: str) -> Certificate:
     if digest != envelope["sha256"]:
         raise MomriskError("checksum mismatch: the certificate was edited or corrupted")
     cert = Certificate.from_json(payload)
-    verify(cert)
+    stamp = envelope.get("verified")
+    if not (stamp_key is not None and isinstance(stamp, str) and hmac.compare_digest(stamp, _stamp(stamp_key, digest))):
+        verify(cert)
     return cert
 
 
@@ -351,7 +434,7 @@ def save_certificate(cert: Certificate, path: str | os.PathLike) -> None:
         raise MomriskError(f"cannot write certificate '{path}': {e.strerror or e}") from None
 
 
-def load_certificate(path: str | os.PathLike) -> Certificate:
+def load_certificate(path: str | os.PathLike, *, _stamp_key: bytes | None = None) -> Certificate:
     """Read a certificate file and re-verify it exactly.
 
     Checks the format tag, the schema (fields, shapes, finite values), the sha256
@@ -372,7 +455,7 @@ def load_certificate(path: str | os.PathLike) -> Certificate:
     except (OSError, UnicodeDecodeError) as e:
         raise MomriskError(f"cannot read certificate file '{path}': {e}") from None
     try:
-        return _decode(text)
+        return _decode(text, _stamp_key)
     except MomriskError as e:
         raise MomriskError(f"certificate file '{path}': {e}") from None
 

@@ -51,7 +51,14 @@ import numpy as np
 import scipy.sparse
 from numpy.polynomial import chebyshev as C
 
-from .._certificate import FORMULATION_VERSION, Certificate, check_reference, check_request
+from .._certificate import (
+    FORMULATION_VERSION,
+    STATUSES,
+    Certificate,
+    canonical_reference,
+    check_reference,
+    check_request,
+)
 from .._errors import MomriskError, SolverError
 from .._validation import EPS
 from .._verification import critical_points, deficit, evaluation_margin, ge1_pieces, integral, integral_weights, lift
@@ -119,24 +126,30 @@ def fit_certificate(
       Chebyshev moments $m_k = E_\mu[T_k]$, $k = 0..d$, of a measure $\mu$ on
       $[-1, 1]$: then both polynomials minimise $E_\mu[p]$ (plus the rounding
       margins of the bound, see `_solve_lp`), the sharpest certificate for $\mu$
-      and those near it. Recorded in the certificate (`Certificate.reference`).
+      and those near it. Solved for, and recorded (`Certificate.reference`), in
+      canonical form (`canonical_reference`: 34 significant bits, about 10 digits), so that the
+      certificate is exactly what its cache key names.
 
-    **Returns:** a verified `Certificate`. Raises `MomriskError` for bad input and
-    `SolverError` when the solver fails.
+    **Returns:** a verified `Certificate`, with `status` how the solve ended (the
+    worse of its two polynomials', see `STATUSES`): `"best_iterate"` when a weighted
+    LP failed and its best polynomial so far (at worst $p = 1$, valid) was kept, which
+    `get_certificate` neither caches nor, by default, returns. Raises `MomriskError`
+    for bad input and `SolverError` when the solver fails.
     """
     lo, hi, d, form = check_request(lower, upper, degree, formulation)
     solver = check_solver(solver)
-    ref = None if reference is None else check_reference(reference, d)
+    ref = None if reference is None else canonical_reference(check_reference(reference, d))
     # The solves see a probability measure: the argmin is the same, the tolerances fit.
     weights = None if ref is None else ref / ref[0]
     solve = _solve_lp if form == "lp" else _solve_sos
     start = time.perf_counter()
-    polys = {}
+    polys, status = {}, STATUSES[0]
     for side in ("inside", "outside"):
         ge1 = ge1_pieces(lo, hi, side)
-        raw, critical = _closed_form(ge1, d), None
+        raw, critical, ended = _closed_form(ge1, d), None, STATUSES[0]
         if raw is None:
-            raw, critical = solve(ge1, d, solver, weights)
+            raw, critical, ended = solve(ge1, d, solver, weights)
+        status = max(status, ended, key=STATUSES.index)
         polys[side] = lift(raw, ge1, critical=critical)
     seconds = time.perf_counter() - start
     (inside, lift_in), (outside, lift_out) = polys["inside"], polys["outside"]
@@ -155,6 +168,7 @@ def fit_certificate(
         versions=_versions(),
         solve_seconds=seconds,
         reference=ref,
+        status=status,
     )
 
 
@@ -203,8 +217,8 @@ def _closed_form(ge1: tuple[_Interval, ...], degree: int) -> np.ndarray | None:
     return c
 
 
-def _run(problem: cp.Problem, solver: str) -> None:
-    """Solve with `solver`; `SolverError` unless it returns a (possibly inaccurate) optimum."""
+def _run(problem: cp.Problem, solver: str) -> str:
+    """Solve with `solver`; `SolverError` unless it returns a (possibly inaccurate) optimum; its `STATUSES` entry."""
     options = _CLARABEL if solver == "CLARABEL" else {}
     try:
         with warnings.catch_warnings():
@@ -216,6 +230,7 @@ def _run(problem: cp.Problem, solver: str) -> None:
         raise SolverError(f"the {solver} solve of the certificate failed: {e}") from None
     if problem.status not in (cp.OPTIMAL, cp.OPTIMAL_INACCURATE):
         raise SolverError(f"the {solver} solve of the certificate failed with status {problem.status!r}")
+    return "optimal" if problem.status == cp.OPTIMAL else "inaccurate"
 
 
 # --- "lp": discretise, reduce locally, exchange ---------------------------------------
@@ -262,8 +277,8 @@ def _vander(t: np.ndarray, degree: int, order: int = 0) -> np.ndarray:
 
 def _solve_lp(
     ge1: tuple[_Interval, ...], degree: int, solver: str, reference: np.ndarray | None = None
-) -> tuple[np.ndarray, np.ndarray]:
-    r"""The "lp" solve; returns the coefficients and their critical points.
+) -> tuple[np.ndarray, np.ndarray, str]:
+    r"""The "lp" solve; returns the coefficients, their critical points and how it ended (`STATUSES`).
 
     With a `reference` (Chebyshev moments of a probability measure $\mu$) the
     objective is $E_\mu[p] = m \cdot c$ plus $\kappa \sum_k |c_k|$, the rounding
@@ -275,7 +290,8 @@ def _solve_lp(
     rule of $\mu$ (`_support_points`), and the exchange do the work, to a relative
     gap of `_REL_GAP`. Should an LP still fail, $p$ is capped on the grid
     (`_CAPS`), and if that fails too the best polynomial so far (at worst
-    $p = 1$) is returned: it is lifted and valid, only not sharp.
+    $p = 1$) is returned with status `"best_iterate"`: it is lifted and valid, only
+    not sharp. An exchange that runs out of rounds short of its gap ends `"inaccurate"`.
     """
     pieces = _tile(ge1)
     weighted = reference is not None
@@ -316,7 +332,7 @@ def _solve_lp(
                 except SolverError:
                     caps.pop(0)
                     if not caps:
-                        return best
+                        return (*best, "best_iterate")
         polished = None if weighted else _newton_polish(c_lp, dual, grid, owner, pieces, weights)
         tried = [] if polished is None else [(polished, *_shortfall(polished, ge1))]
         # The LP's own solution (whose exact check costs another root finding) only
@@ -336,8 +352,9 @@ def _solve_lp(
         lp_cost = objective(c_lp)
         gap = _REL_GAP * max(lp_cost, 0.0) + _TARGET if weighted else _GAP
         if done or best_cost <= lp_cost + gap:
-            break
-    return best
+            # Under a cap the gap is that of the capped problem: not the LP's optimum.
+            return (*best, "optimal" if caps[0] is None else "inaccurate")
+    return (*best, "inaccurate")
 
 
 def _support_points(moments: np.ndarray) -> np.ndarray:
@@ -683,7 +700,7 @@ def _newton(c, t, bound, piece, lam, pieces, weights, iterations=30):
 
 def _solve_sos(
     ge1: tuple[_Interval, ...], degree: int, solver: str, reference: np.ndarray | None = None
-) -> tuple[np.ndarray, None]:
+) -> tuple[np.ndarray, None, str]:
     c = cp.Variable(degree + 1)
     one = np.zeros(degree + 1)
     one[0] = 1.0
@@ -691,8 +708,8 @@ def _solve_sos(
     for a, b in ge1:
         constraints += _nonnegative(c - one, a, b, degree)
     weights = integral_weights(degree) if reference is None else reference
-    _run(cp.Problem(cp.Minimize(weights @ c), constraints), solver)
-    return np.asarray(c.value, dtype=float), None
+    status = _run(cp.Problem(cp.Minimize(weights @ c), constraints), solver)
+    return np.asarray(c.value, dtype=float), None, status
 
 
 def _nonnegative(q: cp.Expression, a: float, b: float, degree: int) -> list[cp.Constraint]:

@@ -114,9 +114,10 @@ def test_weighted_certificate_records_its_reference_and_verifies():
     m = truncated_normal_moments(0.3, 0.05, D)
     cert = fit_certificate(*K, D, reference=m)
     verify(cert)
-    assert np.array_equal(cert.reference, m)
+    # It is solved for, and records, the reference in canonical form: 34 significant bits.
+    assert np.all(np.abs(cert.reference - m) <= 2.0**-34 * np.abs(m) + 1e-13)
     again = Certificate.from_json(json.loads(json.dumps(cert.to_json())))
-    assert again == cert and np.array_equal(again.reference, m)
+    assert again == cert and np.array_equal(again.reference, cert.reference)
     # The paper's certificate keeps its old JSON: no reference field.
     assert "reference" not in get_certificate(*K, D, cache=False).to_json()
 
@@ -219,7 +220,7 @@ def test_atlas_members_are_cached_by_reference(tmp_path, monkeypatch):
         assert get_certificate(*K, D, cache=cache, reference=r1) == first
     get_certificate(*K, D, cache=cache, reference=r2)
     get_certificate(*K, D, cache=cache)
-    assert len(calls) == 3 and len(list(tmp_path.iterdir())) == 3
+    assert len(calls) == 3 and len(list(tmp_path.glob("*.json"))) == 3
     paths = {cache.path(*K, D), cache.path(*K, D, reference=r1), cache.path(*K, D, reference=r2)}
     assert len(paths) == 3
     # An entry holding another reference's certificate is a miss, with a warning.

@@ -60,7 +60,7 @@ def test_hit_avoids_the_solve(tmp_path, solves):
     get_certificate(*K, 9, cache=cache)
     get_certificate(-0.1, 0.25, 8, cache=cache)
     get_certificate(*K, 8, cache=cache, formulation="sos")
-    assert len(solves) == 4 and len(list(cache.directory.iterdir())) == 4
+    assert len(solves) == 4 and len(list(cache.directory.glob("*.json"))) == 4
 
 
 def test_no_cache_always_solves(tmp_path, solves, monkeypatch):
@@ -347,7 +347,8 @@ def test_processes_fit_into_one_cache(tmp_path):
         assert (cert.lower, cert.upper, cert.degree) == job[1:]
     assert np.allclose(certs[0].inside, certs[1].inside, atol=1e-9)
     cache = CertificateCache(tmp_path)
-    assert sorted(p.name for p in tmp_path.iterdir()) == sorted({cache.path(*job[1:]).name for job in jobs})
+    assert sorted(p.name for p in tmp_path.glob("*.json")) == sorted({cache.path(*job[1:]).name for job in jobs})
+    assert not list(tmp_path.glob(".*.tmp"))  # no temporary left behind, the stamp key's included
     for job in jobs:
         with warnings.catch_warnings():
             warnings.simplefilter("error")
@@ -359,5 +360,5 @@ def test_concurrent_writers_and_readers_never_see_a_partial_file(tmp_path):
     with multiprocessing.get_context("spawn").Pool(4) as pool:
         ok = pool.map_async(_hammer, [(str(tmp_path), payload, 25)] * 4).get(timeout=300)
     assert all(ok)
-    assert [p.name for p in tmp_path.iterdir()] == [CertificateCache(tmp_path).path(*K, 40).name]
+    assert [p.name for p in tmp_path.glob("*.json")] == [CertificateCache(tmp_path).path(*K, 40).name]
     assert FORMULATION_VERSION == Certificate.from_json(payload).versions["formulation"]

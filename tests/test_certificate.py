@@ -261,7 +261,7 @@ def test_json_round_trip_is_exact():
     assert again == cert and again is not cert
     assert set(cert.to_json()) == {
         "degree", "lower", "upper", "inside", "outside", "lift_inside", "lift_outside",
-        "objective_inside", "objective_outside", "formulation", "solver", "versions", "solve_seconds",
+        "objective_inside", "objective_outside", "formulation", "solver", "versions", "solve_seconds", "status",
     }  # fmt: skip
     assert {"numpy", "cvxpy", "clarabel", "formulation"} <= set(cert.versions)
     assert cert.solve_seconds >= 0.0
