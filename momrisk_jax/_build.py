@@ -235,7 +235,8 @@ def risk_model(
             raise MomriskError("risk_model: like= fixes cover and certificates; pass either like= or them, not both")
         cover, certificates = _strategy_of(like)
         degree = like.degree if degree is None else degree
-        reason = "like="
+        # The reason is static, so the second model keeps the first's: one compilation for both.
+        reason = like.reason
     certificates = Fitted() if certificates is None else certificates
     if not isinstance(certificates, AbstractCertificates):
         raise MomriskError(
@@ -250,6 +251,8 @@ def risk_model(
         )
     if isinstance(cover, AutoCover):
         cover, reason = cover.select(problem, certificates)
+    elif reason is None:
+        reason = "given"
     common = dict(sqrt_cov_bound=sqrt_cov_bound, gaussian_tail=gaussian_tail, cache=cache, solve=solve)
     fitted = isinstance(certificates, Fitted)
     if isinstance(cover, Global):
@@ -279,5 +282,5 @@ def risk_model(
 def _with_strategy(model, strategy, reason):
     # The strategy is static (part of the structure), set once after the build.
     object.__setattr__(model, "strategy", strategy)
-    object.__setattr__(model, "strategy_reason", reason)
+    object.__setattr__(model, "reason", reason)
     return model
