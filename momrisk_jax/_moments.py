@@ -447,7 +447,8 @@ class MomentPlan(eqx.Module):
     constant: Float[Array, ""] = eqx.field(converter=jnp.asarray)
     degree: int = eqx.field(static=True)
     fixed: tuple[Float[Array, " n"], Float[Array, " n"]] | None = None
-    fixed_range: tuple[Float[Array, ""], Float[Array, ""]] = (jnp.zeros(()), jnp.zeros(()))
+    # numpy, not jnp: a jnp default here would start a JAX backend at import.
+    fixed_range: tuple[Float[Array, ""], Float[Array, ""]] = (np.zeros(()), np.zeros(()))
     moving: frozenset[str] | None = eqx.field(static=True, default=None)
     shift_ranges: tuple[tuple[str, float, float], ...] = eqx.field(static=True, default=())
     distributions: tuple[tuple[str, Distribution], ...] = eqx.field(static=True, default=(), repr=False)
