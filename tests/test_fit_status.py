@@ -197,3 +197,28 @@ def test_a_damaged_stamp_key_means_every_read_is_checked(tmp_path, monkeypatch):
     monkeypatch.setattr(certificate_module, "verify", lambda c: checks.append(c) or real(c))
     assert CertificateCache(tmp_path).get(*K, D) == cert and len(checks) == 1
     shutil.rmtree(tmp_path)
+
+
+# --- the fitted objective against an independent lower bound ---------------------------
+
+
+@pytest.mark.parametrize("lower,upper,center,width", [(0.5, 1.0, 0.3, 0.05), (-0.2, 0.4, -0.5, 0.2)])
+def test_fitted_objective_is_near_the_lp_bound(lower, upper, center, width):
+    # The LP on a fine grid (scipy's HiGHS simplex, nothing of the library's solve) is a
+    # relaxation of the semi-infinite LP: its optimum bounds any certificate's E[p] from
+    # below. The fit stays within 10 % of it: Clarabel stops (AlmostSolved) short of the
+    # optimum, whose coefficients are huge (sum |c_k| ~ 1e6 at d = 12; the second case
+    # is 9 % above the bound, 0.1708 against 0.1570 on 4,001 points).
+    import scipy.optimize
+
+    m = truncated_normal_moments(center, width, D)
+    cert = fit_certificate(lower, upper, D, reference=m)
+    assert cert.status == "optimal" and dense_valid(cert)
+    t = np.cos(np.pi * np.arange(1001) / 1000)
+    V = C.chebvander(t, D)
+    ref = cert.reference
+    for coeffs, covered in ((cert.inside, (t >= lower) & (t <= upper)), (cert.outside, (t <= lower) | (t >= upper))):
+        lp = scipy.optimize.linprog(ref, A_ub=-V, b_ub=-covered.astype(float), bounds=(None, None), method="highs-ds")
+        assert lp.status == 0, lp.message
+        got = float(ref @ coeffs)
+        assert lp.fun - 1e-7 <= got <= 1.1 * lp.fun + 1e-7, (got, lp.fun)
