@@ -1,7 +1,7 @@
 """Offline cost of the indicator certificates: LP (default) and SOS solve times, lifts; fitted members.
 
 Run: python benchmarks/bench_certificates.py [--degrees 20,40,...] [--sos-degrees 10,...,60] [--lower L --upper U]
-     [--fitted-degrees 20,40,88] [--fitted-cases 12] [--fitted-repeat 3]
+     [--fitted-degrees 20,40,88] [--fitted-cases 12] [--fitted-repeat 3]  (the fitted table: by default only without --degrees)
 
 For K = [lower, upper] (default Example 1's [-0.1, 0.2]) this prints two markdown
 tables of the wall time of `offline.fit_certificate` (both polynomials, p_K and
@@ -74,6 +74,9 @@ def reference_set(degree: int, cases: int = 24, seed: int = 0) -> list[tuple[flo
     return out
 
 
+DEGREES = "20,40,66,88,100,150,200,300,400"
+
+
 def _median_seconds(fn, repeat: int) -> float:
     times = []
     for _ in range(repeat):
@@ -86,7 +89,7 @@ def _median_seconds(fn, repeat: int) -> float:
 def fitted_table(degrees, cases: int, repeat: int) -> None:
     """Paper and fitted solve times over `reference_set`, and the load cost of a stored member."""
     print("\nFitted members (`reference=m`) against the paper's LP, over `reference_set` "
-          f"({cases} cases, each the median of {repeat} runs after a warm-up solve; seconds).")
+          f"({cases} cases, each the median of {repeat} runs, 1 above d = 60, after a warm-up solve; seconds).")
     print("Before: measured at 70873c1 on the same set (24 cases). A fitted LP is degenerate: Clarabel")
     print("stops AlmostSolved after 30-150 iterations of a dense KKT system, 4-10 exchange rounds a side.\n")
     print("| certificate | d | before median | before p90 | after median | after p90 | after max | after / paper (median) |")
@@ -94,9 +97,12 @@ def fitted_table(degrees, cases: int, repeat: int) -> None:
     loads = []
     for d in degrees:
         refs = reference_set(d, cases)
+        repeat_d = repeat if d <= 60 else 1
         fit_certificate(refs[0][0], refs[0][1], d, reference=refs[0][2])  # warm-up (imports, caches)
-        paper = np.array([_median_seconds(lambda: fit_certificate(lo, hi, d), repeat) for lo, hi, _ in refs])
-        fitted = np.array([_median_seconds(lambda: fit_certificate(lo, hi, d, reference=m), repeat) for lo, hi, m in refs])
+        paper = np.array([_median_seconds(lambda: fit_certificate(lo, hi, d), repeat_d) for lo, hi, _ in refs])
+        fitted = np.array(
+            [_median_seconds(lambda: fit_certificate(lo, hi, d, reference=m), repeat_d) for lo, hi, m in refs]
+        )
         b_paper, b_fitted, b_p90 = BEFORE.get(d, (float("nan"),) * 3)
         print(f"| paper | {d} | {b_paper:.3f} | | {np.median(paper):.3f} | {np.quantile(paper, 0.9):.3f} | {paper.max():.3f} | 1 |")
         print(
@@ -136,14 +142,20 @@ def timed_fit(lower: float, upper: float, degree: int, formulation: str, repeat:
 
 def main(argv=None) -> None:
     parser = argparse.ArgumentParser(description=__doc__.splitlines()[0])
-    parser.add_argument("--degrees", default="20,40,66,88,100,150,200,300,400", help="degrees of the LP table")
+    parser.add_argument("--degrees", default=DEGREES, help="degrees of the LP table")
     parser.add_argument("--sos-degrees", default="10,20,30,40,50,60", help="degrees of the SOS-vs-LP table")
     parser.add_argument("--lower", type=float, default=-0.1)
     parser.add_argument("--upper", type=float, default=0.2)
-    parser.add_argument("--fitted-degrees", default="20,40,88", help="degrees of the fitted-member table ('' for none)")
+    parser.add_argument(
+        "--fitted-degrees",
+        default=None,
+        help="degrees of the fitted-member table ('' for none; default 20,40,88, none when --degrees is given)",
+    )
     parser.add_argument("--fitted-cases", type=int, default=12, help="cases of `reference_set` per degree")
-    parser.add_argument("--fitted-repeat", type=int, default=3, help="runs per case (median)")
+    parser.add_argument("--fitted-repeat", type=int, default=3, help="runs per case (median; 1 above d = 60)")
     args = parser.parse_args(argv)
+    if args.fitted_degrees is None:  # the quick and smoke modes pass --degrees: minutes saved
+        args.fitted_degrees = "20,40,88" if args.degrees == DEGREES else ""
     parse = lambda text: [int(d) for d in text.split(",") if d]
 
     print(machine())

@@ -300,6 +300,8 @@ def get_certificate(
     cert = solver(lo, hi, d, form) if ref is None else solver(lo, hi, d, form, ref)
     if not isinstance(cert, Certificate):
         raise MomriskError(f"solve: the solver returned {type(cert).__name__}, not a Certificate")
+    # Whatever solved it (a solver patched in included), the answer is checked here, once:
+    # the entry's stamp then records this check.
     verify(cert)
     if (cert.lower, cert.upper, cert.degree) != (lo, hi, d) or not _same_reference(cert, ref):
         raise MomriskError(

@@ -57,6 +57,9 @@ def sharp_bounds(moments, lower: float, upper: float) -> tuple[float, float]:
     $N(0.125, 0.055)$, $K = [0.5, 1]$, d = 12 (truth $3.5 \cdot 10^{-12}$) it gives
     $5.2 \cdot 10^{-6}$ at $\sum_k |c_k| \approx 200$, where a certificate of
     $9.3 \cdot 10^{-7}$ exists at $\sum_k |c_k| \approx 7700$ (a simplex solve, lifted).
+    The LP is solved for $m$ in canonical form (34 significant bits, `canonical_reference`)
+    and the bound evaluated at $m$ itself; a fit that did not converge
+    (`Certificate.status` `"best_iterate"`, at worst $p = 1$) still gives a valid bound.
 
     **Arguments:**
 
