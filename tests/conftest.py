@@ -5,12 +5,27 @@ import tempfile
 import uuid
 
 import jax
+from hypothesis import HealthCheck, settings
 
 # Bounds are only certified in float64; the library refuses to run without it.
 jax.config.update("jax_enable_x64", True)
 # No silent promotion between dtypes: a float32 (or int) array mixed into float64
 # arithmetic is an error here, so the library's own casts are explicit.
 jax.config.update("jax_numpy_dtype_promotion", "strict")
+
+# Hypothesis: in CI (`CI` set, as .ci/run's runner sets it) the examples are derived from
+# each test's name, so a run is repeatable and a failure reproduces from the log alone;
+# no example database (a fresh clone has none to replay). On a developer's machine the
+# examples are random and failures are replayed from the local database. Neither has a
+# per-example deadline: the first example of a test pays for JAX's compilation. A test's
+# own @settings override these fields only where it names them (it is built from the
+# profile loaded here, before the test modules are imported).
+settings.register_profile(
+    "ci", derandomize=True, database=None, deadline=None, print_blob=True, suppress_health_check=[HealthCheck.too_slow]
+)
+settings.register_profile("dev", deadline=None)
+_IN_CI = os.environ.get("CI", "").strip().lower() not in ("", "0", "false", "no")
+settings.load_profile(os.environ.get("HYPOTHESIS_PROFILE") or ("ci" if _IN_CI else "dev"))
 
 # Never read or write the user's real certificate cache from the tests. Certificates
 # solved during one session are shared by all tests of that session, and by all of

@@ -1,7 +1,7 @@
 """Fuzzing the inputs that come from outside: polynomial strings, problem files, the CLI.
 
 The contract: `parse_polynomial` and `parse_problem` either succeed or raise
-`MomriskError` (never another exception), within a time limit; the CLI either
+`MomriskError` (never another exception), without hanging; the CLI either
 answers (exit 0) or exits 2 with exactly one line `error: ...` on stderr, never a
 traceback, an internal error (exit 1) or a hang; and nothing in the package can
 evaluate the text it reads.
@@ -16,7 +16,6 @@ import pathlib
 import subprocess
 import sys
 import tempfile
-import time
 
 import pytest
 from hypothesis import HealthCheck, assume, example, given, settings
@@ -29,23 +28,27 @@ from momrisk_jax._cli import main
 REPO = pathlib.Path(__file__).resolve().parent.parent
 PACKAGE = pathlib.Path(momrisk_jax.__file__).resolve().parent
 EXAMPLES = sorted((REPO / "examples" / "problems").glob("*.toml"))
-# Generous: the machine may be shared. A hang is minutes.
-TIME_LIMIT = 20.0
+# Hang guards, not timings (speed is benchmarked, not tested): a hang is minutes to hours,
+# and the machine may be shared. pytest-timeout's thread method, as Hypothesis would catch
+# the signal method's exception and replay the example to shrink it, with no timer left.
+# Per test, over all its examples: the slowest of these takes ~15 s on 2 shared cores.
+HANG = 600
+pytestmark = pytest.mark.timeout(HANG, method="thread")
+# A subprocess that should be done in a second: cut off well before the test's guard.
+SUBPROCESS_LIMIT = 120.0
 
 FUZZ = settings(max_examples=150, deadline=None, derandomize=True, suppress_health_check=list(HealthCheck))
 FUZZ_CLI = settings(max_examples=25, deadline=None, derandomize=True, suppress_health_check=list(HealthCheck))
 
 
 def parses_or_refuses(parse, text):
-    """Run `parse(text)`: it returns, or raises MomriskError, within TIME_LIMIT."""
-    start = time.perf_counter()
+    """Run `parse(text)`: it returns, or raises MomriskError (with a message); the test's
+    timeout guards against a hang."""
     try:
         result = parse(text)
     except MomriskError as e:
         result = e
         assert str(e), "a MomriskError must say what is wrong"
-    elapsed = time.perf_counter() - start
-    assert elapsed < TIME_LIMIT, f"took {elapsed:.1f} s"
     return result
 
 
@@ -275,9 +278,10 @@ except MomriskError:
 def test_long_dotted_key_does_not_hang():
     # In a subprocess, so that the hang can be cut off.
     try:
-        subprocess.run([sys.executable, "-c", _DOTTED], cwd=REPO, timeout=TIME_LIMIT, capture_output=True)
+        run = subprocess.run([sys.executable, "-c", _DOTTED], cwd=REPO, timeout=SUBPROCESS_LIMIT, capture_output=True)
     except subprocess.TimeoutExpired:
-        pytest.fail(f"parse_problem ran longer than {TIME_LIMIT} s")
+        pytest.fail(f"parse_problem ran longer than {SUBPROCESS_LIMIT} s: a hang")
+    assert run.returncode == 0, run.stderr[-2000:]
 
 
 # --- the CLI, in-process ----------------------------------------------------------------
@@ -285,11 +289,8 @@ def test_long_dotted_key_does_not_hang():
 
 def run_cli(capsys, argv):
     capsys.readouterr()
-    start = time.perf_counter()
     rc = main([str(a) for a in argv])
-    elapsed = time.perf_counter() - start
     out, err = capsys.readouterr()
-    assert elapsed < 60.0, f"{argv}: took {elapsed:.0f} s"
     assert "Traceback" not in err and "Traceback" not in out
     if rc == 0:
         assert out.strip(), f"{argv}: exit 0 with nothing on stdout"

@@ -1,7 +1,6 @@
 """Polynomial: parsing, canonical form, evaluation, algebra, splitting, robustness."""
 
 import math
-import time
 
 import jax
 import jax.numpy as jnp
@@ -276,37 +275,34 @@ def test_not_a_string():
 # --- resource limits: fast, clear errors, never RecursionError/MemoryError/hang -----
 
 
-def _fast(thunk, seconds=30.0):
-    # A guard against a hang (an unchecked expansion runs for hours), not a timing: speed
-    # is benchmarked, not tested. The bound leaves a slow or shared CI machine room: the
-    # 2,000 powers below took 3.2 s on a 2-core AMD EPYC with another test run beside them.
-    start = time.perf_counter()
-    try:
-        return thunk()
-    finally:
-        assert time.perf_counter() - start < seconds
+# Hang guards, not timings (an unchecked expansion runs for hours; speed is benchmarked,
+# not tested): generous, for a slow or shared CI machine (the 2,000 powers below took
+# 3.2 s on a 2-core AMD EPYC with another test run beside them).
+HANG = 300
 
 
+@pytest.mark.timeout(HANG)
 def test_ten_thousand_terms_parse_quickly():
     rng = np.random.default_rng(1)
     terms = [
         f"{float(c)!r}*a^{i % 5}*b^{(i // 5) % 5}*c^{(i // 25) % 5}*d^{(i // 125) % 5}*e^{(i // 625) % 16}"
         for i, c in enumerate(rng.uniform(-1, 1, 10_000))
     ]
-    p = _fast(lambda: parse_polynomial(" + ".join(terms)))
+    p = parse_polynomial(" + ".join(terms))
     assert len(p.coeffs) == 10_000
     flat = " - ".join(f"{i}.5*v{i}" for i in range(10_000))  # 10,000 variables too
-    assert _fast(lambda: parse_polynomial(flat)).degree == 1
+    assert parse_polynomial(flat).degree == 1
 
 
+@pytest.mark.timeout(HANG)
 def test_deep_nesting():
     ok = "(" * MAX_NESTING + "x" + ")" * MAX_NESTING
     assert parse_polynomial(ok) == Polynomial.variable("x")
     deep = "(" * 100_000 + "x" + ")" * 100_000
     with pytest.raises(MomriskError, match=f"nested deeper than {MAX_NESTING} at column {MAX_NESTING + 1}"):
-        _fast(lambda: parse_polynomial(deep))
+        parse_polynomial(deep)
     # Unary minus needs no stack either.
-    assert _fast(lambda: parse_polynomial("-" * 200_001 + "x")) == -Polynomial.variable("x")
+    assert parse_polynomial("-" * 200_001 + "x") == -Polynomial.variable("x")
 
 
 @pytest.mark.parametrize(
@@ -320,9 +316,10 @@ def test_deep_nesting():
         ("x" * 1_000_001, "input longer than 1000000 characters"),
     ],
 )
+@pytest.mark.timeout(HANG)
 def test_size_limits(text, fragment):
     with pytest.raises(MomriskError, match=fragment):
-        _fast(lambda: parse_polynomial(text))
+        parse_polynomial(text)
 
 
 @settings(max_examples=300, deadline=None)

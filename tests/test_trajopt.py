@@ -1,9 +1,16 @@
-"""The trajectory-optimisation example (examples/trajopt), end to end on its quick instance.
+"""The trajectory-optimisation example (examples/trajopt), end to end.
+
+Two instances: the tiny one (`Config.tiny()`: two static obstacles, 12 steps, degree 12)
+in the default tier, and the quick one (`--quick`: all three obstacles, 20 steps,
+degree 20, grids of 32; about 8 minutes into a cold certificate cache on 2 cores) in
+the slow tier (`pytest -m slow`). Both are checked alike.
 
 The plan's risk is checked by a Monte Carlo written here in numpy and scipy, with its
 own seed: the error dynamics simulated step by step, the obstacles' parameters drawn
 by scipy, the polynomials evaluated from their coefficients. None of the example's
-or the library's samplers or evaluators is involved.
+or the library's samplers or evaluators is involved, and none of the verdicts the
+example computed itself (its `holds`, its `upper_at_least_mc_minus_3_stderr`) is
+taken on trust.
 """
 
 import json
@@ -19,14 +26,30 @@ from examples.trajopt.scenario import STATE, make_scenario
 
 MC_SAMPLES = 40_000
 
+CONFIGS = {"tiny": Config.tiny, "quick": Config.quick}
+
 
 # The quick instance as `--quick` runs it (its LocalModels on grids of 32 intervals: into
 # the tests' fresh cache the default 64's certificates were the largest part of the suite,
-# this fixture 1,002 s, against 485 s at 32; 2026-12-22, 2 cores).
+# this fixture 1,002 s, against 485 s at 32; 2026-12-22, 2 cores): slow tier only.
+@pytest.fixture(scope="module", params=["tiny", pytest.param("quick", marks=pytest.mark.slow)])
+def instance(request, tmp_path_factory):
+    out = tmp_path_factory.mktemp(f"trajopt-{request.param}")
+    return request.param, run(CONFIGS[request.param](), out, verbose=False), out
+
+
 @pytest.fixture(scope="module")
-def quick(tmp_path_factory):
-    out = tmp_path_factory.mktemp("trajopt")
-    return run(Config.quick(), out, verbose=False), out
+def checked(instance):
+    """The instance and the independent Monte Carlo of its momrisk plan."""
+    name, summary, _ = instance
+    config = summary["config"]
+    obstacles = None if config["obstacles"] is None else tuple(config["obstacles"])
+    scenario = make_scenario(
+        steps=config["steps"], degree=config["degree"], delta=config["delta"], obstacles=obstacles
+    )
+    assert [o.name for o in scenario.obstacles] == summary["obstacles"]
+    positions = np.array(summary["methods"]["momrisk"]["positions"])
+    return name, summary, independent_monte_carlo(scenario, positions, MC_SAMPLES, seed=2024)
 
 
 def _scipy_law(dist):
@@ -75,23 +98,55 @@ def independent_monte_carlo(scenario, positions, samples, seed):
     return step, se(step), total, se(total)
 
 
-def test_momrisk_plan_is_certified_against_an_independent_monte_carlo(quick):
-    summary, _ = quick
-    scenario = make_scenario(steps=summary["config"]["steps"], degree=summary["config"]["degree"])
-    positions = np.array(summary["methods"]["momrisk"]["positions"])
-    step, step_se, total, total_se = independent_monte_carlo(scenario, positions, MC_SAMPLES, seed=2024)
+def test_momrisk_plan_is_certified_against_an_independent_monte_carlo(checked):
+    _, summary, (step, step_se, total, total_se) = checked
     upper = np.array(summary["momrisk_per_step"]["upper"])
     lower = np.array(summary["momrisk_per_step"]["lower"])
+    assert upper.shape == step.shape == (summary["config"]["steps"] + 1,)
     # The certified per-step bounds bracket what is seen, up to 3 standard errors.
-    assert np.all(upper >= step - 3.0 * step_se - 1e-12)
-    assert np.all(lower <= step + 3.0 * step_se + 1e-12)
-    # Boole over the steps: the plan's total risk is below its summed bounds and so the budget.
+    assert np.all(upper >= step - 3.0 * step_se - 1e-12), (upper, step, step_se)
+    assert np.all(lower <= step + 3.0 * step_se + 1e-12), (lower, step, step_se)
+    # Boole over the steps: the plan's summed bounds are within the budget, and the
+    # total risk seen is below them.
     assert upper.sum() <= summary["delta"] + 1e-9
     assert total <= upper.sum() + 3.0 * total_se
+    # The plan's real collision risk is within the budget (up to its standard error).
+    assert total <= summary["delta"] + total_se, (total, total_se)
 
 
-def test_writes_summary_and_figures(quick):
-    summary, out = quick
+def test_momrisk_plan_sits_on_its_chance_constraints(checked):
+    # Not a plan that ignores the obstacles: some chance constraint is active, and the
+    # independent Monte Carlo sees collisions where the plan spends its budget.
+    _, summary, (step, _, total, _) = checked
+    row = summary["methods"]["momrisk"]
+    assert row["solver_success"], row["solver_message"]
+    assert row["active_constraints"], "the optimum should sit on some chance constraint"
+    assert total > 0.0, "no collision in the independent Monte Carlo: the plan never comes near an obstacle"
+    upper = np.array(summary["momrisk_per_step"]["upper"])
+    assert step[np.argmax(upper)] > 0.0
+
+
+def test_example_monte_carlo_agrees_with_the_independent_one(checked):
+    # The example's own verification (examples/trajopt/verify.py, in JAX) estimates the
+    # same probability from other draws: the two agree within their standard errors.
+    _, summary, (step, step_se, total, total_se) = checked
+    row = summary["methods"]["momrisk"]
+    assert abs(row["mc_risk"] - total) <= 4.0 * np.hypot(row["mc_stderr"], total_se) + 1e-12, (row["mc_risk"], total)
+    mc, mc_se = np.array(row["mc_step_risk"]), np.array(row["mc_step_stderr"])
+    assert np.all(np.abs(mc - step) <= 4.0 * np.hypot(mc_se, step_se) + 1e-12), (mc, step)
+
+
+def test_momrisk_plan_is_cheaper_than_cantelli(instance):
+    # Both are certified; tighter bounds must buy a cheaper plan, not just a valid one
+    # (quick instance, 2026-12-12: 12.38 against 13.24; tiny, 2026-12-23: 12.35 against 12.95).
+    _, summary, _ = instance
+    costs = {name: row["cost"] for name, row in summary["methods"].items()}
+    assert summary["methods"]["cantelli"]["solver_success"], summary["methods"]["cantelli"]["solver_message"]
+    assert costs["momrisk"] < costs["cantelli"] - 0.1, costs
+
+
+def test_writes_summary_and_figures(instance):
+    _, summary, out = instance
     assert json.loads((out / "summary.json").read_text()) == json.loads(json.dumps(summary))
     for name in ("scenario.png", "risk_per_step.png"):
         assert (out / name).stat().st_size > 10_000
@@ -99,33 +154,6 @@ def test_writes_summary_and_figures(quick):
         row = summary["methods"][method]
         for field in ("cost", "mc_risk", "mc_stderr", "delta", "wall_s", "holds", "active_constraints", "solver_success"):
             assert field in row, (method, field)
-
-
-def test_momrisk_plan_meets_the_budget(quick):
-    summary, _ = quick
-    row = summary["methods"]["momrisk"]
-    assert row["solver_success"], row["solver_message"]
-    # The Monte Carlo estimate of the real (untruncated) collision probability.
-    assert row["mc_risk"] <= summary["delta"], f"MC risk {row['mc_risk']} +- {row['mc_stderr']}"
-    assert row["active_constraints"], "the optimum should sit on some chance constraint"
-
-
-def test_momrisk_plan_is_cheaper_than_cantelli(quick):
-    # Both are certified; tighter bounds must buy a cheaper plan (quick instance,
-    # 2026-12-12: 12.38 against 13.24), not just a valid one.
-    summary, _ = quick
-    costs = {name: row["cost"] for name, row in summary["methods"].items()}
-    assert costs["momrisk"] < costs["cantelli"] - 0.1, costs
-
-
-def test_momrisk_bound_covers_monte_carlo_at_every_step(quick):
-    summary, _ = quick
-    per_step = summary["momrisk_per_step"]
-    upper, lower = np.array(per_step["upper"]), np.array(per_step["lower"])
-    mc, stderr = np.array(per_step["mc"]), np.array(per_step["mc_stderr"])
-    assert np.all(upper >= mc - 3.0 * stderr)
-    assert np.all(lower <= mc + 3.0 * stderr)
-    assert per_step["upper_at_least_mc_minus_3_stderr"]
 
 
 def test_hulls_hold_every_unsafe_point():

@@ -1,4 +1,4 @@
-"""`python -m examples.trajopt --out DIR [--quick]`: run the trajectory-optimisation example."""
+"""`python -m examples.trajopt --out DIR [--quick | --tiny]`: run the trajectory-optimisation example."""
 
 import jax
 
@@ -15,7 +15,11 @@ from .experiment import Config, run  # noqa: E402
 def main(argv=None) -> None:
     parser = argparse.ArgumentParser(prog="python -m examples.trajopt", description=__doc__)
     parser.add_argument("--out", default="trajopt_out", help="output directory (default: trajopt_out)")
-    parser.add_argument("--quick", action="store_true", help="a small instance (20 steps, degree 20, grids of 32)")
+    size = parser.add_mutually_exclusive_group()
+    size.add_argument("--quick", action="store_true", help="a small instance (20 steps, degree 20, grids of 32)")
+    size.add_argument(
+        "--tiny", action="store_true", help="the tests' instance (two static obstacles, 12 steps, degree 12, grids of 8)"
+    )
     parser.add_argument("--mc-samples", type=int, help="Monte Carlo runs per trajectory (default 100000)")
     parser.add_argument("--degree", type=int, help="certificate degree (default 30; 20 with --quick)")
     parser.add_argument("--method", choices=("fitted", "paper"), help="momrisk's TiledModel certificates (default fitted)")
@@ -27,7 +31,7 @@ def main(argv=None) -> None:
     parser.add_argument("--no-local-support", action="store_true", help="momrisk's TiledModels without local support")
     parser.add_argument("--momrisk-start", choices=("warm", "cantelli"), help="momrisk's SLSQP start (default cantelli)")
     args = parser.parse_args(argv)
-    config = Config.quick() if args.quick else Config.full()
+    config = Config.tiny() if args.tiny else Config.quick() if args.quick else Config.full()
     overrides = {
         "mc_samples": args.mc_samples,
         "degree": args.degree,

@@ -44,6 +44,8 @@ class Config:
         `Planner.optimise`), or `None` for plain SLSQP with its retries (which walks
         through the local support's thin shells into the obstacles: see the README).
     - `delta`: the total risk budget Δ (the per-step budget is 0.4 Δ).
+    - `obstacles`: which of the scenario's obstacles to place (`None`: all three;
+        `scenario.OBSTACLES` names them).
     """
 
     steps: int = 40
@@ -60,6 +62,7 @@ class Config:
     momrisk_start: str = "cantelli"
     trust: float | None = 1.0
     delta: float = 0.05
+    obstacles: tuple[str, ...] | None = None
 
     @classmethod
     def full(cls) -> "Config":
@@ -74,6 +77,16 @@ class Config:
         # 9.0e-3 against 9.2e-3, 2026-12-22) from 2,021 certificates instead of 5,305, so a
         # first run into an empty cache takes 6 minutes of models instead of 15.
         return cls(steps=20, degree=20, grid=32)
+
+    @classmethod
+    def tiny(cls) -> "Config":
+        # The smallest instance that still plans around something: the test suite's
+        # default tier (tests/test_trajopt.py). Two static obstacles (the moving
+        # dumbbell's offset couples into every step's certificates), 12 steps, degree
+        # 12, grids of 8 intervals, fewer Monte Carlo runs and sampled draws.
+        return cls(
+            steps=12, degree=12, grid=8, mc_samples=20_000, sampled_draws=300, maxiter=100, obstacles=("example1", "star")
+        )
 
 
 def _method(name: str, scenario: Scenario, config: Config) -> RiskMethod:
@@ -120,7 +133,7 @@ def run(config: Config, out_dir: str | os.PathLike, *, verbose: bool = True) -> 
     """
     os.makedirs(out_dir, exist_ok=True)
     started = time.perf_counter()
-    scenario = make_scenario(steps=config.steps, degree=config.degree, delta=config.delta)
+    scenario = make_scenario(steps=config.steps, degree=config.degree, delta=config.delta, obstacles=config.obstacles)
     initial = warm_start(scenario)
     plans, planners = {}, {}
     # momrisk last when it starts from Cantelli's plan; the table keeps METHODS' order.

@@ -284,7 +284,18 @@ class Scenario:
         return np.stack([o.reference(self.times) for o in self.obstacles], axis=1)
 
 
-def make_scenario(steps: int = 40, degree: int = 20, *, delta: float = 0.05, sigmas: float = 5.0) -> Scenario:
+# The obstacles of the example, by name, in the order they stand along the way.
+OBSTACLES = ("example1", "star", "dumbbell")
+
+
+def make_scenario(
+    steps: int = 40,
+    degree: int = 20,
+    *,
+    delta: float = 0.05,
+    sigmas: float = 5.0,
+    obstacles: tuple[str, ...] | None = None,
+) -> Scenario:
     """The scenario of the example: 10 s from (0, 0) to (10, 0), three obstacles across the way.
 
     The noise is specified in continuous time (acceleration white noise of
@@ -297,6 +308,8 @@ def make_scenario(steps: int = 40, degree: int = 20, *, delta: float = 0.05, sig
     - `degree`: the certificates' degree.
     - `delta`: the total risk budget.
     - `sigmas`: truncation $k$ of each standardised noise component.
+    - `obstacles`: which of `OBSTACLES` to place (`None`: all three), in that order
+        whatever the order given; each stands where it stands in the full scenario.
 
     **Returns:** a `Scenario`.
     """
@@ -307,11 +320,16 @@ def make_scenario(steps: int = 40, degree: int = 20, *, delta: float = 0.05, sig
     # x2 keeps separate quadratures for them. (Tilted gusts work as well, with a full
     # L_t, at about ten times the cost for the moving obstacle.)
     q_c = np.diag([0.009, 0.004]) ** 2
-    obstacles = (
-        example1_obstacle((2.6, 0.0)),
-        star_obstacle((5.6, -0.3)),
-        dumbbell_obstacle((7.8, 3.9), (0.0, -0.7), angle=math.pi / 2),
-    )
+    chosen = OBSTACLES if obstacles is None else tuple(obstacles)
+    unknown = set(chosen) - set(OBSTACLES)
+    if unknown or not chosen:
+        raise ValueError(f"make_scenario: obstacles must be a non-empty subset of {OBSTACLES}, got {chosen!r}")
+    build = {
+        "example1": lambda: example1_obstacle((2.6, 0.0)),
+        "star": lambda: star_obstacle((5.6, -0.3)),
+        "dumbbell": lambda: dumbbell_obstacle((7.8, 3.9), (0.0, -0.7), angle=math.pi / 2),
+    }
+    obstacles = tuple(build[name]() for name in OBSTACLES if name in chosen)
     return Scenario(
         obstacles=obstacles,
         steps=steps,
