@@ -175,6 +175,7 @@ def get_atlas(
     *,
     cache: CertificateCache | None | bool = None,
     solve: bool | Solver = True,
+    executor=None,
 ) -> Atlas:
     r"""The atlas for $K = [l, u]$ and degree $d$, each member from the cache or solved.
 
@@ -183,7 +184,8 @@ def get_atlas(
     - `lower`, `upper`, `degree`: as for `get_certificate`.
     - `references`: `(M, d + 1)` Chebyshev moments of the reference laws;
       `None` for `default_references`, an empty array for the paper's certificate alone.
-    - `cache`, `solve`: as for `get_certificate`.
+    - `cache`, `solve`: as for `get_certificate`; `executor`: where the misses are
+      solved (`get_certificates`). A member that fails to fit raises `SolverError`.
 
     **Returns:** an `Atlas` of `M + 1` members.
     """
@@ -192,6 +194,8 @@ def get_atlas(
     refs = default_references(lo, hi, d) if references is None else np.asarray(references, dtype=np.float64)
     if refs.ndim != 2 or refs.shape[1] != d + 1:
         raise MomriskError(f"references must have shape (M, degree + 1) = (M, {d + 1}), got {refs.shape}")
-    first = get_certificate(lo, hi, d, cache=cache, solve=solve)
-    rest = [get_certificate(lo, hi, d, cache=cache, solve=solve, reference=r) for r in refs]
-    return Atlas((first, *rest))
+    from ._bulk import get_certificates
+
+    members = get_certificates([(lo, hi, d, None)] + [(lo, hi, d, r) for r in refs], cache=cache, solve=solve,
+                               executor=executor, label=f"atlas, degree {d}")
+    return Atlas(tuple(members))

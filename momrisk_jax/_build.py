@@ -23,8 +23,8 @@ to the model's own module (`_model`, `_tiles`, `_local`), which owns its stage.
 
 from __future__ import annotations
 
+import concurrent.futures
 import os
-import warnings
 from collections.abc import Sequence
 
 import equinox as eqx
@@ -196,6 +196,7 @@ def risk_model(
     gaussian_tail: bool = False,
     cache: CertificateCache | None | bool = None,
     solve: bool | Solver = True,
+    executor: concurrent.futures.Executor | None | bool = None,
 ) -> AbstractRiskModel:
     r"""Certified bounds on $P(l_j \le P_j(x, q) \le u_j \ \forall j)$ as JAX functions of the state.
 
@@ -220,6 +221,9 @@ def risk_model(
     - `cache`, `solve`: where certificates come from: a `CertificateCache` (default the
       user's cache directory; `False` none) and whether a miss is solved offline
       (`True`, needs the `offline` extra), raises (`False`), or a solver function.
+    - `executor`: where the misses are solved: any `concurrent.futures.Executor` (a
+      Dask client's `get_executor()` at cluster scale); default a process pool over
+      this machine's cores (`False`: this process).
 
     **Returns:** an `AbstractRiskModel` (`RiskModel`, `TiledModel` or `LocalModel`),
     whose `strategy` is the `(cover, certificates)` it was built with (the automatic
@@ -253,7 +257,8 @@ def risk_model(
         cover, reason = cover.select(problem, certificates)
     elif reason is None:
         reason = "given"
-    common = dict(sqrt_cov_bound=sqrt_cov_bound, gaussian_tail=gaussian_tail, cache=cache, solve=solve)
+    common = dict(sqrt_cov_bound=sqrt_cov_bound, gaussian_tail=gaussian_tail, cache=cache, solve=solve,
+                  executor=executor)
     fitted = isinstance(certificates, Fitted)
     if isinstance(cover, Global):
         model = RiskModel(

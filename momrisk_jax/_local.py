@@ -65,7 +65,8 @@ import jax.numpy as jnp
 import numpy as np
 from jaxtyping import Array, ArrayLike, Float
 
-from ._cache import CertificateCache, Solver, get_certificate
+from ._bulk import get_certificates
+from ._cache import CertificateCache, Solver
 from ._errors import MomriskError, SolverError, degrade
 from ._model import (
     Bounds,
@@ -365,6 +366,7 @@ class LocalModel(AbstractRiskModel):
         sqrt_cov_bound: ArrayLike | None = None,
         gaussian_tail: bool = False,
         on_failure: str = "raise",
+        executor=None,
     ):
         r"""**Arguments:**
 
@@ -381,6 +383,8 @@ class LocalModel(AbstractRiskModel):
           `SolverError` (`"raise"`, the default, as everywhere), or (`"warn"`) its bounds
           use the nearest solved interval holding it (upper) or inside it (lower):
           valid, less tight, warned and recorded in `notes`.
+        - `executor`: where the cache's misses are solved (see `get_certificates`):
+          a process pool over the machine's cores by default.
         """
         d, sc = prepare(problem, degree, who="LocalModel", sqrt_cov_bound=sqrt_cov_bound,
                         gaussian_tail=gaussian_tail, method=method, methods=METHODS, needs_state=True)
@@ -430,24 +434,26 @@ class LocalModel(AbstractRiskModel):
         solved = sorted({(i, k) for i, k in pairs if i < k and (i, k) != (0, grid)})
         failed = []
 
-        def certificate(ik, reference=None):
+        def certificates(requests):
             # A solve that fails costs that interval (or member) its tightness only: the
             # interval falls back to a solved one holding it (upper) or inside it (lower),
-            # a fitted slot keeps the paper's certificate (`_fill`).
-            try:
-                return get_certificate(g[ik[0]], g[ik[1]], d, cache=cache, solve=solve, reference=reference)
-            except SolverError as e:
-                if on_failure == "raise":
-                    raise
-                failed.append((ik, reference is not None, e))
-                return None
+            # a fitted slot keeps the paper's certificate (`_fill`). All misses at once,
+            # on the executor.
+            got = get_certificates([(g[i], g[k], d, ref) for (i, k), ref in requests], cache=cache, solve=solve,
+                                   executor=executor, on_failure=on_failure if on_failure == "raise" else "return",
+                                   label=f"LocalModel, degree {d}")
+            for ((ik, ref), cert) in zip(requests, got):
+                if isinstance(cert, SolverError):
+                    failed.append((ik, ref is not None, cert))
+            return [None if isinstance(cert, SolverError) else cert for cert in got]
 
-        paper = {ik: cert for ik in solved if (cert := certificate(ik)) is not None}
+        paper = {ik: cert for ik, cert in zip(solved, certificates([(ik, None) for ik in solved])) if cert is not None}
         if solved and not paper:
             raise failed[0][2]
         for ik, cert in paper.items():
             inside[ik][:] = cert.inside
             outside[ik][:] = cert.outside
+        fits = []  # (slot, interval, reference): every group's, solved together
         for member, (m, squeezed, (ui, uj, uw), (li, lj, lw)) in enumerate(groups if members > 1 else (), start=1):
             # The paper's bounds at the samples weigh their laws (relative fit).
             paper_at = lambda laws: np.einsum("skd,skd->sk", inside[ui, uj, 0], laws)
@@ -465,15 +471,12 @@ class LocalModel(AbstractRiskModel):
                             acc[1] += weight[s]
                             if weight[s] > faintest.get(ik, (0.0, None))[0]:
                                 faintest[ik] = (weight[s], laws[s, c])
-            references = (
-                (member, {ik: total / wsum for ik, (total, wsum) in mixture.items()}),
-                (len(groups) + member, {ik: law / law[0] for ik, (_, law) in faintest.items()}),
-            )
-            for slot, fits in references:
-                for ik, reference in fits.items():
-                    if (cert := certificate(ik, reference)) is not None:
-                        inside[ik][slot] = cert.inside
-                        outside[ik][slot] = cert.outside
+            fits += [(member, ik, total / wsum) for ik, (total, wsum) in mixture.items()]
+            fits += [(len(groups) + member, ik, law / law[0]) for ik, (_, law) in faintest.items()]
+        for (slot, ik, _), cert in zip(fits, certificates([(ik, ref) for _, ik, ref in fits])):
+            if cert is not None:
+                inside[ik][slot] = cert.inside
+                outside[ik][slot] = cert.outside
         _fill(inside, outside, set(paper), g)
         if failed:
             fits = sum(fit for _, fit, _ in failed)

@@ -73,6 +73,7 @@ def certify(
     references: np.ndarray | None = None,
     cache: CertificateCache | None | bool = None,
     solve: bool | Solver = True,
+    executor=None,
 ) -> tuple[Atlas | None, ...]:
     r"""Stage 2: verified certificates for each constraint that needs them (`None` for the others).
 
@@ -89,7 +90,8 @@ def certify(
       bounds). Several constraints use the paper's.
     - `references`: the atlas's reference moments, `(M, d + 1)`; by default the
       laws that matter for this model (`model_references`).
-    - `cache`, `solve`: as for `get_certificate`.
+    - `cache`, `solve`: as for `get_certificate`; `executor`: where misses are solved
+      (`get_certificates`).
 
     **Returns:** one `Atlas` (of one member for `"paper"`) per constraint.
     """
@@ -101,7 +103,8 @@ def certify(
     elif references is None:
         references = model_references(scaling, d)
     return tuple(
-        None if s.trivial is not None else get_atlas(*s.interval, d, references, cache=cache, solve=solve)
+        None if s.trivial is not None else get_atlas(*s.interval, d, references, cache=cache, solve=solve,
+                                                     executor=executor)
         for s in scaling.scalings
     )
 
@@ -692,6 +695,7 @@ class RiskModel(AbstractRiskModel):
         local_support: bool = True,
         method: str | None = None,
         selection: int = 4,
+        executor=None,
     ):
         r"""**Arguments:**
 
@@ -712,6 +716,8 @@ class RiskModel(AbstractRiskModel):
           (besides the paper's) each cell keeps: those with the least bounds over
           the cell (see `plan`). Without cells every member is evaluated. Every
           member is valid, so any choice is.
+        - `executor`: where the certificates the cache misses are solved
+          (`get_certificates`; default a process pool over the machine's cores).
         """
         check_x64()
         if isinstance(problem, ModelPlan):
@@ -736,7 +742,7 @@ class RiskModel(AbstractRiskModel):
                     "law of z, so each constraint uses the paper's certificate (one model per constraint and "
                     "union_bounds keep them)"
                 ),)
-            atlases = certify(s, degree, method=method, cache=cache, solve=solve)
+            atlases = certify(s, degree, method=method, cache=cache, solve=solve, executor=executor)
             p = plan(s, atlases, degree, orders=orders, cells=cells, local_support=local_support, selection=selection)
             p = dataclasses.replace(p, notes=notes + p.notes)
         sc = p.scaling

@@ -179,6 +179,7 @@ class TiledModel(AbstractRiskModel):
         local_support: bool = True,
         method: str = "fitted",
         cells: bool = True,
+        executor=None,
     ):
         r"""**Arguments:**
 
@@ -204,6 +205,7 @@ class TiledModel(AbstractRiskModel):
           polynomial (see the module docs; the default). `False` blends the $2^n$
           tiles at every state instead: the same bounds to rounding, several times
           slower.
+        - `executor`: where the certificates the cache misses are solved (`get_certificates`).
         """
         d, whole = prepare(problem, degree, who="TiledModel", sqrt_cov_bound=sqrt_cov_bound,
                            gaussian_tail=gaussian_tail, method=method, methods=METHODS, needs_state=True)
@@ -238,7 +240,7 @@ class TiledModel(AbstractRiskModel):
 
         # method="local": no solve per tile; each tile composes its certificates from
         # those of a LocalModel's grid of intervals (solved and fitted once, cached).
-        source = LocalModel(problem, d, cache=cache, solve=solve, **kwargs) if method == "local" else None
+        source = LocalModel(problem, d, cache=cache, solve=solve, executor=executor, **kwargs) if method == "local" else None
         models, slots, known = [], [], []
         decided, undecided = _decide_tiles(problem, kwargs, origin, w, shape)
         for flat in range(math.prod(shape)):
