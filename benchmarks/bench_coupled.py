@@ -106,6 +106,11 @@ def fmt(t: Timing | None) -> str:
 
 
 def main(argv=None) -> None:
+    with tempfile.TemporaryDirectory(prefix="momrisk-bench-") as scratch:  # the cache, removed at the end
+        _main(argv, scratch)
+
+
+def _main(argv, scratch: str) -> None:
     parser = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     parser.add_argument("--degrees", default="48,100,200")
     parser.add_argument("--batches", default="1,100")
@@ -118,7 +123,7 @@ def main(argv=None) -> None:
     print(f"machine: {machine()}")
     print(f"load average at start: {load()}")
     print(f"devices: {jax.devices()}\n", flush=True)
-    cache = mr.CertificateCache(tempfile.mkdtemp(prefix="momrisk-bench-"))
+    cache = mr.CertificateCache(scratch)
     problem = mr.load_problem(ROOT / "examples/problems/example2_state.toml")
     scaling = mr.scale(problem)
     rng = np.random.default_rng(0)

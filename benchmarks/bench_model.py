@@ -265,14 +265,14 @@ def main(argv=None) -> None:
     print(f"machine: {machine()}")
     print(f"load average at start: {load()}")
     print(f"devices: {jax.devices()}; method: {args.method}\n", flush=True)
-    cache_dir = tempfile.mkdtemp(prefix="momrisk-bench-")
     common = ["--batches", args.batches, "--method", args.method]
     rows = []
-    for noise in noises:
-        mc = {r["n"]: r for r in child(["mc", noise, *common])}
-        for d in degrees:
-            done = {r["n"]: r for r in child(["model", noise, str(d), cache_dir, *common])}
-            rows += [(noise, d, n, done.get(n), mc[n]) for n in sorted(batches)]
+    with tempfile.TemporaryDirectory(prefix="momrisk-bench-") as cache_dir:  # the children's cache, removed after
+        for noise in noises:
+            mc = {r["n"]: r for r in child(["mc", noise, *common])}
+            for d in degrees:
+                done = {r["n"]: r for r in child(["model", noise, str(d), cache_dir, *common])}
+                rows += [(noise, d, n, done.get(n), mc[n]) for n in sorted(batches)]
     print(f"load average at end: {load()}\n")
     print("µs per state, median (min–max) over the repeats; MC timed in the model's process, ratio = value+grad")
     print("/ MC (medians, two alternations); peak RSS of the process up to that batch (model: one process per")

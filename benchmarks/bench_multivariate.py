@@ -72,9 +72,10 @@ def univariate_rows(name: str) -> list[tuple]:
     d, pl, pu, tl, tu = PAPER_UNI[name]
     rows = []
     for scaling in ("none", "auto"):
-        cache = mr.CertificateCache(tempfile.mkdtemp(prefix="momrisk-bench-"))
-        staged = mr.scale(dataclasses.replace(problem, scaling=scaling))
-        built = mr.plan(staged, mr.certify(staged, d, cache=cache, method="paper"), d)
+        with tempfile.TemporaryDirectory(prefix="momrisk-bench-") as scratch:  # a cold cache, removed after
+            cache = mr.CertificateCache(scratch)
+            staged = mr.scale(dataclasses.replace(problem, scaling=scaling))
+            built = mr.plan(staged, mr.certify(staged, d, cache=cache, method="paper"), d)
         model = mr.RiskModel(built)
         lo, hi = float(model.lower()), float(model.upper())
         cert = built.certificates[0]

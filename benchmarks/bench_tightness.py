@@ -151,10 +151,15 @@ def arguments(doc: str, quick: str, argv=None, kinds: tuple[str, ...] = (), defa
 
 
 def main(argv=None) -> None:
+    with tempfile.TemporaryDirectory(prefix="momrisk-bench-") as scratch:  # the cache, removed at the end
+        _main(argv, scratch)
+
+
+def _main(argv, scratch: str) -> None:
     args = arguments(__doc__, "fewer states, no sharp LPs", argv)
     d = args.degree
     print(f"machine: {machine()}\n")
-    cache = mr.CertificateCache(tempfile.mkdtemp(prefix="momrisk-bench-"))
+    cache = mr.CertificateCache(scratch)
     summary = []
     for noise in args.noise.split(","):
         problem, kwargs = disk_problem(noise)

@@ -69,13 +69,18 @@ def within(problem: mr.Problem, half: float) -> mr.Problem:
 
 
 def main(argv=None) -> None:
+    with tempfile.TemporaryDirectory(prefix="momrisk-bench-") as scratch:  # the cache, removed at the end
+        _main(argv, scratch)
+
+
+def _main(argv, scratch: str) -> None:
     kinds = tuple(k for k, _ in KINDS)
     args = arguments(__doc__, "fewer states, no timing", argv, kinds=kinds, default_kinds=kinds[:-1])
     chosen = args.kinds.split(",")
     d = args.degree
     print(f"machine: {machine()}")
     print(f"load average at start: {load()}\n")
-    cache = mr.CertificateCache(tempfile.mkdtemp(prefix="momrisk-bench-"))
+    cache = mr.CertificateCache(scratch)
     bands, far_rows, cost_rows = [], [], []
     for noise in args.noise.split(","):
         problem, kwargs = disk_problem(noise)

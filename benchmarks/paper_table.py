@@ -39,6 +39,11 @@ TRUTH = {"illustrative": 0.70094, "example1": 0.32324, "example2": 0.51919}
 
 
 def main(argv=None) -> None:
+    with tempfile.TemporaryDirectory(prefix="momrisk-bench-") as scratch:  # the cache, removed at the end
+        _main(argv, scratch)
+
+
+def _main(argv, scratch: str) -> None:
     parser = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     parser.add_argument("--degrees", default="", help="only these degrees (default: the paper's, then --extra-degrees)")
     parser.add_argument("--extra-degrees", default="100,150,200")
@@ -47,7 +52,7 @@ def main(argv=None) -> None:
     args = parser.parse_args(argv)
     extra = [int(d) for d in args.extra_degrees.split(",") if d]
     print(f"machine: {machine()}\n")
-    cache = mr.CertificateCache(tempfile.mkdtemp(prefix="momrisk-bench-"))  # cold: solve times are real
+    cache = mr.CertificateCache(scratch)  # cold: solve times are real
     rows = []
     for name in args.problems.split(","):
         problem = mr.load_problem(ROOT / "examples" / "problems" / f"{name}.toml")

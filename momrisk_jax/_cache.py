@@ -7,11 +7,19 @@ miss, so a warm cache runs without cvxpy).
 
 from __future__ import annotations
 
+import atexit
+import fcntl
 import hashlib
+import json
+import math
 import os
+import re
 import tempfile
+import threading
+import time
 import warnings
-from collections.abc import Callable
+from collections.abc import Callable, Iterator
+from dataclasses import dataclass, field
 from pathlib import Path
 from typing import Any
 
@@ -21,12 +29,13 @@ from ._certificate import (
     CONVERGED,
     FORMULATION_VERSION,
     Certificate,
+    _decode,
     _encode,
+    _stamp,
     _write_atomically,
     canonical_reference,
     check_reference,
     check_request,
-    load_certificate,
     reference_digest,
     verify,
 )
@@ -53,7 +62,10 @@ class CertificateCache:
 
     The key is the text `"{l.hex()}|{u.hex()}|{d}|{FORMULATION_VERSION}|{formulation}"`,
     and for a fitted member `"|reference={reference_digest(m)}"` after it; the file
-    name is `d{d}-{formulation}-` and the first 32 hex digits of its sha256. The
+    name is `d{d}-{formulation}-` and the first 32 hex digits of its sha256, in the
+    shard directory named by the first two of them (`<dir>/3f/d8-lp-3f....json`: 256
+    shards, so no directory holds thousands of files). An entry of the old flat layout
+    (`<dir>/d8-lp-3f....json`) is still found, and moved into its shard when read. The
     interval ends are exact (`float.hex`: the same float64 on any machine is the
     same key; they cannot be rounded, since a certificate for a wider or a narrower
     $K$ is no certificate for $K$ on one side or the other). The reference enters in
@@ -68,16 +80,28 @@ class CertificateCache:
     (truncated, edited, for another key, or not converged) is reported with a
     `CertificateCacheWarning` and treated as a miss. A cache that cannot be written is
     reported once and otherwise ignored.
+
+    The entries are kept under `max_bytes`: a read touches its entry's mtime, and a
+    write that takes the directory over the limit removes the least recently used
+    entries (oldest mtime first) down to 90% of it. The size is a running estimate
+    (this process's writes), re-scanned every 256 writes or once it passes the
+    limit, so several processes may overshoot it by a few hundred entries each. Only
+    entries are ever removed (`entries`): never the stamp key, `stats.json`, or any
+    other file. `stats()` counts this process's hits, misses, re-verified reads and
+    rejected entries; `stats.json` adds up those of every process (`stored_stats`).
     """
 
-    def __init__(self, directory: str | os.PathLike | None = None):
+    def __init__(self, directory: str | os.PathLike | None = None, *, max_bytes: int | None = None):
         """**Arguments:**
 
         - `directory`: where the files live. Default: `$MOMRISK_CACHE_DIR`, else
           `$XDG_CACHE_HOME/momrisk-jax/certificates`, else
           `~/.cache/momrisk-jax/certificates`.
+        - `max_bytes`: the size limit of the entries. Default: `$MOMRISK_CACHE_MAX_BYTES`
+          (bytes, or with a binary suffix: `500M`, `2G`), else 2 GiB.
         """
         self.directory = Path(directory) if directory is not None else _default_cache_directory()
+        self.max_bytes = _default_max_bytes() if max_bytes is None else _check_max_bytes(max_bytes, "max_bytes")
         self._key: bytes | None = None
 
     def _stamp_key(self, create: bool = False) -> bytes | None:
@@ -110,7 +134,129 @@ class CertificateCache:
         return key
 
     def __repr__(self) -> str:
-        return f"CertificateCache({str(self.directory)!r})"
+        return f"CertificateCache({str(self.directory)!r}, max_bytes={self.max_bytes})"
+
+    @property
+    def _state(self) -> "_DirectoryState":
+        return _state_of(self.directory)
+
+    def stats(self) -> dict[str, int]:
+        """This process's counts for this directory (every `CertificateCache` of it together).
+
+        `hits` (entries served), `misses` (no usable entry), `reverified` (hits whose
+        stamp did not match, so verified in full), `rejected` (entries refused: damaged,
+        for another key, not converged; each also a miss), `writes`, `evicted` (entries
+        this process removed to keep the size limit).
+        """
+        state = self._state
+        with state.lock:
+            return dict(state.totals)
+
+    def stored_stats(self) -> dict[str, int] | None:
+        """The counts of every process that used this directory, as kept in its `stats.json`
+        (this process's flushed at most every `_STATS_EVERY` operations and at exit), or
+        `None` when there is none."""
+        return _read_stats(self.directory / _STATS_NAME)
+
+    def entries(self) -> Iterator[tuple[Path, os.stat_result]]:
+        """Every entry file with its `stat`: `*.json` in the shard directories (two hex
+        digits), and entries of the old flat layout (`d{d}-*.json` at the top). Nothing
+        else (the stamp key, `stats.json`, temporaries, files of the user's) is an entry."""
+        try:
+            top = list(os.scandir(self.directory))
+        except OSError:
+            return
+        for item in top:
+            try:
+                if _SHARD.fullmatch(item.name) and item.is_dir(follow_symlinks=False):
+                    for inner in os.scandir(item.path):
+                        if _is_entry_name(inner.name, sharded=True) and inner.is_file(follow_symlinks=False):
+                            yield Path(inner.path), inner.stat(follow_symlinks=False)
+                elif _is_entry_name(item.name, sharded=False) and item.is_file(follow_symlinks=False):
+                    yield Path(item.path), item.stat(follow_symlinks=False)
+            except OSError:  # removed meanwhile (another process pruning): not there
+                continue
+
+    def prune(
+        self,
+        *,
+        max_bytes: int | None = None,
+        older_than: float | None = None,
+        everything: bool = False,
+        dry_run: bool = False,
+    ) -> tuple[list[tuple[Path, int]], list[tuple[Path, int]]]:
+        """Remove entries: all of them (`everything`), those last used (written or read)
+        more than `older_than` seconds ago, or the least recently used down to
+        `max_bytes` (by default this cache's `max_bytes`). Only entries (`entries`) are
+        ever removed. With `dry_run` nothing is.
+
+        **Returns:** `(removed, kept)`, each a list of `(path, bytes)`, oldest first.
+        """
+        found = sorted(self.entries(), key=lambda e: (e[1].st_mtime, str(e[0])))
+        if everything:
+            cut = len(found)
+        elif older_than is not None:
+            now = time.time()
+            cut = sum(1 for _, st in found if now - st.st_mtime > older_than)
+        else:
+            limit = self.max_bytes if max_bytes is None else _check_max_bytes(max_bytes, "max_bytes")
+            total = sum(st.st_size for _, st in found)
+            cut = 0
+            while cut < len(found) and total > limit:
+                total -= found[cut][1].st_size
+                cut += 1
+        removed = [(p, st.st_size) for p, st in found[:cut]]
+        kept = [(p, st.st_size) for p, st in found[cut:]]
+        if not dry_run:
+            gone = 0
+            for p, _ in removed:
+                try:
+                    p.unlink()
+                    gone += 1
+                except FileNotFoundError:
+                    pass
+            state = self._state
+            with state.lock:
+                state.add("evicted", gone)
+                state.estimate = sum(size for _, size in kept)
+                state.writes_since_scan = 0
+        return removed, kept
+
+    def _account_write(self, size: int) -> None:
+        """Count a write of `size` bytes; re-scan now and then (or past the limit) and evict the least recently used to 90%."""
+        state = self._state
+        with state.lock:
+            state.add("writes")
+            if state.estimate is not None:
+                state.estimate += size
+            state.writes_since_scan += 1
+            due = (
+                state.estimate is None
+                or state.estimate > self.max_bytes
+                or state.writes_since_scan >= _SCAN_EVERY
+            )
+        if not due:
+            return
+        found = list(self.entries())
+        total = sum(st.st_size for _, st in found)
+        evicted = 0
+        if total > self.max_bytes:
+            target = int(self.max_bytes * _EVICT_TO)
+            for p, st in sorted(found, key=lambda e: e[1].st_mtime):
+                if total <= target:
+                    break
+                try:
+                    p.unlink()
+                    evicted += 1
+                except FileNotFoundError:
+                    pass  # another process evicted it first
+                except OSError:
+                    continue
+                total -= st.st_size
+        with state.lock:
+            state.add("evicted", evicted)
+            state.estimate = total
+            state.writes_since_scan = 0
 
     def path(self, lower: float, upper: float, degree: int, formulation: str = "lp", reference=None) -> Path:
         """The file that holds (or would hold) the certificate for this key (`reference`: see `get_certificate`)."""
@@ -119,7 +265,28 @@ class CertificateCache:
         if reference is not None:
             key += f"|reference={reference_digest(check_reference(reference, d))}"
         digest = hashlib.sha256(key.encode()).hexdigest()[:32]
-        return self.directory / f"d{d}-{form}-{digest}.json"
+        return self.directory / digest[:2] / f"d{d}-{form}-{digest}.json"
+
+    def _flat_path(self, sharded: Path) -> Path:
+        """Where the entry at `sharded` lived in the old flat layout (no shard directory)."""
+        return self.directory / sharded.name
+
+    def _find(self, path: Path) -> Path | None:
+        """The entry file for the sharded `path`: it, else the old flat layout's, moved into
+        its shard (atomically; left where it is if that fails); `None` if neither exists."""
+        if path.exists():
+            return path
+        flat = self._flat_path(path)
+        if not flat.is_file():
+            return None
+        try:
+            path.parent.mkdir(exist_ok=True)
+            os.replace(flat, path)  # same file system: atomic; a reader sees one or the other
+            return path
+        except FileNotFoundError:  # moved or evicted by another process meanwhile
+            return path if path.exists() else None
+        except OSError:  # e.g. read-only: read it where it is
+            return flat
 
     def get(
         self, lower: float, upper: float, degree: int, formulation: str = "lp", reference=None
@@ -132,12 +299,26 @@ class CertificateCache:
         """
         lo, hi, d, form = check_request(lower, upper, degree, formulation)
         ref = None if reference is None else canonical_reference(check_reference(reference, d))
-        path = self.path(lo, hi, d, form, ref)
-        if not path.exists():
+        state = self._state
+        path = self._find(self.path(lo, hi, d, form, ref))
+        if path is None:
+            state.count("misses")
             return None
+        key = self._stamp_key()
         try:
-            cert = load_certificate(path, _stamp_key=self._stamp_key())
+            try:
+                text = path.read_text(encoding="utf-8")
+            except FileNotFoundError:
+                raise
+            except (OSError, UnicodeDecodeError) as e:
+                raise MomriskError(f"cannot read certificate file '{path}': {e}") from None
+            stamped = key is not None and _stamp_matches(text, key)
+            cert = _decode_at(path, text, key)
+        except FileNotFoundError:  # evicted by another process between finding and reading it
+            state.count("misses")
+            return None
         except MomriskError as e:
+            state.count("misses", "rejected")
             warnings.warn(f"ignoring cache entry: {e}; it will be re-solved", CertificateCacheWarning, stacklevel=2)
             return None
         found = (cert.lower, cert.upper, cert.degree, cert.formulation, cert.versions.get("formulation"))
@@ -151,6 +332,7 @@ class CertificateCache:
                 CertificateCacheWarning,
                 stacklevel=2,
             )
+            state.count("misses", "rejected")
             return None
         if cert.status not in CONVERGED:
             warnings.warn(
@@ -158,7 +340,16 @@ class CertificateCache:
                 CertificateCacheWarning,
                 stacklevel=2,
             )
+            state.count("misses", "rejected")
             return None
+        try:
+            os.utime(path)  # the mtime is its last use: eviction removes the least recently used
+        except OSError:
+            pass
+        if stamped:
+            state.count("hits")
+        else:
+            state.count("hits", "reverified")
         return cert
 
     def put(self, cert: Certificate, *, verified: bool = False) -> None:
@@ -177,11 +368,13 @@ class CertificateCache:
             verify(cert)
         try:
             self.directory.mkdir(parents=True, exist_ok=True)
+            path.parent.mkdir(exist_ok=True)
             text = _encode(cert, verified=True, stamp_key=self._stamp_key(create=True))
             # Unlike `save_certificate`, this replaces whatever is there: a name made
             # of the key's hash in the cache's own directory is the cache's file, and
             # a damaged entry must be repaired, not warned about forever.
             _write_atomically(path, text)
+            self._account_write(len(text.encode()))
         except OSError as e:
             where = str(self.directory)
             if where not in _UNWRITABLE:
@@ -196,6 +389,167 @@ class CertificateCache:
 
 _KEY_NAME = ".stamp-key"
 _KEY_BYTES = 32
+_STATS_NAME = "stats.json"
+_DEFAULT_MAX_BYTES = 2 * 1024**3
+# A write re-scans the directory's size at most every _SCAN_EVERY writes (or once its
+# running estimate passes the limit); eviction then goes down to _EVICT_TO of the limit.
+_SCAN_EVERY = 256
+_EVICT_TO = 0.9
+# This process's counts are added to stats.json at most every _STATS_EVERY operations, and at exit.
+_STATS_EVERY = 256
+_COUNTERS = ("hits", "misses", "reverified", "rejected", "writes", "evicted")
+_SHARD = re.compile(r"[0-9a-f]{2}")
+_FLAT_ENTRY = re.compile(r"d[0-9]+-.+\.json")
+_SIZE = re.compile(r"([0-9]+(?:\.[0-9]*)?(?:e[0-9]+)?)\s*(?:([kmgt])(?:i?b)?)?", re.IGNORECASE)
+# The top-level fields an entry's text ends and starts with (`_encode`), read for the counters.
+_SHA256 = re.compile(r'"sha256": "([0-9a-f]{64})"')
+_VERIFIED = re.compile(r'"verified": "([0-9a-f]{64})"\}\s*$')
+
+
+def _is_entry_name(name: str, *, sharded: bool) -> bool:
+    if name.startswith(".") or not name.endswith(".json"):
+        return False
+    return sharded or _FLAT_ENTRY.fullmatch(name) is not None
+
+
+def parse_size(text: str, name: str) -> int:
+    """A byte count such as `2147483648`, `2e9`, `500M`, `2G` or `2GiB` (the suffixes binary: 1024)."""
+    match = _SIZE.fullmatch(str(text).strip())
+    value = math.nan
+    if match:
+        value = float(match.group(1)) * 1024 ** (" kmgt".index(match.group(2).lower()) if match.group(2) else 0)
+    if not (math.isfinite(value) and value >= 1 and value.is_integer()):
+        raise MomriskError(f"{name} must be a whole number of bytes >= 1 such as 2147483648, 500M or 2G, got {text!r}")
+    return int(value)
+
+
+def _check_max_bytes(value: Any, name: str) -> int:
+    if isinstance(value, bool) or not isinstance(value, (int, np.integer)) or value < 1:
+        raise MomriskError(f"{name} must be an integer number of bytes >= 1, got {value!r}")
+    return int(value)
+
+
+def _default_max_bytes() -> int:
+    text = os.environ.get("MOMRISK_CACHE_MAX_BYTES", "").strip()
+    return parse_size(text, "MOMRISK_CACHE_MAX_BYTES") if text else _DEFAULT_MAX_BYTES
+
+
+def _stamp_matches(text: str, key: bytes) -> bool:
+    """Whether an entry's text carries this key's stamp of its recorded sha256 (`_decode` then skips `verify`; for the counters)."""
+    digest, stamp = _SHA256.search(text[:200]), _VERIFIED.search(text[-200:])
+    return bool(digest and stamp) and stamp.group(1) == _stamp(key, digest.group(1))
+
+
+def _decode_at(path: Path, text: str, key: bytes) -> Certificate:
+    """`load_certificate` of text already read."""
+    try:
+        return _decode(text, key)
+    except MomriskError as e:
+        raise MomriskError(f"certificate file '{path}': {e}") from None
+
+
+@dataclass
+class _DirectoryState:
+    """One process's bookkeeping for one cache directory: counters and the running size estimate."""
+
+    directory: Path
+    lock: threading.Lock = field(default_factory=threading.Lock)
+    totals: dict[str, int] = field(default_factory=lambda: dict.fromkeys(_COUNTERS, 0))
+    pending: dict[str, int] = field(default_factory=lambda: dict.fromkeys(_COUNTERS, 0))
+    operations: int = 0
+    estimate: int | None = None  # bytes of the entries, as of the last scan plus this process's writes since
+    writes_since_scan: int = 0
+
+    def add(self, name: str, n: int = 1) -> None:
+        """Count (the lock held)."""
+        self.totals[name] += n
+        self.pending[name] += n
+        self.operations += n
+
+    def count(self, *names: str) -> None:
+        with self.lock:
+            for name in names:
+                self.add(name)
+            due = self.operations >= _STATS_EVERY
+        if due:
+            self.flush()
+
+    def flush(self) -> None:
+        """Add the counts not yet stored to `stats.json` (under a lock file); never raises."""
+        with self.lock:
+            delta, self.pending = self.pending, dict.fromkeys(_COUNTERS, 0)
+            self.operations = 0
+        if not any(delta.values()) or not self.directory.is_dir():
+            return
+        # Rewritten in place under an exclusive lock (readers take a shared one), with no
+        # temporary file that a process killed at exit could leave behind; a file left
+        # damaged that way reads as no counts, and counting starts again.
+        try:
+            fd = os.open(self.directory / _STATS_NAME, os.O_RDWR | os.O_CREAT, 0o644)
+        except OSError:
+            return
+        try:
+            with os.fdopen(fd, "r+", encoding="utf-8") as f:
+                fcntl.flock(f, fcntl.LOCK_EX)
+                stored = _parse_stats(f.read()) or dict.fromkeys(_COUNTERS, 0)
+                f.seek(0)
+                f.truncate()
+                f.write(json.dumps({k: stored[k] + delta[k] for k in _COUNTERS}, sort_keys=True) + "\n")
+        except (OSError, ValueError):
+            pass
+
+
+def _read_stats(path: Path) -> dict[str, int] | None:
+    """The counters in a `stats.json`; `None` if there is none or it is unreadable."""
+    try:
+        with open(path, encoding="utf-8") as f:
+            fcntl.flock(f, fcntl.LOCK_SH)
+            return _parse_stats(f.read())
+    except (OSError, ValueError):
+        return None
+
+
+def _parse_stats(text: str) -> dict[str, int] | None:
+    try:
+        data = json.loads(text)
+    except ValueError:
+        return None
+    if not isinstance(data, dict):
+        return None
+    return {k: v if isinstance(v, int) and not isinstance(v, bool) and v >= 0 else 0 for k in _COUNTERS for v in [data.get(k, 0)]}
+
+
+_STATES: dict[str, _DirectoryState] = {}
+_STATES_LOCK = threading.Lock()
+
+
+def _state_of(directory: Path) -> _DirectoryState:
+    where = os.path.abspath(directory)
+    with _STATES_LOCK:
+        state = _STATES.get(where)
+        if state is None:
+            state = _STATES[where] = _DirectoryState(Path(where))
+        return state
+
+
+def _flush_all() -> None:
+    for state in list(_STATES.values()):
+        state.flush()
+
+
+def _forget_after_fork() -> None:
+    # A forked child starts its own counts: the parent's unstored ones are the parent's to store.
+    global _STATES_LOCK
+    _STATES_LOCK = threading.Lock()
+    for state in _STATES.values():
+        state.lock = threading.Lock()
+        state.totals = dict.fromkeys(_COUNTERS, 0)
+        state.pending = dict.fromkeys(_COUNTERS, 0)
+        state.operations = 0
+
+
+atexit.register(_flush_all)
+os.register_at_fork(after_in_child=_forget_after_fork)
 
 
 def _same_reference(cert: Certificate, ref: np.ndarray | None) -> bool:

@@ -4,6 +4,8 @@
 momrisk bounds FILE [--degree D] [--state S1,S2,...] [--json]
 momrisk mc FILE [--samples N] [--seed S] [--state S1,S2,...] [--json]
 momrisk fit --lower L --upper U --degree D --out FILE [--formulation lp|sos] [--force]
+momrisk cache info [--dir DIR] [--json]
+momrisk cache prune [--dir DIR] [--max-bytes N | --older-than DAYS | --all] [--dry-run]
 ```
 
 Exit status: 0 on success; 2 for bad input (`MomriskError`, usage errors); 1 when
@@ -256,12 +258,108 @@ def _run_fit(args) -> str:
     return f"wrote {args.out}: degree {args.degree} certificate for K = [{args.lower}, {args.upper}] ({args.formulation})"
 
 
+def _byte_count(text: str) -> int:
+    from ._cache import parse_size
+
+    try:
+        return parse_size(text, "the value")
+    except MomriskError as e:
+        raise argparse.ArgumentTypeError(str(e)) from None
+
+
+def _days(text: str) -> float:
+    try:
+        value = float(text)
+    except ValueError:
+        value = math.nan
+    if not (math.isfinite(value) and value >= 0):
+        raise argparse.ArgumentTypeError(f"must be a number of days >= 0 such as 30 or 0.5, got {text!r}")
+    return value
+
+
+def _cache_at(args):
+    """The cache `--dir` names (default: the one the library uses), refusing a path that is not a directory."""
+    from ._cache import CertificateCache
+
+    cache = CertificateCache(args.dir)
+    if os.path.lexists(cache.directory) and not cache.directory.is_dir():
+        raise MomriskError(f"--dir: '{cache.directory}' is not a directory")
+    return cache
+
+
+def _size(n: int) -> str:
+    for unit in ("B", "KiB", "MiB", "GiB"):
+        if n < 1024 or unit == "GiB":
+            return f"{n} B" if unit == "B" else f"{n:.1f} {unit}"
+        n /= 1024
+    raise AssertionError("unreachable")
+
+
+def _run_cache_info(args) -> str:
+    cache = _cache_at(args)
+    entries = list(cache.entries())
+    degrees: dict[int, int] = {}
+    flat = 0
+    for path, _ in entries:
+        match = re.match(r"d([0-9]+)-", path.name)
+        if match:
+            degrees[int(match.group(1))] = degrees.get(int(match.group(1)), 0) + 1
+        flat += path.parent == cache.directory
+    stats = cache.stored_stats()
+    result = {
+        "directory": str(cache.directory),
+        "exists": cache.directory.is_dir(),
+        "entries": len(entries),
+        "bytes": sum(st.st_size for _, st in entries),
+        "max_bytes": cache.max_bytes,
+        "degrees": {str(d): degrees[d] for d in sorted(degrees)},
+        "flat_entries": flat,
+        "stats": stats,
+    }
+    if stats is not None:
+        looked_up = stats["hits"] + stats["misses"]
+        result["hit_rate"] = stats["hits"] / looked_up if looked_up else None
+    if args.json:
+        return _print_json(result)
+    rows = [
+        ("directory", str(cache.directory) + ("" if result["exists"] else " (not created yet)")),
+        ("entries", f"{len(entries)}" + (f" ({flat} in the old flat layout)" if flat else "")),
+        ("bytes", f"{result['bytes']} ({_size(result['bytes'])})"),
+        ("max bytes", f"{cache.max_bytes} ({_size(cache.max_bytes)})"),
+    ]
+    rows += [(f"degree {d}", str(n)) for d, n in sorted(degrees.items())]
+    if stats is None:
+        rows.append(("hit rate", "no stats.json yet"))
+    else:
+        rate = "n/a" if result["hit_rate"] is None else f"{100 * result['hit_rate']:.1f}%"
+        rows.append(("hit rate", f"{rate} ({stats['hits']} hits, {stats['misses']} misses; all processes)"))
+        rows += [(name, str(stats[name])) for name in ("reverified", "rejected", "writes", "evicted")]
+    return _table(rows)
+
+
+def _run_cache_prune(args) -> str:
+    cache = _cache_at(args)
+    older_than = None if args.older_than is None else args.older_than * 86400.0
+    removed, kept = cache.prune(
+        max_bytes=args.max_bytes, older_than=older_than, everything=args.all, dry_run=args.dry_run
+    )
+    verb = "would remove" if args.dry_run else "removed"
+    lines = [f"{verb} {path} ({size} B)" for path, size in removed] if args.dry_run else []
+    freed = sum(size for _, size in removed)
+    left = sum(size for _, size in kept)
+    lines.append(
+        f"{verb} {len(removed)} entries ({_size(freed)}) from {cache.directory}; "
+        f"{len(kept)} entries ({_size(left)}) {'would be ' if args.dry_run else ''}left"
+    )
+    return "\n".join(lines)
+
+
 def _parser() -> argparse.ArgumentParser:
     parser = _ArgumentParser(
         prog=PROG,
         description="Certified bounds on the probability of collision (moment-SOS risk bounds).",
     )
-    commands = parser.add_subparsers(dest="command", metavar="{bounds,mc,fit}", required=True)
+    commands = parser.add_subparsers(dest="command", metavar="{bounds,mc,fit,cache}", required=True)
 
     bounds = commands.add_parser("bounds", help="certified lower and upper bounds on the risk")
     bounds.add_argument("file", help="problem file (.toml)")
@@ -295,6 +393,44 @@ def _parser() -> argparse.ArgumentParser:
     fit.add_argument("--formulation", choices=("lp", "sos"), default="lp", help="offline formulation (default lp)")
     fit.add_argument("--force", action="store_true", help="overwrite an existing --out file")
     fit.set_defaults(run=_run_fit)
+
+    cache = commands.add_parser(
+        "cache",
+        help="look at or prune the certificate cache",
+        description="The certificate cache: $MOMRISK_CACHE_DIR, else $XDG_CACHE_HOME/momrisk-jax/certificates, "
+        "else ~/.cache/momrisk-jax/certificates; its size limit is $MOMRISK_CACHE_MAX_BYTES (default 2 GiB).",
+    )
+    actions = cache.add_subparsers(dest="cache_command", metavar="{info,prune}", required=True)
+    dir_help = "the cache directory (default: the one the library uses)"
+    info = actions.add_parser(
+        "info",
+        help="location, entries, bytes, entries per degree, hit rates",
+        description="The cache's location, number of entries, total bytes and entries per degree, and the "
+        "hit rates kept in its stats.json: the counts of every process that used it, each adding its own "
+        "at most every 256 lookups and at exit (a process killed before that adds nothing).",
+    )
+    info.add_argument("--dir", help=dir_help)
+    info.add_argument("--json", action="store_true", help="print one JSON object")
+    info.set_defaults(run=_run_cache_info)
+    prune = actions.add_parser(
+        "prune",
+        help="remove entries: least recently used to a size, older than some days, or all",
+        description="Remove cache entries (never other files: not the stamp key, stats.json or anything of "
+        "yours). An entry's age is the time since it was last written or read (its mtime).",
+    )
+    prune.add_argument("--dir", help=dir_help)
+    which = prune.add_mutually_exclusive_group()
+    which.add_argument(
+        "--max-bytes",
+        type=_byte_count,
+        metavar="N",
+        help="remove the least recently used entries until at most N bytes are left (500M, 2G: binary "
+        "suffixes); the default, with none of these three options, is the cache's limit",
+    )
+    which.add_argument("--older-than", type=_days, metavar="DAYS", help="remove the entries unused for more than DAYS days")
+    which.add_argument("--all", action="store_true", help="remove every entry")
+    prune.add_argument("--dry-run", action="store_true", help="list what would be removed, remove nothing")
+    prune.set_defaults(run=_run_cache_prune)
     return parser
 
 

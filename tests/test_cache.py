@@ -60,7 +60,7 @@ def test_hit_avoids_the_solve(tmp_path, solves):
     get_certificate(*K, 9, cache=cache)
     get_certificate(-0.1, 0.25, 8, cache=cache)
     get_certificate(*K, 8, cache=cache, formulation="sos")
-    assert len(solves) == 4 and len(list(cache.directory.glob("*.json"))) == 4
+    assert len(solves) == 4 and len(list(cache.directory.glob("??/*.json"))) == 4
 
 
 def test_no_cache_always_solves(tmp_path, solves, monkeypatch):
@@ -205,6 +205,7 @@ def test_damaged_entry_is_warned_and_resolved(tmp_path, solves, damage):
 def test_entry_for_another_key_is_warned_and_resolved(tmp_path, solves):
     cache = CertificateCache(tmp_path)
     other = get_certificate(*K, 9, cache=cache)
+    cache.path(*K, 8).parent.mkdir(exist_ok=True)
     save_certificate(other, cache.path(*K, 8))  # a valid degree-9 certificate under the degree-8 key
     with pytest.warns(CertificateCacheWarning, match="degree=9.*re-solved"):
         cert = get_certificate(*K, 8, cache=cache)
@@ -277,6 +278,7 @@ def test_save_into_missing_directory(tmp_path):
 def test_put_repairs_whatever_holds_its_entry(tmp_path):
     cache = CertificateCache(tmp_path)
     path = cache.path(*K, 8)
+    path.parent.mkdir()
     path.write_text("not a certificate")  # the cache's own file name: the cache's file
     with pytest.warns(CertificateCacheWarning, match="re-solved"):
         cert = get_certificate(*K, 8, cache=cache)
@@ -347,8 +349,8 @@ def test_processes_fit_into_one_cache(tmp_path):
         assert (cert.lower, cert.upper, cert.degree) == job[1:]
     assert np.allclose(certs[0].inside, certs[1].inside, atol=1e-9)
     cache = CertificateCache(tmp_path)
-    assert sorted(p.name for p in tmp_path.glob("*.json")) == sorted({cache.path(*job[1:]).name for job in jobs})
-    assert not list(tmp_path.glob(".*.tmp"))  # no temporary left behind, the stamp key's included
+    assert sorted(tmp_path.glob("??/*.json")) == sorted({cache.path(*job[1:]) for job in jobs})
+    assert not list(tmp_path.glob(".*.tmp")) and not list(tmp_path.glob("??/.*.tmp"))  # no temporary left behind, the stamp key's included
     for job in jobs:
         with warnings.catch_warnings():
             warnings.simplefilter("error")
@@ -360,5 +362,6 @@ def test_concurrent_writers_and_readers_never_see_a_partial_file(tmp_path):
     with multiprocessing.get_context("spawn").Pool(4) as pool:
         ok = pool.map_async(_hammer, [(str(tmp_path), payload, 25)] * 4).get(timeout=300)
     assert all(ok)
-    assert [p.name for p in tmp_path.glob("*.json")] == [CertificateCache(tmp_path).path(*K, 40).name]
+    assert list(tmp_path.glob("??/*.json")) == [CertificateCache(tmp_path).path(*K, 40)]
+    assert {p.name for p in tmp_path.glob("*.json")} <= {"stats.json"}  # the counters, no flat entry
     assert FORMULATION_VERSION == Certificate.from_json(payload).versions["formulation"]
