@@ -214,7 +214,9 @@ class CertificateCache:
                     p.unlink()
                     gone += 1
                 except FileNotFoundError:
-                    pass
+                    pass  # another process removed it first
+                except OSError as e:
+                    raise MomriskError(f"cannot remove cache entry '{p}': {e.strerror or e}") from None
             state = self._state
             with state.lock:
                 state.add("evicted", gone)
@@ -306,20 +308,16 @@ class CertificateCache:
             return None
         key = self._stamp_key()
         try:
-            try:
-                text = path.read_text(encoding="utf-8")
-            except FileNotFoundError:
-                raise
-            except (OSError, UnicodeDecodeError) as e:
-                raise MomriskError(f"cannot read certificate file '{path}': {e}") from None
+            text = path.read_text(encoding="utf-8")
             stamped = key is not None and _stamp_matches(text, key)
             cert = _decode_at(path, text, key)
         except FileNotFoundError:  # evicted by another process between finding and reading it
             state.count("misses")
             return None
-        except MomriskError as e:
+        except (MomriskError, OSError, UnicodeDecodeError) as e:
             state.count("misses", "rejected")
-            warnings.warn(f"ignoring cache entry: {e}; it will be re-solved", CertificateCacheWarning, stacklevel=2)
+            reason = e if isinstance(e, MomriskError) else f"cannot read certificate file '{path}': {e}"
+            warnings.warn(f"ignoring cache entry: {reason}; it will be re-solved", CertificateCacheWarning, stacklevel=2)
             return None
         found = (cert.lower, cert.upper, cert.degree, cert.formulation, cert.versions.get("formulation"))
         same_reference = _same_reference(cert, ref)

@@ -6,6 +6,7 @@ import multiprocessing
 import os
 import subprocess
 import sys
+import time
 import warnings
 
 import numpy as np
@@ -365,3 +366,182 @@ def test_concurrent_writers_and_readers_never_see_a_partial_file(tmp_path):
     assert list(tmp_path.glob("??/*.json")) == [CertificateCache(tmp_path).path(*K, 40)]
     assert {p.name for p in tmp_path.glob("*.json")} <= {"stats.json"}  # the counters, no flat entry
     assert FORMULATION_VERSION == Certificate.from_json(payload).versions["formulation"]
+
+
+# --- the managed cache: shards, the size limit, counters ----------------------------
+
+
+def _files(directory):
+    """Every file under `directory` (relative path -> size), as os.walk sees it."""
+    return {
+        os.path.relpath(os.path.join(where, name), directory): os.path.getsize(os.path.join(where, name))
+        for where, _, names in os.walk(directory)
+        for name in names
+    }
+
+
+def fake_entry(directory, degree, key, size, mtime, flat=False):
+    """A file named like an entry, `size` bytes, last used at `mtime` (what the size limit and `prune` look at)."""
+    digest = hashlib.sha256(key.encode()).hexdigest()[:32]
+    where = directory if flat else directory / digest[:2]
+    where.mkdir(parents=True, exist_ok=True)
+    path = where / f"d{degree}-lp-{digest}.json"
+    path.write_bytes(b"x" * size)
+    os.utime(path, (mtime, mtime))
+    return path
+
+
+def test_new_entries_land_in_their_shards(tmp_path):
+    cache = CertificateCache(tmp_path)
+    for d in (4, 5, 6):
+        get_certificate(*K, d, cache=cache)
+    entries = set(_files(tmp_path)) - {".stamp-key", "stats.json"}
+    assert entries == {str(cache.path(*K, d).relative_to(tmp_path)) for d in (4, 5, 6)}
+    for entry in entries:
+        shard, name = entry.split(os.sep)
+        digest = name.rsplit("-", 1)[1].removesuffix(".json")
+        assert len(digest) == 32 and shard == digest[:2]
+    assert (tmp_path / ".stamp-key").is_file()  # the key stays at the top
+
+
+def test_old_flat_entry_is_still_found_and_moved_into_its_shard(tmp_path, solves):
+    cert = get_certificate(*K, 6, cache=CertificateCache(tmp_path))
+    sharded = CertificateCache(tmp_path).path(*K, 6)
+    flat = tmp_path / sharded.name
+    os.replace(sharded, flat)  # where the layout before shards kept it
+    os.rmdir(sharded.parent)
+    with warnings.catch_warnings():
+        warnings.simplefilter("error")
+        assert get_certificate(*K, 6, cache=CertificateCache(tmp_path), solve=False) == cert
+    assert len(solves) == 1 and sharded.is_file() and not flat.exists()
+    with warnings.catch_warnings():
+        warnings.simplefilter("error")
+        assert get_certificate(*K, 6, cache=CertificateCache(tmp_path), solve=False) == cert
+
+
+def test_size_limit_evicts_the_least_recently_used_entries_only(tmp_path):
+    now = time.time()
+    old = now - 10**6  # older than every entry: kept all the same, being no entries
+    keep = {
+        "notes.txt": b"mine",
+        "keep.json": b"{}",  # a JSON file at the top not named like an old entry
+        os.path.join("zz", "d8-lp-0123.json"): b"x" * 5000,  # not a shard: two hex digits only
+        os.path.join("0A", "d8-lp-0123.json"): b"x" * 5000,  # nor upper case
+        os.path.join("ab", ".d8-lp-0123.json.tmp"): b"x" * 5000,  # someone's temporary
+        os.path.join("ab", "readme.txt"): b"x" * 5000,
+    }
+    for name, content in keep.items():
+        (tmp_path / name).parent.mkdir(exist_ok=True)
+        (tmp_path / name).write_bytes(content)
+        os.utime(tmp_path / name, (old, old))
+    legacy = fake_entry(tmp_path, 8, "legacy", 1000, now - 5000, flat=True)  # the oldest entry
+    entries = [fake_entry(tmp_path, 8, f"entry {i}", 1000, now - 1000 + i) for i in range(20)]
+    # A hit touches its entry: the oldest of these is then the most recently used.
+    cert = get_certificate(*K, 6, cache=CertificateCache(tmp_path))
+    hit = CertificateCache(tmp_path).path(*K, 6)
+    os.utime(hit, (now - 2000, now - 2000))
+    assert CertificateCache(tmp_path).get(*K, 6) == cert and os.stat(hit).st_mtime > now - 10
+    size = os.path.getsize(hit)
+
+    cache = CertificateCache(tmp_path, max_bytes=15_000)
+    new = get_certificate(-0.1, 0.3, 6, cache=cache)  # a write that takes it over the limit
+    added = os.path.getsize(cache.path(*K[:1], 0.3, 6))
+    # Independently: the entries oldest first are legacy, entries[0..19], the hit, the new one;
+    # remove from the front until at most 90% of the limit is left.
+    order = [legacy, *entries, hit, cache.path(-0.1, 0.3, 6)]
+    sizes = [1000] * 21 + [size, added]
+    k, total = 0, sum(sizes)
+    while total > 13_500:
+        total -= sizes[k]
+        k += 1
+    survivors = {str(p.relative_to(tmp_path)) for p in order[k:]}
+    assert set(_files(tmp_path)) == set(keep) | {".stamp-key"} | survivors
+    assert all((tmp_path / name).read_bytes() == content for name, content in keep.items())
+    assert sum(_files(tmp_path)[p] for p in survivors) <= 13_500 and 1 <= k <= 21  # the hit and the new one stay
+    assert cache.stats()["evicted"] == k and cache.get(-0.1, 0.3, 6) == new
+
+
+def test_the_size_is_rescanned_only_every_so_many_writes(tmp_path, monkeypatch):
+    import momrisk_jax._cache as cache_module
+
+    scans = []
+    real = CertificateCache.entries
+    monkeypatch.setattr(CertificateCache, "entries", lambda self: scans.append(1) or real(self))
+    monkeypatch.setattr(cache_module, "_SCAN_EVERY", 3)
+    cert = get_certificate(*K, 5, cache=False)
+    cache = CertificateCache(tmp_path)
+    for _ in range(10):
+        cache.put(cert, verified=True)
+    assert len(scans) == 4  # the first write (no estimate yet), then every third
+    # Past the limit, every write scans (and evicts).
+    small = CertificateCache(tmp_path / "small", max_bytes=1)
+    for _ in range(3):
+        small.put(cert, verified=True)
+    assert len(scans) == 7 and not list((tmp_path / "small").glob("??/*.json"))
+
+
+def test_size_limit_from_the_argument_or_the_environment(tmp_path, monkeypatch):
+    monkeypatch.delenv("MOMRISK_CACHE_MAX_BYTES", raising=False)
+    assert CertificateCache(tmp_path).max_bytes == 2 * 1024**3
+    assert CertificateCache(tmp_path, max_bytes=1000).max_bytes == 1000
+    for text, value in [("12345", 12345), ("500M", 500 * 2**20), ("2G", 2 * 2**30), ("2GiB", 2 * 2**30), ("1e6", 10**6)]:
+        monkeypatch.setenv("MOMRISK_CACHE_MAX_BYTES", text)
+        assert CertificateCache(tmp_path).max_bytes == value
+    assert CertificateCache(tmp_path, max_bytes=7).max_bytes == 7  # the argument wins
+    for bad in ("0", "-5", "lots", "1.5", "2X"):
+        monkeypatch.setenv("MOMRISK_CACHE_MAX_BYTES", bad)
+        with pytest.raises(MomriskError, match="MOMRISK_CACHE_MAX_BYTES"):
+            CertificateCache(tmp_path)
+    monkeypatch.delenv("MOMRISK_CACHE_MAX_BYTES")
+    for bad in (0, -1, 1.5, True, "2G"):
+        with pytest.raises(MomriskError, match="max_bytes"):
+            CertificateCache(tmp_path, max_bytes=bad)
+
+
+def test_counters_of_this_process_and_of_every_process(tmp_path, solves):
+    import momrisk_jax._cache as cache_module
+
+    cache = CertificateCache(tmp_path)
+    get_certificate(*K, 6, cache=cache)  # a miss, solved and written
+    get_certificate(*K, 6, cache=cache)  # a stamped hit
+    (tmp_path / ".stamp-key").unlink()
+    get_certificate(*K, 6, cache=CertificateCache(tmp_path))  # no key: a hit verified in full
+    _truncate(cache.path(*K, 6))
+    with pytest.warns(CertificateCacheWarning, match="re-solved"):
+        get_certificate(*K, 6, cache=CertificateCache(tmp_path))  # rejected: a miss, solved again
+    expected = {"hits": 2, "misses": 2, "reverified": 1, "rejected": 1, "writes": 2, "evicted": 0}
+    assert cache.stats() == expected and CertificateCache(tmp_path).stats() == expected
+    assert cache.stored_stats() is None and len(solves) == 2
+    cache_module._state_of(tmp_path).flush()
+    cache_module._state_of(tmp_path).flush()  # nothing new: nothing added
+    assert json.loads((tmp_path / "stats.json").read_text()) == expected
+    # Another process adds its own counts when it exits.
+    code = "import sys, momrisk_jax as m; m.advanced.get_certificate(-0.1, 0.2, 6, cache=m.CertificateCache(sys.argv[1]), solve=False)"
+    env = {**os.environ, "PYTHONPATH": ROOT}
+    out = subprocess.run([sys.executable, "-c", code, str(tmp_path)], capture_output=True, text=True, env=env, timeout=120)
+    assert out.returncode == 0, out.stderr
+    assert cache.stored_stats() == {**expected, "hits": 3}  # a stamped hit (under the key the repair made)
+    assert cache.stats() == expected  # this process's own
+
+
+def _write_many(args):
+    directory, payloads, max_bytes = args
+    cache = CertificateCache(directory, max_bytes=max_bytes)
+    for _ in range(5):
+        for payload in payloads:
+            cache.put(Certificate.from_json(payload))
+            cache.get(payload["lower"], payload["upper"], payload["degree"])
+    return True
+
+
+def test_processes_writing_into_a_bounded_cache_leave_only_valid_entries(tmp_path):
+    payloads = [get_certificate(-0.1, 0.2 + 0.05 * i, 4, cache=False).to_json() for i in range(6)]
+    with multiprocessing.get_context("spawn").Pool(2) as pool:
+        assert all(pool.map_async(_write_many, [(str(tmp_path), payloads, 2500)] * 2).get(timeout=300))
+    files = _files(tmp_path)
+    entries = [p for p in files if p not in (".stamp-key", "stats.json")]
+    assert entries and all(p.endswith(".json") and os.sep in p for p in entries)  # no temporary, nothing flat
+    cache = CertificateCache(tmp_path)
+    for p in entries:
+        cert = load_certificate(tmp_path / p)  # verified in full
+        assert cache.path(cert.lower, cert.upper, cert.degree) == tmp_path / p

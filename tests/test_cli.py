@@ -7,11 +7,13 @@ import pathlib
 import subprocess
 import sys
 import textwrap
+import time
 
 import pytest
 
 from momrisk_jax._cli import main
 from momrisk_jax._errors import SolverError
+from tests.test_cache import fake_entry
 
 ROOT = pathlib.Path(__file__).resolve().parent.parent
 EXAMPLES = ROOT / "examples" / "problems"
@@ -244,3 +246,166 @@ def test_bounds_certificates_flag_and_its_old_name(capsys, write):
     fitted = json.loads(out)
     # The fitted family holds the paper's certificate, so it is never looser (the truth is 0.125).
     assert paper["lower"] <= fitted["lower"] <= 0.125 <= fitted["upper"] <= paper["upper"]
+
+
+# --- cache -------------------------------------------------------------------------
+
+
+def _cache_entry(root, degree, key, size, age_days, flat=False):
+    return fake_entry(root, degree, key, size, time.time() - age_days * 86400, flat=flat)
+
+
+# Files that are not entries: every cache command leaves them alone.
+NOT_ENTRIES = {
+    ".stamp-key": b"k" * 32,
+    "stats.json.bak": b"{}",
+    "notes.txt": b"mine",
+    "keep.json": b"{}",
+    "zz/d8-lp-0123.json": b"x" * 50,
+    "ab/.d8-lp-0123.json.tmp": b"x" * 50,
+    "ab/readme.txt": b"x" * 50,
+}
+
+
+@pytest.fixture
+def built_cache(tmp_path):
+    """A cache made by hand: four entries (one in the old flat layout) and files that are none."""
+    root = tmp_path / "cache"
+    entries = {
+        "a": _cache_entry(root, 8, "a", 100, 1),
+        "b": _cache_entry(root, 8, "b", 200, 2),
+        "c": _cache_entry(root, 12, "c", 300, 10),
+        "d": _cache_entry(root, 40, "d", 400, 40, flat=True),
+    }
+    for name, content in NOT_ENTRIES.items():
+        (root / name).parent.mkdir(exist_ok=True)
+        (root / name).write_bytes(content)
+        os.utime(root / name, (0, 0))  # older than anything
+    return root, entries
+
+
+def _walk(root):
+    """Every file under root: relative path -> (size, mtime), by os.walk."""
+    out = {}
+    for where, _, names in os.walk(root):
+        for name in names:
+            st = os.stat(os.path.join(where, name))
+            out[os.path.relpath(os.path.join(where, name), root).replace(os.sep, "/")] = (st.st_size, st.st_mtime)
+    return out
+
+
+def _walk_entries(root):
+    """The entries among them, by the layout's rule: *.json in a shard (two lower-case hex digits), d<N>-*.json at the top."""
+    return {
+        p: v
+        for p, v in _walk(root).items()
+        if re.fullmatch(r"[0-9a-f]{2}/[^./][^/]*\.json", p) or re.fullmatch(r"d[0-9]+-[^/]+\.json", p)
+    }
+
+
+def test_cache_info_json_counts_a_hand_built_directory(capsys, built_cache):
+    root, _ = built_cache
+    rc, out, err = cli(capsys, "cache", "info", "--dir", root, "--json")
+    assert (rc, err) == (0, [])
+    result = json.loads(out)
+    entries = _walk_entries(root)
+    degrees = {}
+    for p in entries:
+        d = re.match(r"(?:.*/)?d([0-9]+)-", p).group(1)
+        degrees[d] = degrees.get(d, 0) + 1
+    assert result["directory"] == str(root) and result["exists"] is True
+    assert result["entries"] == len(entries) == 4
+    assert result["bytes"] == sum(size for size, _ in entries.values()) == 1000
+    assert result["degrees"] == degrees == {"8": 2, "12": 1, "40": 1}
+    assert result["flat_entries"] == sum("/" not in p for p in entries) == 1
+    assert result["stats"] is None  # no stats.json in it
+
+
+def test_cache_info_table_and_the_default_directory(capsys, built_cache, monkeypatch):
+    root, _ = built_cache
+    (root / "stats.json").write_text(json.dumps({"hits": 3, "misses": 1, "reverified": 1, "rejected": 0, "writes": 1}))
+    monkeypatch.setenv("MOMRISK_CACHE_DIR", str(root))
+    monkeypatch.setenv("MOMRISK_CACHE_MAX_BYTES", "1M")
+    rc, out, err = cli(capsys, "cache", "info")
+    assert (rc, err) == (0, [])
+    rows = dict(re.split(r"\s{2,}", line, maxsplit=1) for line in out.splitlines())
+    assert rows["directory"] == str(root)
+    assert rows["entries"] == "4 (1 in the old flat layout)"
+    assert rows["bytes"].startswith("1000 ") and rows["max bytes"].startswith(f"{2**20} ")
+    assert (rows["degree 8"], rows["degree 12"], rows["degree 40"]) == ("2", "1", "1")
+    assert rows["hit rate"].startswith("75.0% (3 hits, 1 misses") and rows["evicted"] == "0"
+    monkeypatch.setenv("MOMRISK_CACHE_DIR", str(root / "nowhere"))
+    rc, out, err = cli(capsys, "cache", "info", "--json")
+    assert rc == 0 and json.loads(out)["entries"] == 0 and json.loads(out)["exists"] is False
+    assert not (root / "nowhere").exists()
+
+
+def test_cache_prune_dry_run_deletes_nothing(capsys, built_cache):
+    root, entries = built_cache
+    before = _walk(root)
+    rc, out, err = cli(capsys, "cache", "prune", "--dir", root, "--all", "--dry-run")
+    assert (rc, err) == (0, [])
+    listed = {line.split(" ")[2] for line in out.splitlines() if line.startswith("would remove /")}
+    assert listed == {str(p) for p in entries.values()}
+    assert out.splitlines()[-1].startswith("would remove 4 entries (1000 B)")
+    rc, out, err = cli(capsys, "cache", "prune", "--dir", root, "--older-than", "5", "--dry-run")
+    assert {line.split(" ")[2] for line in out.splitlines()[:-1]} == {str(entries["c"]), str(entries["d"])}
+    assert _walk(root) == before  # not a file removed, not an mtime changed
+
+
+def test_cache_prune_older_than_uses_the_mtimes(capsys, built_cache):
+    root, entries = built_cache
+    before = _walk_entries(root)
+    rc, out, err = cli(capsys, "cache", "prune", "--dir", root, "--older-than", "5")
+    assert (rc, err) == (0, [])
+    assert out.strip().startswith(f"removed 2 entries (700 B) from {root}; 2 entries (300 B) left")
+    now = time.time()
+    expected = {p for p, (_, mtime) in before.items() if now - mtime <= 5 * 86400}
+    assert set(_walk_entries(root)) == expected == {str(entries[k].relative_to(root)) for k in "ab"}
+    assert {p: (root / p).read_bytes() for p in NOT_ENTRIES} == NOT_ENTRIES
+
+
+def test_cache_prune_max_bytes_keeps_the_most_recently_used(capsys, built_cache):
+    root, entries = built_cache
+    order = sorted(_walk_entries(root).items(), key=lambda item: item[1][1])  # oldest first
+    total, kept = sum(size for _, (size, _) in order), list(order)
+    while total > 350:
+        total -= kept.pop(0)[1][0]
+    rc, out, err = cli(capsys, "cache", "prune", "--dir", root, "--max-bytes", "350")
+    assert (rc, err) == (0, [])
+    assert set(_walk_entries(root)) == {p for p, _ in kept} == {str(entries[k].relative_to(root)) for k in "ab"}
+    assert {p: (root / p).read_bytes() for p in NOT_ENTRIES} == NOT_ENTRIES
+
+
+def test_cache_prune_all_keeps_what_is_not_an_entry(capsys, built_cache):
+    root, _ = built_cache
+    rc, out, err = cli(capsys, "cache", "prune", "--dir", root, "--all")
+    assert (rc, err) == (0, [])
+    assert out.strip() == f"removed 4 entries (1000 B) from {root}; 0 entries (0 B) left"
+    assert {p: (root / p).read_bytes() for p in _walk(root)} == NOT_ENTRIES
+
+
+@pytest.mark.parametrize(
+    "args, fragment",
+    [
+        (["cache"], "required"),
+        (["cache", "prune", "--older-than", "-1"], "--older-than: must be a number of days >= 0"),
+        (["cache", "prune", "--older-than", "soon"], "--older-than: must be a number of days"),
+        (["cache", "prune", "--max-bytes", "0"], "--max-bytes: the value must be a whole number of bytes"),
+        (["cache", "prune", "--all", "--older-than", "3"], "not allowed with argument"),
+        (["cache", "info", "--dir", "{file}"], "--dir: '{file}' is not a directory"),
+    ],
+)
+def test_cache_bad_input(capsys, tmp_path, args, fragment):
+    file = tmp_path / "a-file"
+    file.write_text("not a cache")
+    rc, out, err = cli(capsys, *[a.format(file=file) for a in args])
+    assert rc == 2 and out == "" and len(err) == 1 and err[0].startswith("error: ")
+    assert fragment.format(file=file) in err[0]
+    assert file.read_text() == "not a cache"
+
+
+def test_cache_bad_size_limit_in_the_environment(capsys, tmp_path, monkeypatch):
+    monkeypatch.setenv("MOMRISK_CACHE_MAX_BYTES", "lots")
+    rc, out, err = cli(capsys, "cache", "info", "--dir", tmp_path)
+    assert rc == 2 and err == ["error: MOMRISK_CACHE_MAX_BYTES must be a whole number of bytes >= 1 such as 2147483648, 500M or 2G, got 'lots'"]
