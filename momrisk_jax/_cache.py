@@ -138,7 +138,11 @@ class CertificateCache:
 
     @property
     def _state(self) -> "_DirectoryState":
-        return _state_of(self.directory)
+        """This directory's bookkeeping in this process (shared by every `CertificateCache` of it)."""
+        cached = self.__dict__.get("_directory_state")
+        if cached is None or cached[0] is not self.directory:
+            cached = self.__dict__["_directory_state"] = (self.directory, _state_of(self.directory))
+        return cached[1]
 
     def stats(self) -> dict[str, int]:
         """This process's counts for this directory (every `CertificateCache` of it together).
