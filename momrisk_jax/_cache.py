@@ -8,7 +8,6 @@ miss, so a warm cache runs without cvxpy).
 from __future__ import annotations
 
 import atexit
-import fcntl
 import hashlib
 import json
 import math
@@ -24,6 +23,11 @@ from pathlib import Path
 from typing import Any
 
 import numpy as np
+
+try:
+    import fcntl
+except ImportError:  # not POSIX: no stats.json (the counters stay per process)
+    fcntl = None
 
 from ._certificate import (
     CONVERGED,
@@ -481,7 +485,7 @@ class _DirectoryState:
         with self.lock:
             delta, self.pending = self.pending, dict.fromkeys(_COUNTERS, 0)
             self.operations = 0
-        if not any(delta.values()) or not self.directory.is_dir():
+        if fcntl is None or not any(delta.values()) or not self.directory.is_dir():
             return
         # Rewritten in place under an exclusive lock (readers take a shared one), with no
         # temporary file that a process killed at exit could leave behind; a file left
@@ -503,6 +507,8 @@ class _DirectoryState:
 
 def _read_stats(path: Path) -> dict[str, int] | None:
     """The counters in a `stats.json`; `None` if there is none or it is unreadable."""
+    if fcntl is None:
+        return None
     try:
         with open(path, encoding="utf-8") as f:
             fcntl.flock(f, fcntl.LOCK_SH)

@@ -407,7 +407,8 @@ def _parser() -> argparse.ArgumentParser:
         help="location, entries, bytes, entries per degree, hit rates",
         description="The cache's location, number of entries, total bytes and entries per degree, and the "
         "hit rates kept in its stats.json: the counts of every process that used it, each adding its own "
-        "at most every 256 lookups and at exit (a process killed before that adds nothing).",
+        "at most every 256 operations and at exit (a killed process loses its last ones); "
+        "CertificateCache.stats() gives one process's own.",
     )
     info.add_argument("--dir", help=dir_help)
     info.add_argument("--json", action="store_true", help="print one JSON object")
