@@ -288,11 +288,11 @@ def _cache_at(args):
 
 
 def _size(n: int) -> str:
-    for unit in ("B", "KiB", "MiB", "GiB"):
-        if n < 1024 or unit == "GiB":
-            return f"{n} B" if unit == "B" else f"{n:.1f} {unit}"
-        n /= 1024
-    raise AssertionError("unreachable")
+    """A byte count for people: 512 B, 3.5 KiB, 2.0 GiB."""
+    if n < 1024:
+        return f"{n} B"
+    power = min(3, int(math.log(n, 1024)))
+    return f"{n / 1024**power:.1f} {('KiB', 'MiB', 'GiB')[power - 1]}"
 
 
 def _run_cache_info(args) -> str:
