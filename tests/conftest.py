@@ -40,10 +40,12 @@ os.environ["MOMRISK_CACHE_DIR"] = _CACHE
 
 # Under pytest-xdist each file runs on one worker (`--dist loadfile`), in the order
 # collected (`--no-loadscope-reorder`): the longest files go first, so that none of them
-# starts near the end while the other worker idles (2026-12-22: the trajectory example's
-# fixture 485 s of a suite of 1,100 s on 2 workers; the notebooks about 300, the benchmarks'
-# smoke run about 140, the README's blocks about 150 now that they fit atlases).
-_LONGEST_FIRST = ("test_trajopt.py", "test_notebooks.py", "test_benchmarks.py", "test_readme.py", "test_local.py")
+# starts near the end while the other worker idles (2026-12-22, the whole suite then: the
+# trajectory example's quick fixture 485 s of 1,100 s on 2 workers, the notebooks about
+# 300, the benchmarks' smoke run about 140, the README's blocks about 150; since
+# 2026-12-23 the quick instance is in the slow tier and the default tier's tiny one
+# costs about 90 s of CPU).
+_LONGEST_FIRST = ("test_notebooks.py", "test_readme.py", "test_benchmarks.py", "test_trajopt.py", "test_local.py")
 
 
 def pytest_collection_modifyitems(items):

@@ -1,8 +1,20 @@
-"""`python -m benchmarks --smoke` runs every benchmark script and prints its tables (no timings asserted)."""
+"""`python -m benchmarks --smoke` runs every benchmark script, and its numbers are right.
 
+No timing is asserted (speed is benchmarked, not tested). What each table reports is
+checked against something the benchmark did not compute: the true risks by quadrature
+(tests/test_paper.py), the paper's printed bounds, and the properties a certified bound
+must have (it brackets the truth and Monte Carlo; a certificate dominates its indicator).
+"""
+
+import math
+import re
 import subprocess
 import sys
 from pathlib import Path
+
+import pytest
+
+from tests.test_paper import true_risk_example1, true_risk_illustrative
 
 ROOT = Path(__file__).resolve().parents[1]
 
@@ -15,18 +27,121 @@ TABLES = {
     "bench_workspace": "| noise | workspace | model | tiles |",
     "bench_coupled": "| d | batch | orders | kept floats |",
 }
+NUMBER = r"[-+]?(?:\d+\.?\d*|\.\d+)(?:[eE][-+]?\d+)?"
 
 
-def test_smoke_run_prints_every_table():
+@pytest.fixture(scope="module")
+def smoke():
     run = subprocess.run(
-        [sys.executable, "-m", "benchmarks", "--smoke"], cwd=ROOT, capture_output=True, text=True, timeout=600
+        [sys.executable, "-m", "benchmarks", "--smoke"], cwd=ROOT, capture_output=True, text=True, timeout=900
     )
     assert run.returncode == 0, run.stdout[-3000:] + run.stderr[-3000:]
-    out = run.stdout
+    return run.stdout
+
+
+def section(out: str, script: str) -> str:
+    assert f"## {script}" in out, script
+    return out.split(f"## {script}", 1)[1].split("\n## ", 1)[0]
+
+
+def rows(text: str, first: str) -> list[list[str]]:
+    """The cells of the markdown rows of `text` whose first cell is `first`."""
+    out = []
+    for line in text.splitlines():
+        if line.startswith("|") and line.endswith("|"):
+            cells = [c.strip() for c in line.strip("|").split("|")]
+            if cells[0] == first:
+                out.append(cells)
+    return out
+
+
+def interval(cell: str) -> tuple[float, float]:
+    lo, hi = re.fullmatch(rf"\[({NUMBER}), ({NUMBER})\]", cell).groups()
+    return float(lo), float(hi)
+
+
+def estimate(cell: str) -> tuple[float, float]:
+    mean, se = re.fullmatch(rf"({NUMBER}) ± ({NUMBER})", cell).groups()
+    return float(mean), float(se)
+
+
+def test_smoke_run_prints_every_table(smoke):
+    out = smoke
     assert "cores; Python" in out and "jax " in out and "clarabel " in out  # machine and versions
     for script, header in TABLES.items():
-        assert f"## {script}" in out
-        section = out.split(f"## {script}", 1)[1]
-        assert header in section, script
-        assert f"({script}: " in section and "exit status 0)" in section
+        body = section(out, script)
+        assert header in body, script
+        assert f"({script}: " in body and "exit status 0)" in body
     assert "–" in out  # timings are printed as median (min–max)
+
+
+def test_paper_table_brackets_the_quadrature_truth_and_reproduces_the_paper(smoke):
+    (row,) = rows(section(smoke, "paper_table"), "illustrative")
+    assert row[1] == "20"
+    truth = true_risk_illustrative()
+    none, auto = interval(row[2]), interval(row[3])
+    for lo, hi in (none, auto):
+        assert 0.0 <= lo <= truth <= hi <= 1.0, (lo, truth, hi)
+    # The paper's Table I at d = 20, [0.401, 0.92], with the paper's scaling: reproduced
+    # or beaten within the precision it printed plus 0.015 (as tests/test_paper.py), and
+    # the tight enclosure is no looser.
+    assert interval(row[4]) == (0.401, 0.92)
+    assert none[0] >= 0.401 - 0.015 and none[1] <= 0.92 + 0.015, none
+    assert auto[0] >= none[0] - 1e-3 and auto[1] <= none[1] + 1e-3, (auto, none)
+    # Its Monte Carlo column estimates the same probability.
+    mc, se = estimate(row[-1])
+    assert se > 0 and abs(mc - truth) <= 4.0 * se + 1e-4, (mc, se, truth)
+
+
+def test_certificates_dominate_their_indicators(smoke):
+    # K = [-0.1, 0.2]: p_K >= 1 on K and p_Kbar >= 1 on [-1, 1] off K, both >= 0 on
+    # [-1, 1], so their integrals over [-1, 1] are at least |K| = 0.3 and |Kbar| = 1.7.
+    body = section(smoke, "bench_certificates")
+    lp_table = body.split('"lp" (default formulation)', 1)[1].split('"sos"', 1)[0]
+    sos_table = body.split('"sos" (the paper', 1)[1].split("\n\n", 2)[1]
+    (lp,) = rows(lp_table, "20")
+    (sos,) = rows(sos_table, "10")
+    lift_in, lift_out, int_in, int_out = (float(c) for c in lp[2:6])
+    assert lift_in >= 0.0 and lift_out >= 0.0, lp
+    assert int_in >= 0.3 - 1e-9 and int_out >= 1.7 - 1e-9, lp
+    # ... and not much more at d = 20 (the paper's d = 20 bounds are 0.4-0.9 wide).
+    assert int_in + int_out <= 2.0 + 1.0, lp
+    # The paper's SDP and the LP solve one convex problem: the same objectives.
+    assert float(sos[5]) <= 1e-4, sos
+
+
+def test_multivariate_and_univariate_bounds_bracket_the_quadrature_truth(smoke):
+    body = section(smoke, "bench_multivariate")
+    found = rows(body, "example1")
+    methods = {r[1] for r in found}
+    assert "multivariate (lebesgue)" in methods and any(m.startswith("univariate") for m in methods), methods
+    truth = true_risk_example1()
+    for r in found:
+        lo, hi = interval(r[3])
+        # (At low degree a multivariate lower bound may be below 0: it is still a bound.)
+        assert lo <= truth <= hi, (r[1], r[2], lo, truth, hi)
+        assert r[4] == "yes", r
+        if r[1] == "univariate (this library, scaling none)":
+            # The paper's univariate bounds at d = 88, [0.169, 0.48], reproduced or beaten.
+            assert r[2] == "88" and lo >= 0.169 - 0.01 and hi <= 0.48 + 0.01, r
+
+
+def test_coupled_bounds_bracket_their_monte_carlo(smoke):
+    body = section(smoke, "bench_coupled").split("Bounds beside Monte Carlo", 1)[1]
+    checks = rows(body, "6")
+    assert len(checks) == 3, body
+    for r in checks:
+        lo, hi = interval(r[2])
+        mc, se = estimate(r[3])
+        assert lo <= hi and se >= 0.0
+        # Recomputed here, not the benchmark's own verdict (its last column).
+        assert lo - 4.0 * se - 1e-4 <= mc <= hi + 4.0 * se + 1e-4, r
+
+
+def test_workspace_upper_bounds_are_at_least_the_truth(smoke):
+    body = section(smoke, "bench_workspace").split("Worst upper / truth", 1)[1].split("## Far from", 1)[0]
+    ratios = [c for r in rows(body, "belief") for c in r[3:]]
+    values = [float(c) for c in ratios if c != "nan"]
+    assert values, body
+    # upper / truth at the worst state of each band: a certified bound is >= the truth.
+    assert all(v >= 1.0 - 1e-6 and math.isfinite(v) for v in values), ratios
