@@ -39,9 +39,16 @@ def smoke():
     return run.stdout
 
 
+SCRIPTS = sorted(p.stem for p in (ROOT / "benchmarks").glob("*.py") if not p.name.startswith("_"))
+
+
 def section(out: str, script: str) -> str:
-    assert f"## {script}" in out, script
-    return out.split(f"## {script}", 1)[1].split("\n## ", 1)[0]
+    """What the runner printed under `## script`, up to the next script's heading (a
+    script's own output may have `## ` headings too)."""
+    assert f"\n## {script}\n" in out, script
+    body = out.split(f"\n## {script}\n", 1)[1]
+    ends = [body.find(f"\n## {other}\n") for other in SCRIPTS if other != script]
+    return body[: min([e for e in ends if e >= 0], default=len(body))]
 
 
 def rows(text: str, first: str) -> list[list[str]]:
