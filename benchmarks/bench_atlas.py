@@ -42,7 +42,7 @@ from _common import machine  # noqa: E402
 import momrisk_jax as mr  # noqa: E402
 from momrisk_jax.offline import atlas_bounds, sharp_bounds  # noqa: E402
 
-default_references = mr.default_references
+default_references = mr.advanced.default_references
 
 KINDS = ("tnormal", "beta", "skewbeta", "skewnorm")
 TARGETS = (1e-1, 1e-2, 1e-3, 1e-4, 1e-5, 1e-6, 1e-7)
@@ -139,7 +139,7 @@ def main() -> None:
     for K in intervals:
         refs = default_references(*K, d)
         start = time.perf_counter()
-        atlas = mr.get_atlas(*K, d, refs, cache=False)
+        atlas = mr.advanced.get_atlas(*K, d, refs, cache=False)
         inside, outside = atlas.inside, atlas.outside
         build = time.perf_counter() - start
         rows, sharp_seconds = [], []

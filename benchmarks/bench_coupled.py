@@ -125,7 +125,7 @@ def _main(argv, scratch: str) -> None:
     print(f"devices: {jax.devices()}\n", flush=True)
     cache = mr.CertificateCache(scratch)
     problem = mr.load_problem(ROOT / "examples/problems/example2_state.toml")
-    scaling = mr.scale(problem)
+    scaling = mr.advanced.scale(problem)
     rng = np.random.default_rng(0)
     lo, hi = problem.state.low, problem.state.high
     mc_one = jax.jit(monte_carlo_fn(problem, args.mc_samples))
@@ -138,19 +138,19 @@ def _main(argv, scratch: str) -> None:
     rows, checks = [], []
     for d in degrees:
         t = time.perf_counter()
-        atlases = mr.certify(scaling, d, cache=cache, method="paper")
+        atlases = mr.advanced.certify(scaling, d, cache=cache, method="paper")
         t_cert = time.perf_counter() - t
         SERIES_SECONDS.clear()
         tracemalloc.start()
         t = time.perf_counter()
-        built = mr.plan(scaling, atlases, d)
+        built = mr.advanced.plan(scaling, atlases, d)
         t_build = time.perf_counter() - t
         t_series = sum(SERIES_SECONDS)
         peak = tracemalloc.get_traced_memory()[1]
         tracemalloc.stop()
         e = built.expectation
         coupled = e.series is not None and len(e.series.names) == 3
-        model = mr.RiskModel(built)
+        model = mr.advanced.RiskModel(built)
         print(f"  d={d}: certificates {t_cert:.1f} s, build {t_build:.1f} s, of which the coupled series {t_series:.1f} s (peak {peak / 2**20:.0f} MiB), "
               f"coupled series {coupled}, orders {e.orders}, cells {e.cells}, truncation {float(e.truncation):.2e}", flush=True)
         old = None
@@ -159,7 +159,7 @@ def _main(argv, scratch: str) -> None:
             sc, atlas = scaling.scalings[j], built.atlases[j]
             rows_ = np.concatenate([atlas.outside, atlas.inside])
             nodal = built.moments.expectation(rows_, sc.center, sc.halfwidth, coupled=False)
-            old = mr.RiskModel(dataclasses.replace(built, expectation=nodal))
+            old = mr.advanced.RiskModel(dataclasses.replace(built, expectation=nodal))
         for n in batches:
             states = jnp.asarray(lo + (hi - lo) * rng.uniform(size=(n, lo.size)))
             if n == 1:

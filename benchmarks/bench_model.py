@@ -108,10 +108,10 @@ def problems() -> dict[str, mr.Problem]:
     return {k: dataclasses.replace(uniform, variables={**uniform.variables, "x1": a, "x2": b}) for k, (a, b) in noise.items()}
 
 
-def build_model(noise: str, degree: int, cache, method: str = "paper") -> mr.RiskModel:
+def build_model(noise: str, degree: int, cache, method: str = "paper") -> mr.advanced.RiskModel:
     """The state model of `noise` at `degree` (a belief model takes `sqrt_cov`)."""
     kwargs = {"sqrt_cov_bound": 1.25 * np.abs(BELIEF_L[noise]), "gaussian_tail": True} if noise in BELIEF_L else {}
-    return mr.RiskModel(problems()[noise], degree, cache=cache, method=method, **kwargs)
+    return mr.advanced.RiskModel(problems()[noise], degree, cache=cache, method=method, **kwargs)
 
 
 def sqrt_cov(noise: str):

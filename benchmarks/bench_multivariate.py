@@ -74,9 +74,9 @@ def univariate_rows(name: str) -> list[tuple]:
     for scaling in ("none", "auto"):
         with tempfile.TemporaryDirectory(prefix="momrisk-bench-") as scratch:  # a cold cache, removed after
             cache = mr.CertificateCache(scratch)
-            staged = mr.scale(dataclasses.replace(problem, scaling=scaling))
-            built = mr.plan(staged, mr.certify(staged, d, cache=cache, method="paper"), d)
-        model = mr.RiskModel(built)
+            staged = mr.advanced.scale(dataclasses.replace(problem, scaling=scaling))
+            built = mr.advanced.plan(staged, mr.advanced.certify(staged, d, cache=cache, method="paper"), d)
+        model = mr.advanced.RiskModel(built)
         lo, hi = float(model.lower()), float(model.upper())
         cert = built.certificates[0]
         valid = "yes" if lo <= TRUTH[name] <= hi else "NO"

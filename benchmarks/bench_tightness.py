@@ -104,7 +104,7 @@ def truth(noise: str, s: np.ndarray) -> float:
     return scipy.integrate.quad(given_r, *R, epsabs=0, epsrel=1e-9, limit=100)[0] / (R[1] - R[0])
 
 
-def sharp_upper(built: mr.ModelPlan, s: np.ndarray, sqrt_cov) -> float:
+def sharp_upper(built: mr.advanced.ModelPlan, s: np.ndarray, sqrt_cov) -> float:
     """min E[p(z)] over all degree-d certificates for this state's moments (an LP), with the tail mass."""
     return _sharp(built.scaling, built.moments, s, sqrt_cov)
 
@@ -118,15 +118,15 @@ def sharp_at(problem: mr.Problem, s: np.ndarray, sqrt_cov, degree: int, **kwargs
     names = problem.state.variables
     s = np.asarray(s, dtype=np.float64)
     here = dataclasses.replace(problem, state=mr.StateSpec(names, s - 1e-9, s + 1e-9))
-    sc = mr.scale(here, **kwargs)
+    sc = mr.advanced.scale(here, **kwargs)
     if sc.zero or not sc.active:
         return sc.tail_mass if sc.zero else 1.0
     (j,) = sc.active
-    moments = mr.plan_moments(here.constraints[j].polynomial, here.variables, degree, sc.box, sc.mixing, names)
+    moments = mr.advanced.plan_moments(here.constraints[j].polynomial, here.variables, degree, sc.box, sc.mixing, names)
     return _sharp(sc, moments, s, sqrt_cov)
 
 
-def _sharp(sc: mr.ProblemScaling, moments: mr.MomentPlan, s: np.ndarray, sqrt_cov) -> float:
+def _sharp(sc: mr.advanced.ProblemScaling, moments: mr.advanced.MomentPlan, s: np.ndarray, sqrt_cov) -> float:
     from momrisk_jax.offline import sharp_bounds
 
     (j,) = sc.active
@@ -164,12 +164,12 @@ def _main(argv, scratch: str) -> None:
     for noise in args.noise.split(","):
         problem, kwargs = disk_problem(noise)
         t = time.perf_counter()
-        paper = mr.RiskModel(problem, d, cache=cache, method="paper", **kwargs)
+        paper = mr.advanced.RiskModel(problem, d, cache=cache, method="paper", **kwargs)
         t_paper = time.perf_counter() - t
         t = time.perf_counter()
-        scaling = mr.scale(problem, **kwargs)
-        built = mr.plan(scaling, mr.certify(scaling, d, cache=cache, method="atlas"), d)
-        atlas = mr.RiskModel(built)
+        scaling = mr.advanced.scale(problem, **kwargs)
+        built = mr.advanced.plan(scaling, mr.advanced.certify(scaling, d, cache=cache, method="atlas"), d)
+        atlas = mr.advanced.RiskModel(built)
         t_atlas = time.perf_counter() - t
         L = np.diag([SIGMA, SIGMA]) if noise == "belief" else None
         f = jax.jit(lambda m, s: m.bounds(s, L))

@@ -47,13 +47,13 @@ from bench_tightness import BANDS, SIGMA, arguments, disk_problem, sharp_at, tru
 WORKSPACES = {"2 m": 1.0, "10 m": 5.0}
 # The models compared; the paper's tiles in the 2 m workspace only (they too are the same in both).
 KINDS = (
-    ("RiskModel", lambda *a, **k: mr.RiskModel(*a, method="paper", **k)),
-    ("TiledModel (paper)", lambda *a, **k: mr.TiledModel(*a, method="paper", **k)),
-    ("TiledModel", mr.TiledModel),
-    ("LocalModel", mr.LocalModel),
-    ("TiledModel (local)", lambda *a, **k: mr.TiledModel(*a, method="local", **k)),
+    ("RiskModel", lambda *a, **k: mr.advanced.RiskModel(*a, method="paper", **k)),
+    ("TiledModel (paper)", lambda *a, **k: mr.advanced.TiledModel(*a, method="paper", **k)),
+    ("TiledModel", mr.advanced.TiledModel),
+    ("LocalModel", mr.advanced.LocalModel),
+    ("TiledModel (local)", lambda *a, **k: mr.advanced.TiledModel(*a, method="local", **k)),
     # Tiles twice as wide (a quarter of the state's box; the default until 2026-12-13).
-    ("TiledModel (local w/4)", lambda p, *a, **k: mr.TiledModel(p, *a, method="local", width=tile_quarter(p, **k), **k)),
+    ("TiledModel (local w/4)", lambda p, *a, **k: mr.advanced.TiledModel(p, *a, method="local", width=tile_quarter(p, **k), **k)),
 )
 FAR = [np.array([0.9, -0.8]), np.array([-0.7, 0.9]), np.array([4.5, -3.0]), np.array([-4.0, 4.8])]
 BATCH, CHUNK = 10_000, 1000
@@ -61,7 +61,7 @@ BATCH, CHUNK = 10_000, 1000
 
 def tile_quarter(problem: mr.Problem, **kwargs) -> np.ndarray:
     kwargs.pop("cache", None)
-    return mr.tile_width(problem, **kwargs) / 4
+    return mr.advanced.tile_width(problem, **kwargs) / 4
 
 
 def within(problem: mr.Problem, half: float) -> mr.Problem:

@@ -67,22 +67,22 @@ def _main(argv, scratch: str) -> None:
         z = np.asarray(poly.evaluate(draws))
         box = {v: (dist.low, dist.high) for v, dist in problem.variables.items()}
         t = time.perf_counter()
-        enc = mr.enclosure(poly, box)
+        enc = mr.advanced.enclosure(poly, box)
         print(f"   enclosure [{enc[0]:.6f}, {enc[1]:.6f}] ({time.perf_counter() - t:.2f} s) vs sampled range "
               f"[{z.min():.6f}, {z.max():.6f}] of 1e6 draws")
         only = [int(d) for d in args.degrees.split(",") if d]
         for d in only or sorted(set(PAPER[name]) | set(extra)):
             t = time.perf_counter()
-            scaling = mr.scale(problem)
-            built = mr.plan(scaling, mr.certify(scaling, d, cache=cache, method="paper"), d)
-            model = mr.RiskModel(built)
+            scaling = mr.advanced.scale(problem)
+            built = mr.advanced.plan(scaling, mr.advanced.certify(scaling, d, cache=cache, method="paper"), d)
+            model = mr.advanced.RiskModel(built)
             build = time.perf_counter() - t
             cert = built.certificates[0]
             lo, hi = float(model.lower()), float(model.upper())
             # Online cost: the moments and the two dot products. The centre is an
             # argument so XLA cannot fold the whole computation into a constant.
             sc = scaling.scalings[0]
-            plan = mr.plan_moments(problem.constraints[0].polynomial, problem.variables, d)
+            plan = mr.advanced.plan_moments(problem.constraints[0].polynomial, problem.variables, d)
 
             def online_fn(c):
                 m = plan.moments(c, sc.halfwidth)
@@ -93,7 +93,7 @@ def _main(argv, scratch: str) -> None:
             online = timing(lambda: jax.block_until_ready(online_fn(sc.center)), repeat=1)
             if online.median < 1.0:  # repeat only where it is cheap (Example 2 at d = 200 takes minutes)
                 online = timing(lambda: jax.block_until_ready(online_fn(sc.center)), repeat=5)
-            auto_model = mr.RiskModel(auto, d, cache=cache, method="paper")
+            auto_model = mr.advanced.RiskModel(auto, d, cache=cache, method="paper")
             alo, ahi = float(auto_model.lower()), float(auto_model.upper())
             paper = PAPER[name].get(d)
             rows.append(

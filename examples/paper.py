@@ -3,9 +3,10 @@
 Run: python -m examples.paper
 
 Two models per problem: the paper's (its problem file as written, scaling "none", and its
-certificate alone, `method="paper"`) and this library's defaults (scaling "auto": the
-rigorous enclosure of P mapped onto [-1, 1]; the atlas, whose member fitted to z's own law
-is the sharp certificate of the degree). Both are certified.
+certificate alone, `certificates=mr.Paper()`) and this library's defaults (scaling "auto":
+the rigorous enclosure of P mapped onto [-1, 1]; `risk_model`'s default certificates,
+`mr.Fitted()`, whose member fitted to z's own law is the sharp certificate of the degree).
+Both are certified.
 
 Certificates are solved once (cvxpy + Clarabel, a few seconds) and cached; later
 runs only compute moments.
@@ -32,8 +33,8 @@ def rows(n_samples: int = 10_000_000, seed: int = 0) -> list[dict]:
     for name in ("illustrative", "example1", "example2"):
         problem = mr.load_problem(PROBLEMS / f"{name}.toml")
         t = time.perf_counter()
-        paper = mr.RiskModel(problem, method="paper")
-        defaults = mr.RiskModel(dataclasses.replace(problem, scaling="auto"))
+        paper = mr.risk_model(problem, certificates=mr.Paper())
+        defaults = mr.risk_model(dataclasses.replace(problem, scaling="auto"))
         bounds = {k: (float(m.lower()), float(m.upper())) for k, m in (("paper", paper), ("defaults", defaults))}
         elapsed = time.perf_counter() - t
         est, se = mr.monte_carlo(problem, n_samples=n_samples, seed=seed)

@@ -29,10 +29,10 @@ def disk(noise):
 
 def small_atlas(problem, cells=None):
     """The model with a few members of the default family (the benchmark measures all of it)."""
-    scaling = mr.scale(problem)
-    refs = mr.default_references(*scaling.scalings[0].interval, D, widths=(0.03, 0.1), beta_widths=(0.05,), offsets=(1.28, 3.09, 4.75))
-    atlases = mr.certify(scaling, D, method="atlas", references=refs)
-    return mr.RiskModel(mr.plan(scaling, atlases, D, cells=cells)), atlases
+    scaling = mr.advanced.scale(problem)
+    refs = mr.advanced.default_references(*scaling.scalings[0].interval, D, widths=(0.03, 0.1), beta_widths=(0.05,), offsets=(1.28, 3.09, 4.75))
+    atlases = mr.advanced.certify(scaling, D, method="atlas", references=refs)
+    return mr.advanced.RiskModel(mr.advanced.plan(scaling, atlases, D, cells=cells)), atlases
 
 
 # At this degree the expansion needs no cells: every member is evaluated from the
@@ -46,7 +46,7 @@ def models(request):
         assert atlas.cells is None and atlas.coefficients is not None
     else:
         assert atlas.cells == cells and atlas.coefficients is None and atlas.members == 5
-    return noise, atlas, mr.RiskModel(problem, D, method="paper"), atlases
+    return noise, atlas, mr.advanced.RiskModel(problem, D, method="paper"), atlases
 
 
 def test_atlas_brackets_the_truth_and_beats_the_paper(models):
@@ -110,7 +110,7 @@ def test_a_problem_without_state_gets_its_sharp_certificate():
     # x ~ Beta(2, 5) on [0, 1], K = [0.6, 0.7]: the truth is a Beta CDF difference.
     problem = mr.Problem(variables={"x": mr.beta(2.0, 5.0)}, constraints=(mr.Constraint(mr.parse_polynomial("x"), 0.6, 0.7),))
     truth = scipy.stats.beta(2.0, 5.0).cdf(0.7) - scipy.stats.beta(2.0, 5.0).cdf(0.6)
-    atlas, paper = mr.RiskModel(problem, 12, method="atlas"), mr.RiskModel(problem, 12, method="paper")
+    atlas, paper = mr.advanced.RiskModel(problem, 12, method="atlas"), mr.advanced.RiskModel(problem, 12, method="paper")
     assert atlas.members == 2  # the paper's and the sharp one for this law
     lower, upper = float(atlas.lower()), float(atlas.upper())
     assert lower - 1e-12 <= truth <= upper + 1e-12
@@ -124,7 +124,7 @@ def test_cells_keep_members_close_to_the_best_of_all():
     # margins, and at low risk it should be the member that a cell kept.
     problem = disk("uniform")
     every, atlases = small_atlas(problem)
-    cells = mr.RiskModel(mr.plan(mr.scale(problem), atlases, D, cells=(4, 4)))
+    cells = mr.advanced.RiskModel(mr.advanced.plan(mr.advanced.scale(problem), atlases, D, cells=(4, 4)))
     states = np.stack([np.linspace(0.3, 0.47, 12), np.full(12, 0.01)], axis=1)
     f = jax.jit(jax.vmap(lambda m, s: m.upper(s), in_axes=(None, 0)))
     best, kept = np.asarray(f(every, states)), np.asarray(f(cells, states))

@@ -16,7 +16,7 @@ def _pair(bounds):
 
 
 def _bounds(variables, constraints, degree):
-    return [float(b) for b in _pair(mr.RiskModel(Problem(variables, tuple(constraints)), degree).bounds())]
+    return [float(b) for b in _pair(mr.advanced.RiskModel(Problem(variables, tuple(constraints)), degree).bounds())]
 
 
 @pytest.mark.parametrize("degree", [10, 40])

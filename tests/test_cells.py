@@ -117,7 +117,7 @@ def problem():
 
 @pytest.fixture(scope="module")
 def pair(problem):
-    return mr.RiskModel(problem, D, cells=(8, 8), method="paper"), mr.RiskModel(problem, D, cells=False, method="paper")
+    return mr.advanced.RiskModel(problem, D, cells=(8, 8), method="paper"), mr.advanced.RiskModel(problem, D, cells=False, method="paper")
 
 
 def _bounds(m, s):
@@ -159,7 +159,7 @@ def test_models_on_the_same_cells_share_one_compilation(problem, pair):
     celled, _ = pair
     (c,) = problem.constraints
     other = dataclasses.replace(problem, constraints=(dataclasses.replace(c, lower=-0.12),))
-    second = mr.RiskModel(other, D, orders=celled.orders, cells=celled.cells, method="paper")
+    second = mr.advanced.RiskModel(other, D, orders=celled.orders, cells=celled.cells, method="paper")
     assert jax.tree_util.tree_structure(second) == jax.tree_util.tree_structure(celled)
     f = jax.jit(eqx.debug.assert_max_traces(lambda m, s: m.upper(s), max_traces=1))
     f(celled, jnp.asarray(PATH[3])), f(second, jnp.asarray(PATH[3]))
@@ -172,4 +172,4 @@ def test_models_on_the_same_cells_share_one_compilation(problem, pair):
 @pytest.mark.parametrize("cells, match", [(True, "cells must be None, False"), ((3, 3), "powers of two")])
 def test_bad_cells_are_named(problem, cells, match):
     with pytest.raises(mr.MomriskError, match=match):
-        mr.RiskModel(problem, D, cells=cells, method="paper")
+        mr.advanced.RiskModel(problem, D, cells=cells, method="paper")

@@ -31,8 +31,8 @@ def problem():
 
 @pytest.fixture(scope="module")
 def plans(problem):
-    scaling = mr.scale(problem)
-    built = mr.plan(scaling, mr.certify(scaling, D, method="paper"), D, local_support=False)
+    scaling = mr.advanced.scale(problem)
+    built = mr.advanced.plan(scaling, mr.advanced.certify(scaling, D, method="paper"), D, local_support=False)
     (j,) = scaling.active
     s, atlas = scaling.scalings[j], built.atlases[j]
     rows = np.concatenate([atlas.outside, atlas.inside])
@@ -42,7 +42,7 @@ def plans(problem):
 
 @pytest.fixture(scope="module")
 def models(plans):
-    return tuple(mr.RiskModel(p) for p in plans)
+    return tuple(mr.advanced.RiskModel(p) for p in plans)
 
 
 def test_the_state_model_takes_the_coupled_series(plans):
@@ -110,7 +110,7 @@ def test_coupled_true_refuses_what_does_not_fit(problem, plans, monkeypatch):
 
 
 def test_coupled_true_refuses_a_separable_problem(problem):
-    scaling = mr.scale(problem)
+    scaling = mr.advanced.scale(problem)
     moving = {v: (0.0, 0.1) for v in ("x1", "x2")}
     poly = mr.parse_polynomial("x1^2 + x2^2")  # separable: each group has one shift
     plan = plan_moments(poly, problem.variables, 4, scaling.box, None, moving)
@@ -143,14 +143,14 @@ def test_two_coupled_shifts_with_skewed_noise_agree_with_the_tensor_rule():
 def test_orders_fix_the_structure_and_models_stack(problem, models):
     model, _ = models
     lower = dataclasses.replace(problem.constraints[0], lower=0.86)
-    other = mr.RiskModel(dataclasses.replace(problem, constraints=(lower,)), D, orders=model.orders, cells=model.cells, local_support=False, method="paper")
+    other = mr.advanced.RiskModel(dataclasses.replace(problem, constraints=(lower,)), D, orders=model.orders, cells=model.cells, local_support=False, method="paper")
     assert other.orders == model.orders and other.cells == model.cells
     both = mr.stack_models([model, other])
     s = jnp.asarray(STATES[1])
     uppers = jax.vmap(lambda m: m.upper(s))(both)
     np.testing.assert_allclose(uppers, [model.upper(s), other.upper(s)], rtol=0, atol=1e-14)
     # Fewer orders cut more: the larger tail is bounded and added all the same.
-    short = mr.RiskModel(problem, D, orders=tuple(max(1, o - 6) for o in model.orders), cells=False, local_support=False, method="paper")
+    short = mr.advanced.RiskModel(problem, D, orders=tuple(max(1, o - 6) for o in model.orders), cells=False, local_support=False, method="paper")
     assert float(short.expectation.truncation) > float(model.expectation.truncation)
     assert float(short.upper(s)) >= float(model.upper(s)) - float(short.expectation.truncation) - 1e-13
 
@@ -158,7 +158,7 @@ def test_orders_fix_the_structure_and_models_stack(problem, models):
 def test_the_default_atlas_brackets_monte_carlo_and_is_never_looser(problem, models):
     # At D = 10 the moment vector's coupled series fits: every cell keeps its own members.
     paper, _ = models
-    atlas = mr.RiskModel(problem, D, local_support=False)
+    atlas = mr.advanced.RiskModel(problem, D, local_support=False)
     assert atlas.cells is not None and atlas.members > 1
     n = 200_000
     for s in STATES[:3]:
@@ -181,20 +181,20 @@ def test_the_default_keeps_the_coupled_series_where_only_the_papers_members_fit(
         return sizes[-1][1]
 
     monkeypatch.setattr(_moments.MomentPlan, "_coupled_size", recorded)
-    mr.RiskModel(problem, D, local_support=False, method="paper")
+    mr.advanced.RiskModel(problem, D, local_support=False, method="paper")
     (needed,) = {n for rows, n in sizes if rows == 2}
     monkeypatch.setattr(_moments, "_COUPLED_FLOATS", needed)
-    model = mr.RiskModel(problem, D, local_support=False)
+    model = mr.advanced.RiskModel(problem, D, local_support=False)
     assert any(rows == D + 1 and n > needed for rows, n in sizes)  # the moment vector did not fit
     assert model.expectation.series is not None and model.members == 1
-    scaling = mr.scale(problem)
+    scaling = mr.advanced.scale(problem)
     (j,) = scaling.active
-    default = mr.plan(scaling, mr.certify(scaling, D), D, local_support=False).describe()
+    default = mr.advanced.plan(scaling, mr.advanced.certify(scaling, D), D, local_support=False).describe()
     # The default fits no member that no state would read (Example 2 at d = 48: 1.2 s, not 24 s) ...
     assert default["constraints"][j]["atlas_size"] == 1 and default["members_evaluated"] == 1
     # ... and with references given, their members are fitted but the plan still reads the paper's alone.
     refs = default_references(*scaling.scalings[j].interval, D)[:3]
-    given = mr.plan(scaling, mr.certify(scaling, D, references=refs), D, local_support=False).describe()
+    given = mr.advanced.plan(scaling, mr.advanced.certify(scaling, D, references=refs), D, local_support=False).describe()
     assert given["constraints"][j]["atlas_size"] > 1 and given["members_evaluated"] == 1
     assert (model.orders, model.cells) == (paper.orders, paper.cells)
     for s in STATES:

@@ -17,9 +17,9 @@ import numpy as np
 import pytest
 
 import momrisk_jax as mr
-from momrisk_jax import Constraint, MomriskError, Polynomial, Problem, RiskModel, StateSpec
+from momrisk_jax import Constraint, MomriskError, Polynomial, Problem, StateSpec
+from momrisk_jax.advanced import MAX_DEGREE, RiskModel
 from momrisk_jax import _distributions as D
-from momrisk_jax import MAX_DEGREE
 
 REPO = os.path.dirname(os.path.dirname(os.path.abspath(__file__)))
 EPS = np.finfo(np.float64).eps
@@ -50,7 +50,7 @@ def brackets(bounds, truth, tol=TOL):
 # --- K covering or missing the enclosure: the risk is known exactly -----------------
 
 
-_RANGE = mr.enclosure(x**2, {"x": (-1.0, 1.0)})  # [0, 1] widened by a rounding margin
+_RANGE = mr.advanced.enclosure(x**2, {"x": (-1.0, 1.0)})  # [0, 1] widened by a rounding margin
 
 
 @pytest.mark.parametrize(
@@ -61,10 +61,10 @@ _RANGE = mr.enclosure(x**2, {"x": (-1.0, 1.0)})  # [0, 1] widened by a rounding 
 def test_interval_covering_or_missing_the_enclosure_gives_exact_bounds(lower, upper, expected):
     # x^2 for x ~ U(-1, 1) ranges over [0, 1].
     p = problem({"x": D.uniform(-1, 1)}, [(x**2, lower, upper)])
-    scaling = mr.scale(p)
-    lo, hi = values(RiskModel(mr.plan(scaling, mr.certify(scaling, 10, method="paper"), 10)).bounds())
+    scaling = mr.advanced.scale(p)
+    lo, hi = values(RiskModel(mr.advanced.plan(scaling, mr.advanced.certify(scaling, 10, method="paper"), 10)).bounds())
     assert lo == hi == expected
-    assert mr.plan(scaling, mr.certify(scaling, 10, method="paper"), 10).describe()["constraints"][0]["trivial_risk"] == expected
+    assert mr.advanced.plan(scaling, mr.advanced.certify(scaling, 10, method="paper"), 10).describe()["constraints"][0]["trivial_risk"] == expected
 
 
 def test_a_missed_constraint_makes_the_intersection_zero_and_a_covering_one_drops_out():
@@ -152,7 +152,7 @@ def test_single_point_support_in_a_problem_file_names_the_field():
         """
     )
     with pytest.raises(MomriskError, match=r"variables\.x.*discrete\(values=\[v\]\)"):
-        mr.parse_problem(text)
+        mr.advanced.parse_problem(text)
 
 
 # --- degrees ---------------------------------------------------------------------------
@@ -274,15 +274,15 @@ def report(name, f):
     else:
         print(name, "NOERROR", out)
 s32 = np.array([0.2], dtype=np.float32)
-report("build", lambda: mr.RiskModel(problem, 10, method="paper"))
+report("build", lambda: mr.advanced.RiskModel(problem, 10, method="paper"))
 jax.config.update("jax_enable_x64", True)
-model = mr.RiskModel(problem, 10, method="paper")
+model = mr.advanced.RiskModel(problem, 10, method="paper")
 jax.config.update("jax_enable_x64", False)
 report("bounds", lambda: model.bounds(s32))
 report("upper", lambda: model.upper(s32))
 report("batch_bounds", lambda: model.batch_bounds(s32[None]))
-report("moments", lambda: mr.plan_moments(x, {"x": mr.uniform(-1, 1)}, 4).moments())
-report("z_moments", lambda: mr.z_moments(x, {"x": mr.uniform(-1, 1)}, 4))
+report("moments", lambda: mr.advanced.plan_moments(x, {"x": mr.uniform(-1, 1)}, 4).moments())
+report("z_moments", lambda: mr.advanced.z_moments(x, {"x": mr.uniform(-1, 1)}, 4))
 """
 
 
@@ -317,7 +317,7 @@ def test_interval_holding_every_atom_has_risk_exactly_one():
     atoms = [-0.789009440859541, -0.6009691120635734, -0.2697796635103429, 0.34398975591271874, 0.8842262210129956]
     weights = [0.1294957593808738, 0.31539265297457925, 0.09469582551078502, 0.40490675593208997, 0.05550900620167199]
     p = problem({"x": D.discrete(atoms, weights)}, [(x, atoms[0], atoms[-1])])
-    assert mr.scale(p).scalings[0].trivial == 1.0
+    assert mr.advanced.scale(p).scalings[0].trivial == 1.0
     assert values(RiskModel(p, 20, method="paper").bounds()) == [1.0, 1.0]
 
 

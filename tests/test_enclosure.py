@@ -28,7 +28,7 @@ def _extremes(poly, box, starts=30, seed=0):
 
 def test_example1_enclosure_is_the_true_range():
     poly = mr.parse_polynomial("-x1^4 + 0.5*(x1^2 - x2^2) + 0.1*q")
-    lo, hi = mr.enclosure(poly, {"x1": (-0.5, 0.5), "x2": (-0.8, -0.5), "q": (0.0, 1.0)})
+    lo, hi = mr.advanced.enclosure(poly, {"x1": (-0.5, 0.5), "x2": (-0.8, -0.5), "q": (0.0, 1.0)})
     # True range by hand: -x1^4 + x1^2/2 in [0, 1/16], -x2^2/2 in [-0.32, -0.125], q/10 in [0, 0.1].
     assert lo <= -0.32 and hi >= 0.0375
     assert -0.32 - lo < 1e-12 and hi - 0.0375 < 1e-12
@@ -38,7 +38,7 @@ def test_example2_enclosure_is_tight():
     p = mr.load_problem("examples/problems/example2.toml")
     poly = p.constraints[0].polynomial
     box = {v: (d.low, d.high) for v, d in p.variables.items()}
-    lo, hi = mr.enclosure(poly, box)
+    lo, hi = mr.advanced.enclosure(poly, box)
     elo, ehi = _extremes(poly, box, starts=10)
     assert lo <= elo and hi >= ehi
     assert elo - lo < 1e-4 and hi - ehi < 1e-4
@@ -66,7 +66,7 @@ def test_enclosure_contains_samples_and_is_tight(pb):
     poly, box = pb
     if not poly.variables:
         return
-    lo, hi = mr.enclosure(poly, box)
+    lo, hi = mr.advanced.enclosure(poly, box)
     rng = np.random.default_rng(0)
     pts = {v: rng.uniform(*box[v], 20_000) for v in poly.variables}
     vals = np.asarray(poly.evaluate(pts))
@@ -78,7 +78,7 @@ def test_enclosure_contains_samples_and_is_tight(pb):
         # a in [-1, 0.5], b in [0, 1], c in [0, 2]: -6.9e-4 for a true 0 with the default
         # 2,000 boxes, -6e-5 with 20,000): past `max_boxes` the bound is documented as
         # rigorous, only looser. It must still tighten with the budget.
-        lo, hi = mr.enclosure(poly, box, max_boxes=20_000)
+        lo, hi = mr.advanced.enclosure(poly, box, max_boxes=20_000)
         assert vals.min() >= lo and vals.max() <= hi
     assert elo - lo <= 1e-6 * scale and hi - ehi <= 1e-6 * scale
 
@@ -99,7 +99,7 @@ def test_proven_extremes_are_exact_where_attained_at_float_points():
     for text, box, (lo, hi) in cases:
         p = mr.parse_polynomial(text)
         assert proven_extremes(p, box) == (lo, hi), text
-        a, b = mr.enclosure(p, box)
+        a, b = mr.advanced.enclosure(p, box)
         assert a < lo and b > hi  # the plain enclosure keeps its rounding margin
 
 

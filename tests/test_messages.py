@@ -16,17 +16,17 @@ BELIEF = Problem({"x": mr.truncated_normal(0, 1, -3, 3)}, ONE, state=StateSpec([
 @pytest.mark.parametrize(
     "call,plain",
     [
-        (lambda: mr.moments(np.array([2.0, 0.5, 0.3]), 0, 1), "got 2.0"),
-        (lambda: mr.moments([1.0, f64(0.5), "a"], 0, 1), "got [1.0, 0.5, 'a']"),
+        (lambda: mr.from_moments(np.array([2.0, 0.5, 0.3]), 0, 1), "got 2.0"),
+        (lambda: mr.from_moments([1.0, f64(0.5), "a"], 0, 1), "got [1.0, 0.5, 'a']"),
         (lambda: Problem(UNIT, ONE, degree=i64(-1)), "got -1"),
-        (lambda: mr.RiskModel(Problem(UNIT, ONE), f64(2.5)), "got 2.5"),
+        (lambda: mr.advanced.RiskModel(Problem(UNIT, ONE), f64(2.5)), "got 2.5"),
         (lambda: mr.monte_carlo(Problem(UNIT, ONE), i64(0)), "got 0"),
         (lambda: mr.monte_carlo(Problem(UNIT, ONE), 10, seed=f64(1)), "got 1.0"),
         (lambda: mr.Polynomial.constant(f64("nan")), "got nan"),
         (lambda: mr.parse_polynomial("x") ** f64(2.5), "got 2.5"),
         (lambda: mr.parse_polynomial("x") / f64(0), "got 0.0"),
         (lambda: mr.parse_polynomial("x") + f64("inf"), "got inf"),
-        (lambda: mr.chebvander(jnp.zeros(2), i64(-1)), "got -1"),
+        (lambda: mr.advanced.chebvander(jnp.zeros(2), i64(-1)), "got -1"),
     ],
 )
 def test_errors_show_plain_numbers(call, plain):
@@ -52,7 +52,7 @@ def test_a_function_call_says_only_polynomials_are_accepted(text, name):
 
 def test_an_l_above_its_bound_says_which_bound_to_raise():
     # Validity is data: the status names the fix, and throw=True raises it (under jit too).
-    model = mr.RiskModel(BELIEF, 10, sqrt_cov_bound=0.1, method="paper")
+    model = mr.advanced.RiskModel(BELIEF, 10, sqrt_cov_bound=0.1, method="paper")
     b = model.bounds(jnp.array([0.5]), jnp.array([[0.2]]))
     assert mr.RESULTS[b.result].startswith("some |sqrt_cov[i, j]| exceeds sqrt_cov_bound")
     with pytest.raises(Exception, match="larger sqrt_cov_bound") as e:

@@ -42,9 +42,9 @@ def build(problem, degree, local_support=False, **kwargs):
     Without the local support by default: these tests check the certificate's own
     bounds against full tensor rules (tests/test_support.py checks the support).
     """
-    scaling = mr.scale(problem, **kwargs)
-    built = mr.plan(scaling, mr.certify(scaling, degree, method="paper"), degree, local_support=local_support)
-    return built, mr.RiskModel(built)
+    scaling = mr.advanced.scale(problem, **kwargs)
+    built = mr.advanced.plan(scaling, mr.advanced.certify(scaling, degree, method="paper"), degree, local_support=local_support)
+    return built, mr.advanced.RiskModel(built)
 
 
 def pair(b):
@@ -125,7 +125,7 @@ def test_bounds_and_moments_match_full_tensor_rule(built):
 def _example1_plan(d, moving):
     problem = mr.load_problem(EX1)
     box = {"x1": (-0.55, 0.55), "x2": (-0.85, -0.15), "q": (0.0, 1.0)}
-    plan = mr.plan_moments(problem.constraints[0].polynomial, problem.variables, d, box, moving=moving)
+    plan = mr.advanced.plan_moments(problem.constraints[0].polynomial, problem.variables, d, box, moving=moving)
     return plan, 0.5 * (plan.low + plan.high), 0.5 * (plan.high - plan.low)
 
 
@@ -247,7 +247,7 @@ def _check_derivatives(f, x, scale):
 
 
 def test_derivatives_in_the_state(model, gaussian_problem):
-    gaussian = mr.RiskModel(gaussian_problem, D, method="paper")
+    gaussian = mr.advanced.RiskModel(gaussian_problem, D, method="paper")
     for m in (model, gaussian):
         f = jax.jit(lambda s, m=m: pair(m.bounds(s)))  # one compilation for both states
         for state in (np.array([-0.15, -0.58]), np.array([-0.08, -0.55])):
@@ -317,7 +317,7 @@ def _bracket(bounds, estimate, se):
 
 @pytest.mark.parametrize("noise", ["uniform", "gaussian"])
 def test_bounds_bracket_monte_carlo_along_path(noise, problem, model, gaussian_problem):
-    p, m = (problem, model) if noise == "uniform" else (gaussian_problem, mr.RiskModel(gaussian_problem, D, method="paper"))
+    p, m = (problem, model) if noise == "uniform" else (gaussian_problem, mr.advanced.RiskModel(gaussian_problem, D, method="paper"))
     f = jax.jit(m.bounds)
     for i, state in enumerate(PATH):
         _bracket(f(state), *mr.monte_carlo(p, MC_SAMPLES, seed=i, state=state))
@@ -328,7 +328,7 @@ def test_moving_obstacle_brackets_monte_carlo(problem):
     # q = s_q + w_q, w_q ~ Beta(4, 4).
     spec = mr.StateSpec(("x1", "x2", "q"), np.array([-0.5, -0.8, 0.0]), np.array([0.5, -0.2, 1.0]))
     moving = dataclasses.replace(problem, state=spec)
-    m = mr.RiskModel(moving, 12, method="paper")
+    m = mr.advanced.RiskModel(moving, 12, method="paper")
     f = jax.jit(m.bounds)
     for i, (state, sq) in enumerate(zip(PATH, np.linspace(0.0, 1.0, 10))):
         s = np.append(state, sq)
@@ -354,7 +354,7 @@ def test_union_of_two_obstacles_brackets_monte_carlo(problem, model):
     # is shared, so the union's Monte Carlo samples both obstacles at the same x.
     disc = mr.Constraint(mr.parse_polynomial("(x1 - 0.2)^2 + (x2 + 0.55)^2 - 0.01*r"), -0.01, 0.0)
     variables = {"x1": problem.variables["x1"], "x2": problem.variables["x2"], "r": mr.beta(2, 2)}
-    other = mr.RiskModel(dataclasses.replace(problem, variables=variables, constraints=(disc,)), D, method="paper")
+    other = mr.advanced.RiskModel(dataclasses.replace(problem, variables=variables, constraints=(disc,)), D, method="paper")
     both = jax.jit(lambda s: mr.union_bounds(*zip(pair(model.bounds(s)), pair(other.bounds(s)))))
     key = jax.random.key(3)
     w = jax.random.uniform(jax.random.fold_in(key, 0), (MC_SAMPLES, 2), minval=-0.05, maxval=0.05)

@@ -23,14 +23,14 @@ def _even_integrals(k):
 
 def test_uniform_identity_closed_form():
     d = 200
-    m = mr.z_moments(mr.parse_polynomial("x"), {"x": mr.uniform(-1, 1)}, d)
+    m = mr.advanced.z_moments(mr.parse_polynomial("x"), {"x": mr.uniform(-1, 1)}, d)
     np.testing.assert_allclose(m, _even_integrals(np.arange(d + 1)), atol=100 * EPS)
 
 
 def test_square_closed_form():
     # T_k(2 x^2 - 1) = T_2k(x), so E[T_k(z)] = E[T_2k(x)] for x ~ U[-1, 1].
     d = 200
-    m = mr.z_moments(mr.parse_polynomial("2*x^2 - 1"), {"x": mr.uniform(-1, 1)}, d)
+    m = mr.advanced.z_moments(mr.parse_polynomial("2*x^2 - 1"), {"x": mr.uniform(-1, 1)}, d)
     np.testing.assert_allclose(m, _even_integrals(2 * np.arange(d + 1)), atol=100 * EPS)
 
 
@@ -39,7 +39,7 @@ def test_folded_sum_matches_triangular_density():
     # parts: the folded (Lobatto-compressed) path. Reference: exact integration of the
     # Chebyshev series T_k(z) (1 - |z|) on each half with numpy.polynomial.
     d = 200
-    m = mr.z_moments(mr.parse_polynomial("0.5*x + 0.5*y"), {"x": mr.uniform(-1, 1), "y": mr.uniform(-1, 1)}, d)
+    m = mr.advanced.z_moments(mr.parse_polynomial("0.5*x + 0.5*y"), {"x": mr.uniform(-1, 1), "y": mr.uniform(-1, 1)}, d)
     ref = []
     for k in range(d + 1):
         tk = np.eye(k + 1)[k]
@@ -72,9 +72,9 @@ EX1_VARS = {"x1": mr.uniform(-0.5, 0.5), "x2": mr.uniform(-0.8, -0.5), "q": mr.b
 @pytest.mark.parametrize("d", [20, 88, 200])
 def test_example1_against_full_tensor_reference(d):
     poly = mr.parse_polynomial(EX1)
-    lo, hi = mr.enclosure(poly, {v: (x.low, x.high) for v, x in EX1_VARS.items()})
+    lo, hi = mr.advanced.enclosure(poly, {v: (x.low, x.high) for v, x in EX1_VARS.items()})
     c, h = 0.5 * (lo + hi), 0.5 * (hi - lo)
-    m = mr.z_moments(poly, EX1_VARS, d, center=c, halfwidth=h)
+    m = mr.advanced.z_moments(poly, EX1_VARS, d, center=c, halfwidth=h)
     np.testing.assert_allclose(m, _example1_reference(d, c, h), atol=1e-12)
     assert np.all(np.abs(m) <= 1 + 1e-12)
 
@@ -85,9 +85,9 @@ def test_monomial_route_is_unstable_where_ours_is_not():
     # accuracy by d ~ 60 on Example 1 in float64; the recurrence at the nodes does not.
     d = 70
     poly = mr.parse_polynomial(EX1)
-    lo, hi = mr.enclosure(poly, {v: (x.low, x.high) for v, x in EX1_VARS.items()})
+    lo, hi = mr.advanced.enclosure(poly, {v: (x.low, x.high) for v, x in EX1_VARS.items()})
     c, h = 0.5 * (lo + hi), 0.5 * (hi - lo)
-    m = np.asarray(mr.z_moments(poly, EX1_VARS, d, center=c, halfwidth=h))
+    m = np.asarray(mr.advanced.z_moments(poly, EX1_VARS, d, center=c, halfwidth=h))
     ref = _example1_reference(d, c, h)
     x1, w1 = scipy.special.roots_legendre(2 * d + 20)
     x2, w2 = scipy.special.roots_legendre(d + 20)
@@ -104,11 +104,11 @@ def test_monomial_route_is_unstable_where_ours_is_not():
 def test_discrete_and_moments_distributions():
     # z = x * y + y with x discrete and y given by the raw moments of U[0, 1].
     k = np.arange(12)  # raw moments beyond ~12 are too ill-conditioned for any float64 rule
-    y = mr.moments(1.0 / (k + 1), 0.0, 1.0)
+    y = mr.from_moments(1.0 / (k + 1), 0.0, 1.0)
     x = mr.discrete([-1.0, 0.5, 2.0], [0.2, 0.3, 0.5])
     d = 9
     poly = mr.parse_polynomial("0.25*x*y + 0.25*y")
-    m = mr.z_moments(poly, {"x": x, "y": y}, d)
+    m = mr.advanced.z_moments(poly, {"x": x, "y": y}, d)
     yl, wl = scipy.special.roots_legendre(40)
     yl, wl = 0.5 * (yl + 1), wl / 2
     ref = sum(wx * (wl @ C.chebvander(0.25 * vx * yl + 0.25 * yl, d)) for vx, wx in zip([-1.0, 0.5, 2.0], [0.2, 0.3, 0.5]))
@@ -116,14 +116,14 @@ def test_discrete_and_moments_distributions():
 
 
 def test_moments_distribution_too_short_is_a_clear_error():
-    y = mr.moments([1.0, 0.5, 1 / 3, 0.25, 0.2], 0.0, 1.0)
+    y = mr.from_moments([1.0, 0.5, 1 / 3, 0.25, 0.2], 0.0, 1.0)
     with pytest.raises(mr.MomriskError, match="variables.y"):
-        mr.z_moments(mr.parse_polynomial("y"), {"y": y}, 10)
+        mr.advanced.z_moments(mr.parse_polynomial("y"), {"y": y}, 10)
 
 
 def test_undefined_variable_is_a_clear_error():
     with pytest.raises(mr.MomriskError, match="undefined variable"):
-        mr.z_moments(mr.parse_polynomial("x + y"), {"x": mr.uniform(0, 1)}, 5)
+        mr.advanced.z_moments(mr.parse_polynomial("x + y"), {"x": mr.uniform(0, 1)}, 5)
 
 
 def test_jit_vmap_and_grad_of_shifted_moments():
@@ -132,7 +132,7 @@ def test_jit_vmap_and_grad_of_shifted_moments():
     d = 30
     poly = mr.parse_polynomial("x^3 - 0.5*x + 0.2*q")
     variables = {"x": mr.uniform(-0.1, 0.1), "q": mr.beta(2, 3)}
-    plan = mr.plan_moments(poly, variables, d, box={"x": (-0.5, 0.5), "q": (0.0, 1.0)})
+    plan = mr.advanced.plan_moments(poly, variables, d, box={"x": (-0.5, 0.5), "q": (0.0, 1.0)})
     lo, hi = plan.low, plan.high
     c, h = 0.5 * (lo + hi), 0.5 * (hi - lo)
     f = lambda s: plan.moments(c, h, {"x": s})
@@ -169,7 +169,7 @@ def test_expectation_of_a_belief(mixing, unroll, monkeypatch):
     variables = {"xi1": xi, "xi2": xi, "q": mr.beta(4.0, 4.0)}
     mix = {"x1": ("xi1",), "x2": ("xi1", "xi2")} if mixing == "full" else {"x1": ("xi1",), "x2": ("xi2",)}
     box = {"x1": (-0.6, 0.6), "x2": (-0.9, -0.1), "q": (0.0, 1.0)}
-    plan = mr.plan_moments(poly, variables, d, box, mixing=mix, moving=("x1", "x2"))
+    plan = mr.advanced.plan_moments(poly, variables, d, box, mixing=mix, moving=("x1", "x2"))
     c, h = 0.5 * (plan.low + plan.high), 0.5 * (plan.high - plan.low)
     rng = np.random.default_rng(5)
     coeffs = rng.normal(size=(2, d + 1)) / (1 + np.arange(d + 1)) ** 2

@@ -53,7 +53,7 @@ def test_disk_brackets_its_area():
     # P(x^2 + y^2 <= 1/2) for x, y ~ U[-1, 1] is the disk's area over the square's: pi/8.
     truth = math.pi / 8
     for d in (2, 4, 6):
-        b = fit_multivariate(mr.parse_problem(DISK), d)
+        b = fit_multivariate(mr.advanced.parse_problem(DISK), d)
         assert b.lower <= truth <= b.upper
     assert b.upper - b.lower < 0.8  # d = 6 is informative
 

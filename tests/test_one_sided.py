@@ -34,7 +34,7 @@ def test_disk_written_as_upper_only_brackets_its_area(ends):
     problem = parse_problem(DISK.format(ends=ends))
     c = problem.constraints[0]
     assert c.lower == -math.inf and c.upper == 0.0
-    lower, upper = (float(b) for b in _pair(mr.RiskModel(problem).bounds()))
+    lower, upper = (float(b) for b in _pair(mr.advanced.RiskModel(problem).bounds()))
     assert lower <= math.pi / 16 <= upper and upper - lower < 0.25
     p, se = mr.monte_carlo(problem, 200_000, seed=0)
     assert abs(p - math.pi / 16) < 5 * se
@@ -45,10 +45,10 @@ def test_lower_only_in_python_and_scaling_none():
     for scaling in ("auto", "none"):
         problem = mr.Problem({"x": mr.uniform(-0.5, 0.5)}, (mr.Constraint("x", lower=-0.2),), scaling=scaling)
         assert problem.constraints[0].upper == math.inf
-        lower, upper = (float(b) for b in _pair(mr.RiskModel(problem, 20).bounds()))
+        lower, upper = (float(b) for b in _pair(mr.advanced.RiskModel(problem, 20).bounds()))
         assert lower <= 0.7 <= upper and upper - lower < 0.3
     # Unbounded over the whole enclosure: the risk is exactly 1, no certificate needed.
-    model = mr.RiskModel(mr.Problem({"x": mr.uniform(0.0, 1.0)}, (mr.Constraint("x", lower=-5.0),)), 20)
+    model = mr.advanced.RiskModel(mr.Problem({"x": mr.uniform(0.0, 1.0)}, (mr.Constraint("x", lower=-5.0),)), 20)
     assert [float(b) for b in _pair(model.bounds())] == [1.0, 1.0]
 
 

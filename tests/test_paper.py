@@ -43,7 +43,7 @@ TABLE_I = {20: (0.401, 0.92), 30: (0.485, 0.879), 40: (0.511, 0.859), 50: (0.562
 
 @pytest.mark.parametrize("d", sorted(TABLE_I))
 def test_table_one_reproduced_and_bracketing(illustrative, d):
-    bounds = mr.RiskModel(illustrative, d, method="paper").bounds()
+    bounds = mr.advanced.RiskModel(illustrative, d, method="paper").bounds()
     lower, upper = bounds.lower, bounds.upper
     truth = true_risk_illustrative()
     assert lower <= truth <= upper
@@ -53,7 +53,7 @@ def test_table_one_reproduced_and_bracketing(illustrative, d):
 
 
 def test_example1_degree_88():
-    bounds = mr.RiskModel.from_toml(f"{PROBLEMS}/example1.toml", method="paper").bounds()
+    bounds = mr.advanced.RiskModel.from_toml(f"{PROBLEMS}/example1.toml", method="paper").bounds()
     lower, upper = bounds.lower, bounds.upper
     assert lower <= true_risk_example1() <= upper
     assert lower >= 0.169 - 0.01 and upper <= 0.48 + 0.01
@@ -62,7 +62,7 @@ def test_example1_degree_88():
 def test_example1_auto_scaling_is_tighter():
     p = mr.load_problem(f"{PROBLEMS}/example1.toml")
     auto = mr.Problem(variables=p.variables, constraints=p.constraints, degree=88, scaling="auto")
-    bounds = mr.RiskModel(auto, method="paper").bounds()
+    bounds = mr.advanced.RiskModel(auto, method="paper").bounds()
     lower, upper = bounds.lower, bounds.upper
     truth = true_risk_example1()
     assert lower <= truth <= upper
@@ -71,7 +71,7 @@ def test_example1_auto_scaling_is_tighter():
 
 def test_example2_degree_48():
     p = mr.load_problem(f"{PROBLEMS}/example2.toml")
-    bounds = mr.RiskModel(p, method="paper").bounds()
+    bounds = mr.advanced.RiskModel(p, method="paper").bounds()
     lower, upper = bounds.lower, bounds.upper
     # Independent truth: seeded Monte Carlo of the 4-D integral with numpy (q integrated
     # out exactly: given f(x), P(f - 1 <= q <= f - 0.84) for q ~ U[0, 0.1]).

@@ -38,8 +38,8 @@ def problems():
 
 @pytest.fixture(scope="module")
 def models(problems):
-    first = mr.RiskModel(problems[0], D, method="paper")
-    return [first] + [mr.RiskModel(p, D, orders=first.orders, method="paper") for p in problems[1:]]
+    first = mr.advanced.RiskModel(problems[0], D, method="paper")
+    return [first] + [mr.advanced.RiskModel(p, D, orders=first.orders, method="paper") for p in problems[1:]]
 
 
 def _pair(b):
@@ -79,7 +79,7 @@ def test_vmap_over_stacked_models_gives_each_models_bounds(models):
 
 
 def test_models_of_another_structure_say_how_to_stack(problems, models):
-    other = mr.RiskModel(problems[1], D, orders=(5, 5), method="paper")
+    other = mr.advanced.RiskModel(problems[1], D, orders=(5, 5), method="paper")
     with pytest.raises(mr.MomriskError, match="orders=models\\[0\\].orders"):
         mr.stack_models([models[0], other])
     with pytest.raises(mr.MomriskError, match="at least one"):
@@ -93,7 +93,7 @@ def test_a_bound_method_jits_too(models):
 
 def test_forced_orders_keep_the_bounds_certified(problems, models):
     # Cutting the expansion lower than the automatic orders adds the dropped tail.
-    low = mr.RiskModel(problems[0], D, orders=(4, 4), method="paper")
+    low = mr.advanced.RiskModel(problems[0], D, orders=(4, 4), method="paper")
     assert low.orders == (4, 4) and float(low.expectation.truncation) > float(models[0].expectation.truncation)
     for j, s in enumerate(STATES):
         b = low.bounds(s)

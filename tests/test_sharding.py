@@ -20,7 +20,7 @@ SCRIPT = textwrap.dedent(
     devices = jax.devices()
     assert len(devices) == 4, devices
     problem = mr.load_problem(r"{path}")
-    model = mr.RiskModel(problem, 12, method="paper")
+    model = mr.advanced.RiskModel(problem, 12, method="paper")
     states = np.random.default_rng(0).uniform(problem.state.low, problem.state.high, size=(64, 2))
     # The model is an argument, replicated; the states are sharded along the batch.
     f = jax.jit(jax.vmap(lambda m, s: m.bounds(s), in_axes=(None, 0)))

@@ -32,14 +32,14 @@ def problem():
 
 @pytest.fixture(scope="module")
 def model(problem):
-    return mr.RiskModel(problem, D, method="paper")
+    return mr.advanced.RiskModel(problem, D, method="paper")
 
 
 @pytest.fixture(scope="module")
 def belief(problem):
     xi = mr.truncated_normal(0.0, 1.0, -3.0, 3.0)
     p = dataclasses.replace(problem, variables={**problem.variables, "x1": xi, "x2": xi})
-    return mr.RiskModel(p, D, sqrt_cov_bound=np.array([[0.04, 0.0], [0.02, 0.04]]), gaussian_tail=True, method="paper")
+    return mr.advanced.RiskModel(p, D, sqrt_cov_bound=np.array([[0.04, 0.0], [0.02, 0.04]]), gaussian_tail=True, method="paper")
 
 
 def _grid(n=41):
@@ -124,7 +124,7 @@ def test_gradient_in_the_blend_matches_central_differences(model):
 
 
 def test_without_local_support_the_certificate_floor_remains(problem):
-    plain = mr.RiskModel(problem, D, local_support=False, method="paper")
+    plain = mr.advanced.RiskModel(problem, D, local_support=False, method="paper")
     assert plain.supports is None
     assert float(plain.upper(np.array([0.0, -0.8]))) > 0.0
 
@@ -135,7 +135,7 @@ def test_reserved_symbol_names_are_refused():
     poly = mr.parse_polynomial("x^2 + _loading_0_0")
     box = {"x": (-0.1, 0.1), "_loading_0_0": (0.0, 1.0)}
     with pytest.raises(mr.MomriskError, match="_loading_0_0"):
-        mr.local_support(poly, box, ("x",))
+        mr.advanced.local_support(poly, box, ("x",))
 
 
 def test_least_and_greatest_differentiate_as_the_average_of_ties():

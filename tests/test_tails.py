@@ -90,7 +90,7 @@ def test_far_tail_bounds_and_monte_carlo_bracket_the_closed_form(side):
     x = D.truncated_normal(0.0, 1.0, *sorted((-12.0 * side, -8.9 * side)))
     problem = mr.Problem({"x": x}, (mr.Constraint("x", *sorted((-12.0 * side, -9.0 * side))),))
     for d in (20, 40):
-        lower, upper = (float(b) for b in _pair(mr.RiskModel(problem, d).bounds()))
+        lower, upper = (float(b) for b in _pair(mr.advanced.RiskModel(problem, d).bounds()))
         assert lower <= truth <= upper
     assert lower > 0.2 and upper < 0.6
     p, se = mr.monte_carlo(problem, 200_000, seed=3)
@@ -103,7 +103,7 @@ def test_support_beyond_forty_std_is_accepted_and_bounded():
     truth = _tail_probability(40.0, 40.4, 40.04)  # x <= 21.02
     assert 0.7 < truth < 0.9
     problem = mr.Problem({"x": x}, (mr.Constraint("x", 21.0, 21.02),))
-    lower, upper = (float(b) for b in _pair(mr.RiskModel(problem, 40).bounds()))
+    lower, upper = (float(b) for b in _pair(mr.advanced.RiskModel(problem, 40).bounds()))
     assert lower <= truth <= upper and upper - lower < 0.5
 
 
@@ -121,14 +121,14 @@ def test_moments_exactness_boundary(count, degree, ok):
     if not ok:
         need = 2 * (degree // 2 + 1)
         with pytest.raises(mr.MomriskError, match=rf"variables\.y: .*at least {need}: m_0 \.\. m_{need - 1}"):
-            mr.RiskModel(problem, degree)
+            mr.advanced.RiskModel(problem, degree)
         return
     x, w = problem.variables["y"].gauss_rule(99)
     ref = scipy.stats.beta(2.0, 3.0)
     for k in range(count):  # every given moment is reproduced
         assert abs(w @ x**k - ref.moment(k)) < 1e-13
     truth = ref.cdf(0.5) - ref.cdf(0.2)
-    lower, upper = (float(b) for b in _pair(mr.RiskModel(problem, degree).bounds()))
+    lower, upper = (float(b) for b in _pair(mr.advanced.RiskModel(problem, degree).bounds()))
     assert lower <= truth <= upper
 
 
@@ -164,5 +164,5 @@ def test_far_tail_coordinate_of_a_disk():
         {"x": D.truncated_normal(0.0, 1.0, -12.0, -8.9), "y": D.uniform(-1.0, 1.0)},
         (mr.Constraint("(x + 9.5)^2 + y^2", upper=0.25),),
     )
-    lower, upper = (float(b) for b in _pair(mr.RiskModel(problem, 30).bounds()))
+    lower, upper = (float(b) for b in _pair(mr.advanced.RiskModel(problem, 30).bounds()))
     assert lower <= truth <= upper and upper - lower < 0.3

@@ -30,18 +30,18 @@ def uniform():
 
 @pytest.fixture(scope="module")
 def tiled(uniform):
-    return mr.TiledModel(within(uniform, 1.0), D)
+    return mr.advanced.TiledModel(within(uniform, 1.0), D)
 
 
 @pytest.fixture(scope="module")
 def tiled_large(uniform):
-    return mr.TiledModel(within(uniform, 2.0), D)
+    return mr.advanced.TiledModel(within(uniform, 2.0), D)
 
 
 @pytest.fixture(scope="module")
 def belief():
     problem, kwargs = disk_problem("belief")
-    return mr.TiledModel(within(problem, 1.0), D, **kwargs)
+    return mr.advanced.TiledModel(within(problem, 1.0), D, **kwargs)
 
 
 @pytest.fixture(scope="module")
@@ -83,7 +83,7 @@ def test_the_workspace_size_does_not_change_the_bounds(uniform, tiled, tiled_lar
         np.testing.assert_allclose(pair(f(tiled_large, s)), pair(f(tiled, s)), rtol=0, atol=cut + 1e-13)
     # ... where one scaling for the whole workspace loosens as the workspace grows.
     s = jnp.asarray([0.42, 0.0])
-    plain = [float(mr.RiskModel(within(uniform, h), D, method="paper").upper(s)) for h in (1.0, 2.0)]
+    plain = [float(mr.advanced.RiskModel(within(uniform, h), D, method="paper").upper(s)) for h in (1.0, 2.0)]
     assert float(f(tiled, s).upper) < plain[0] < plain[1]
 
 
@@ -131,13 +131,13 @@ def test_out_of_range_inputs_are_data(tiled, belief):
 
 def test_bad_arguments_are_named(uniform):
     with pytest.raises(mr.MomriskError, match="width must be finite and > 0"):
-        mr.TiledModel(within(uniform, 1.0), D, width=[0.1, -1.0])
+        mr.advanced.TiledModel(within(uniform, 1.0), D, width=[0.1, -1.0])
     with pytest.raises(mr.MomriskError, match="width must be a number or 2 numbers"):
-        mr.TiledModel(within(uniform, 1.0), D, width=[0.1, 0.2, 0.3])
+        mr.advanced.TiledModel(within(uniform, 1.0), D, width=[0.1, 0.2, 0.3])
     with pytest.raises(mr.MomriskError, match=r"no \[state\] table"):
-        mr.TiledModel(dataclasses.replace(uniform, state=None), D)
+        mr.advanced.TiledModel(dataclasses.replace(uniform, state=None), D)
     with pytest.raises(mr.MomriskError, match="state must have shape"):
-        mr.TiledModel(within(uniform, 1.0), 4, width=0.5).bounds(jnp.zeros(3))
+        mr.advanced.TiledModel(within(uniform, 1.0), 4, width=0.5).bounds(jnp.zeros(3))
 
 
 @pytest.mark.parametrize("method", ["paper", "fitted"])
@@ -150,8 +150,8 @@ def test_the_cell_series_is_the_blend_of_the_tiles(uniform, tiled, belief, metho
     assert tiled.cells is not None and tiled.tiles is None
     assert belief.cells is None and belief.tiles is not None
     p = within(uniform, 1.0)
-    cells = tiled if method == "fitted" else mr.TiledModel(p, D, method=method)
-    blended = mr.TiledModel(p, D, method=method, cells=False)
+    cells = tiled if method == "fitted" else mr.advanced.TiledModel(p, D, method=method)
+    blended = mr.advanced.TiledModel(p, D, method=method, cells=False)
     rng = np.random.default_rng(11)
     states = jnp.asarray(np.concatenate([STATES, rng.uniform(-0.6, 0.6, size=(64, 2))]))
     both = jax.jit(jax.vmap(lambda m, s: jax.value_and_grad(m.upper)(s) + (m.lower(s),), in_axes=(None, 0)))
@@ -190,7 +190,7 @@ def test_fitted_certificates_are_tighter_at_low_risk_and_never_looser(uniform, t
     # `tiled` is method="fitted" (the default): the least of the paper's blend and the
     # fitted one's, so never above the paper's model (up to the two models' cut bounds),
     # and much tighter where the risk is small.
-    paper = mr.TiledModel(within(uniform, 1.0), D, method="paper")
+    paper = mr.advanced.TiledModel(within(uniform, 1.0), D, method="paper")
     f = bounds_fn[0]
     cut = float(np.max(tiled.cell_truncation)) + float(np.max(paper.cell_truncation))
     rng = np.random.default_rng(5)
@@ -202,7 +202,7 @@ def test_fitted_certificates_are_tighter_at_low_risk_and_never_looser(uniform, t
         fitted, plain = float(f(tiled, jnp.asarray(s)).upper), float(f(paper, jnp.asarray(s)).upper)
         assert t <= fitted <= plain / 2, (s, t, fitted, plain)
     with pytest.raises(mr.MomriskError, match="method must be one of 'fitted', 'paper'"):
-        mr.TiledModel(within(uniform, 1.0), D, method="atlas")
+        mr.advanced.TiledModel(within(uniform, 1.0), D, method="atlas")
 
 
 @settings(max_examples=12, deadline=None, derandomize=True, suppress_health_check=[HealthCheck.function_scoped_fixture])
@@ -227,13 +227,13 @@ def strip(uniform):
 
 @pytest.fixture(scope="module")
 def local_tiles(strip):
-    return mr.TiledModel(strip, D, method="local")
+    return mr.advanced.TiledModel(strip, D, method="local")
 
 
 @pytest.fixture(scope="module")
 def grid_source(strip):
     # The LocalModel whose grid the local tiles compose from (its certificates now cached).
-    return mr.LocalModel(strip, D)
+    return mr.advanced.LocalModel(strip, D)
 
 
 # True risks 1.1e-3, 2.0e-4, 2.0e-5 and 3.5e-6 (uniform noise ends at 0.45).
@@ -255,7 +255,7 @@ def test_local_tiles_are_nearly_as_tight_as_local_model_and_beat_the_fitted_tile
     # Measured at D = 12: 0.17-0.26x the fitted tiles' upper bound at these states and
     # 1.03-1.10x LocalModel's (whose scaling is each state's own box, not a tile's; with
     # tiles a quarter wide, 1.2-1.4x).
-    fitted, local = mr.TiledModel(strip, D), grid_source
+    fitted, local = mr.advanced.TiledModel(strip, D), grid_source
     f = bounds_fn[0]
     for s in LOW_RISK:
         t = truth("uniform", s)
