@@ -422,7 +422,7 @@ class LocalModel(AbstractRiskModel):
         if on_failure not in ("raise", "warn"):
             raise MomriskError(f"LocalModel: on_failure must be 'raise' or 'warn', got {on_failure!r}")
         notes = []
-        groups, pairs = self._samples(sc, notes, laws=method == "fitted")
+        groups, pairs = self._samples(sc, laws=method == "fitted", notes=notes)
         e0 = np.eye(d + 1)[0]
         # The paper's, then (fitted) per group of sample laws (a fraction of L's bound)
         # one for their mixture, and after all those one for the group's faintest law.
@@ -503,7 +503,7 @@ class LocalModel(AbstractRiskModel):
         """$[l, u]$ of the one constraint, in $P$'s own units."""
         return self.intervals[0]
 
-    def _samples(self, sc, notes: list, laws: bool = True):
+    def _samples(self, sc, laws: bool = True, notes: list | None = None):
         """The laws of z at the sample states (identity and, per upper grid interval, squeezed) and the grid intervals their bounds use, in numpy.
 
         Without `laws` (the paper's certificates only: nothing to fit) the grid
@@ -533,7 +533,7 @@ class LocalModel(AbstractRiskModel):
                     break
             step = 2.0 * step
         base = _SPACING * np.where(half > 0, half, 0.5 * (hi - lo))
-        if not np.array_equal(step, base):
+        if notes is not None and not np.array_equal(step, base):
             notes.append(degrade(
                 f"LocalModel: sample states every {(step / np.where(half > 0, half, 1.0)).max():.3g} of the noise "
                 f"box's half-width, not {_SPACING} (more than {_MAX_SAMPLES} states or {_MAX_NODES} quadrature "

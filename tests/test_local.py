@@ -30,13 +30,13 @@ def uniform():
 
 @pytest.fixture(scope="module")
 def local(uniform):
-    return mr.LocalModel(within(uniform, 1.0), D, grid=GRID)
+    return mr.advanced.LocalModel(within(uniform, 1.0), D, grid=GRID)
 
 
 @pytest.fixture(scope="module")
 def belief():
     problem, kwargs = disk_problem("belief")
-    return mr.LocalModel(within(problem, 1.0), D, grid=GRID, **kwargs)
+    return mr.advanced.LocalModel(within(problem, 1.0), D, grid=GRID, **kwargs)
 
 
 @pytest.fixture(scope="module")
@@ -100,8 +100,10 @@ def test_a_sampling_budget_coarsens_the_samples_and_the_bounds_stay_valid(unifor
     budget = 1 << 16
     monkeypatch.setattr(local_module, "_MAX_NODES", budget)
     p = within(uniform, 1.0)
-    model = mr.LocalModel(p, D, grid=GRID)
-    groups, _ = model._samples(mr.scale(p))
+    with pytest.warns(mr.MomriskWarning, match="sample states every"):
+        model = mr.advanced.LocalModel(p, D, grid=GRID)
+    assert any("sample states every" in n for n in model.notes)
+    groups, _ = model._samples(mr.advanced.scale(p))
     sampled = sum(len(group[0]) for group in groups)
     assert 0 < sampled * local_module._nodes_per_state(model.moments) <= budget
     for s in STATES:
@@ -110,35 +112,44 @@ def test_a_sampling_budget_coarsens_the_samples_and_the_bounds_stay_valid(unifor
     # The paper's certificates need no laws: their grid intervals come from the
     # enclosure alone (no budget), the same as from the laws' own scaling.
     monkeypatch.setattr(local_module, "_MAX_NODES", 1 << 62)
-    assert model._samples(mr.scale(p), laws=False)[1] == model._samples(mr.scale(p), laws=True)[1]
+    assert model._samples(mr.advanced.scale(p), laws=False)[1] == model._samples(mr.advanced.scale(p), laws=True)[1]
 
 
-def test_a_failed_certificate_solve_falls_back_to_valid_neighbours(uniform, fns, monkeypatch):
+def test_a_failed_certificate_solve_raises_or_falls_back_to_valid_neighbours(uniform, fns, monkeypatch):
     # The narrowest grid intervals at a high degree can defeat the solver (campaign case
-    # 20240611:88, d = 60): the model warns, those intervals use solved ones holding them
-    # (upper) or inside them (lower), and the bounds stay valid. If nothing solves, it raises.
-    import momrisk_jax._local as local_module
+    # 20240611:88, d = 60). By default the build raises, naming the certificate; with
+    # on_failure="warn" the model warns, records it, those intervals use solved ones
+    # holding them (upper) or inside them (lower), and the bounds stay valid. If nothing
+    # solves, it raises either way.
+    import momrisk_jax._bulk as bulk
 
-    real = local_module.get_certificate
+    real = bulk.get_certificate
 
     def flaky(lower, upper, degree, **kwargs):
-        if upper - lower < 0.3:
+        if kwargs.get("solve") and upper - lower < 0.3:
             raise mr.SolverError("the CLARABEL solve of the certificate failed: (simulated)")
         return real(lower, upper, degree, **kwargs)
 
-    monkeypatch.setattr(local_module, "get_certificate", flaky)
-    with pytest.warns(UserWarning, match="failed to solve at degree 12.*still valid"):
-        model = mr.LocalModel(within(uniform, 1.0), D, grid=GRID)
+    monkeypatch.setattr(bulk, "get_certificate", flaky)
+    # No cache, no pool: every certificate is solved here, through the patched function.
+    build = dict(grid=GRID, cache=False, executor=False)
+    with pytest.raises(mr.SolverError, match="simulated"):
+        mr.advanced.LocalModel(within(uniform, 1.0), D, **build)
+    with pytest.warns(mr.MomriskWarning, match="failed to solve at degree 12.*still valid"):
+        model = mr.advanced.LocalModel(within(uniform, 1.0), D, on_failure="warn", **build)
+    assert any("failed to solve" in n for n in model.describe()["notes"])
     for s in np.concatenate([STATES, HIGH_RISK, [[0.435, 0.0], [0.4, 0.1]]]):
         lo, up = pair(fns[0](model, jnp.asarray(s)))
         assert lo - TOL <= truth("uniform", s) <= up + TOL, (s, lo, up)
 
     def broken(*args, **kwargs):
-        raise mr.SolverError("the CLARABEL solve of the certificate failed: (simulated)")
+        if kwargs.get("solve"):
+            raise mr.SolverError("the CLARABEL solve of the certificate failed: (simulated)")
+        return real(*args, **kwargs)
 
-    monkeypatch.setattr(local_module, "get_certificate", broken)
+    monkeypatch.setattr(bulk, "get_certificate", broken)
     with pytest.raises(mr.SolverError, match="simulated"):
-        mr.LocalModel(within(uniform, 1.0), D, grid=GRID)
+        mr.advanced.LocalModel(within(uniform, 1.0), D, on_failure="warn", **build)
 
 
 def test_local_moments_are_exact_in_a_narrow_scaling():
@@ -146,9 +157,9 @@ def test_local_moments_are_exact_in_a_narrow_scaling():
     # the full tensor rule (no compression), at a degree where a workspace-wide
     # compression would be useless: the local range is ~1/8 of the workspace's.
     problem, kwargs = disk_problem("belief")
-    sc = mr.scale(problem, **kwargs)
+    sc = mr.advanced.scale(problem, **kwargs)
     d = 30
-    plan = mr.plan_moments(problem.constraints[0].polynomial, problem.variables, d, sc.box, sc.mixing, ("x1", "x2"))
+    plan = mr.advanced.plan_moments(problem.constraints[0].polynomial, problem.variables, d, sc.box, sc.mixing, ("x1", "x2"))
     s, L = np.array([0.45, 0.1]), 0.7 * L0
     shifts = {"x1": jnp.asarray(s[0]), "x2": jnp.asarray(s[1])}
     loadings = {v: jnp.asarray(L[i, [i]]) for i, v in enumerate(("x1", "x2"))}
@@ -180,11 +191,11 @@ def test_far_from_the_obstacle_the_bound_is_exact(local, belief, fns):
 def test_the_workspace_size_does_not_change_the_bounds(uniform, fns):
     # With the paper's certificates the bound at a state depends on that state's own
     # box only; a RiskModel's loosens as the workspace grows.
-    small, large = (mr.LocalModel(within(uniform, h), D, grid=GRID, method="paper") for h in (1.0, 3.0))
+    small, large = (mr.advanced.LocalModel(within(uniform, h), D, grid=GRID, method="paper") for h in (1.0, 3.0))
     for s in STATES[1:6]:
         np.testing.assert_allclose(pair(fns[0](large, s)), pair(fns[0](small, s)), rtol=0, atol=1e-13)
     s = jnp.asarray([0.42, 0.0])
-    plain = [float(mr.RiskModel(within(uniform, h), D, method="paper").upper(s)) for h in (1.0, 3.0)]
+    plain = [float(mr.advanced.RiskModel(within(uniform, h), D, method="paper").upper(s)) for h in (1.0, 3.0)]
     assert float(fns[0](small, s).upper) < plain[0] < plain[1]
 
 
@@ -192,15 +203,15 @@ def test_the_samples_near_the_obstacle_do_not_depend_on_the_workspace(uniform, l
     # The sample grid is the multiples of the spacing: a map three times as wide (361,201
     # grid states, past the 2^18 at which the spacing used to double) samples the same
     # states near the obstacle, so its laws, intervals and fitted certificates are the same.
-    near, pairs = local._samples(mr.scale(within(uniform, 1.0)))
-    wide_near, wide_pairs = local._samples(mr.scale(within(uniform, 3.0)))
+    near, pairs = local._samples(mr.advanced.scale(within(uniform, 1.0)))
+    wide_near, wide_pairs = local._samples(mr.advanced.scale(within(uniform, 3.0)))
     assert wide_pairs == pairs and len(wide_near) == len(near) == 1
     for a, b in zip(jax.tree_util.tree_leaves(near), jax.tree_util.tree_leaves(wide_near)):
         np.testing.assert_array_equal(a, b)
 
 
 def test_fitted_is_never_looser_than_paper_and_tighter_at_low_risk(uniform, local, fns):
-    paper = mr.LocalModel(within(uniform, 1.0), D, grid=GRID, method="paper")
+    paper = mr.advanced.LocalModel(within(uniform, 1.0), D, grid=GRID, method="paper")
     rng = np.random.default_rng(5)
     for s in np.concatenate([STATES, rng.uniform(-0.6, 0.6, size=(16, 2))]):
         assert float(fns[0](local, s).upper) <= float(fns[0](paper, s).upper) + 1e-15
@@ -208,7 +219,7 @@ def test_fitted_is_never_looser_than_paper_and_tighter_at_low_risk(uniform, loca
     s = np.array([0.435, 0.0])
     t = truth("uniform", s)
     assert 1e-6 < t < 1e-2
-    plain = float(mr.RiskModel(within(uniform, 1.0), D, method="paper").upper(jnp.asarray(s)))
+    plain = float(mr.advanced.RiskModel(within(uniform, 1.0), D, method="paper").upper(jnp.asarray(s)))
     assert t <= float(fns[0](local, s).upper) <= plain / 2
 
 
@@ -256,16 +267,16 @@ def test_gradients_match_central_differences(local, belief, s):
 def test_bad_arguments_are_named(uniform):
     p = within(uniform, 1.0)
     with pytest.raises(mr.MomriskError, match=r"no \[state\] table"):
-        mr.LocalModel(dataclasses.replace(uniform, state=None), D)
+        mr.advanced.LocalModel(dataclasses.replace(uniform, state=None), D)
     with pytest.raises(mr.MomriskError, match="method must be one of 'fitted', 'paper'"):
-        mr.LocalModel(p, D, method="atlas")
+        mr.advanced.LocalModel(p, D, method="atlas")
     with pytest.raises(mr.MomriskError, match="grid must be an integer >= 2"):
-        mr.LocalModel(p, D, grid=1)
+        mr.advanced.LocalModel(p, D, grid=1)
     two = dataclasses.replace(p, constraints=p.constraints * 2)
     with pytest.raises(mr.MomriskError, match="it takes one"):
-        mr.LocalModel(two, D)
+        mr.advanced.LocalModel(two, D)
     with pytest.raises(mr.MomriskError, match="state must have shape"):
-        mr.LocalModel(p, 4, grid=4, method="paper").bounds(jnp.zeros(3))
+        mr.advanced.LocalModel(p, 4, grid=4, method="paper").bounds(jnp.zeros(3))
 
 
 def test_out_of_range_inputs_are_data(local, belief):
