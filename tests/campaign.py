@@ -829,7 +829,7 @@ def library_polynomial(terms):
 def build_model(case: Case, cache=None):
     from momrisk_jax import _distributions as D
     from momrisk_jax._problem import Constraint, Problem, StateSpec
-    from momrisk_jax import RiskModel
+    import momrisk_jax as mr
 
     variables = {v: getattr(D, kind)(**kw) for v, (kind, kw) in case.library.items()}
     constraints = tuple(Constraint(library_polynomial(t), lo, hi) for t, lo, hi in case.constraints)
@@ -837,20 +837,17 @@ def build_model(case: Case, cache=None):
     if case.state_vars:
         state = StateSpec(tuple(case.state_vars), case.workspace[0], case.workspace[1])
     problem = Problem(variables=variables, constraints=constraints, scaling="auto", state=state)
-    # The certificate method and the model (`--method`, `--model`): the spawned workers
-    # read them from the environment.
-    method = os.environ.get("MOMRISK_CAMPAIGN_METHOD", "paper")
+    # The certificates and the cover (`--certificates`, `--model`): the spawned workers
+    # read them from the environment. By default the library's own default, as a user gets it.
+    family = {"paper": mr.Paper(), "fitted": mr.Fitted()}[os.environ.get("MOMRISK_CAMPAIGN_METHOD", "fitted")]
+    cover = {"default": None, "risk": mr.Global(), "local": mr.PerState()}[campaign_model()]
     kwargs = dict(cache=cache, sqrt_cov_bound=case.sqrt_cov_bound, gaussian_tail=case.gaussian_tail)
-    if campaign_model() == "local":
-        from momrisk_jax import LocalModel
-
-        return LocalModel(problem, case.degree, method="paper" if method == "paper" else "fitted", **kwargs)
-    return RiskModel(problem, case.degree, method=method, **kwargs)
+    return mr.risk_model(problem, case.degree, cover=cover, certificates=family, **kwargs)
 
 
 def campaign_model() -> str:
-    """`"risk"` (RiskModel, the default) or `"local"` (LocalModel), from `--model`."""
-    return os.environ.get("MOMRISK_CAMPAIGN_MODEL", "risk")
+    """`"default"` (`risk_model`'s own choice), `"risk"` (`Global`) or `"local"` (`PerState`), from `--model`."""
+    return os.environ.get("MOMRISK_CAMPAIGN_MODEL", "default")
 
 
 def applies(case: Case) -> bool:
@@ -1005,12 +1002,13 @@ def main(argv=None) -> int:
     parser.add_argument("--cache-dir", help="certificate cache to use (default: a fresh temporary one)")
     parser.add_argument("--jobs", type=int, default=2, help="worker processes (default 2)")
     parser.add_argument("-v", "--verbose", action="store_true", help="print every case")
-    parser.add_argument("--method", choices=("paper", "atlas"), default="paper",
-                        help="certificates (default paper; atlas: LocalModel's fitted members with --model local)")
-    parser.add_argument("--model", choices=("risk", "local"), default="risk",
-                        help="RiskModel (default) or LocalModel (cases with a state and one constraint only)")
+    parser.add_argument("--certificates", "--method", dest="certificates", choices=("fitted", "paper", "atlas"),
+                        default="fitted", help="certificates (default fitted, the library's default; atlas: its old name)")
+    parser.add_argument("--model", choices=("default", "risk", "local"), default="default",
+                        help="the cover: risk_model's default choice (default), Global, or PerState (cases with "
+                        "a state and one constraint only)")
     args = parser.parse_args(argv)
-    os.environ["MOMRISK_CAMPAIGN_METHOD"] = args.method
+    os.environ["MOMRISK_CAMPAIGN_METHOD"] = {"atlas": "fitted"}.get(args.certificates, args.certificates)
     os.environ["MOMRISK_CAMPAIGN_MODEL"] = args.model
 
     import tempfile

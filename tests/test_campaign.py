@@ -148,8 +148,27 @@ def test_check_bounds_flags_what_it_should():
 # --- the seeded cases ----------------------------------------------------------------
 
 
+# The library's default configuration (`risk_model` with no options: per-state scaling and
+# fitted certificates for a state and one constraint), as a user gets it, on the first
+# seeded cases at low degrees; and the paper's global model, cheap to build, on fifty.
+DEFAULT_DEGREES = (10, 20)
+
+
+@pytest.mark.parametrize("index", range(12))
+def test_the_default_models_bounds_bracket_the_truth(index):
+    case = draw_case(CI_SEED, index, degrees=DEFAULT_DEGREES)
+    for r in run_case(case):
+        where = f"default model {case.describe()} evaluation {r.evaluation}"
+        assert r.error is None, f"{where}: {r.error}"
+        assert r.truth_error is None, f"{where}: the truth failed: {r.truth_error}"
+        assert r.invalid is None, f"{where}: {r.invalid}"
+        assert not r.truth_disagrees, f"{where}: truth {r.truth} vs check {r.check}"
+
+
 @pytest.mark.parametrize("index", range(50))
-def test_random_problem_bounds_bracket_the_truth(index):
+def test_random_problem_bounds_bracket_the_truth(index, monkeypatch):
+    monkeypatch.setenv("MOMRISK_CAMPAIGN_MODEL", "risk")
+    monkeypatch.setenv("MOMRISK_CAMPAIGN_METHOD", "paper")
     case = draw_case(CI_SEED, index, degrees=CI_DEGREES)
     for r in run_case(case):
         where = f"{case.describe()} evaluation {r.evaluation}"
@@ -200,6 +219,7 @@ def test_build_warnings_are_recorded_and_counted_not_hidden(monkeypatch):
         return build(case, cache)
 
     monkeypatch.setattr(campaign, "build_model", warning_build)
+    monkeypatch.setenv("MOMRISK_CAMPAIGN_MODEL", "risk")
     case = draw_case(CI_SEED, 0, degrees=CI_DEGREES)
     results = run_case(case)
     assert results[0].build_warnings == ("UserWarning: grid interval (3, 9): solver failed, filled from its neighbours",)
