@@ -34,10 +34,10 @@ _POOL_MIN = 8
 _PROGRESS_MIN = 32
 
 
-def _fit(request: Request, directory: str | None, on_failure: str):
+def _fit(request: Request, directory: str | None, max_bytes: int | None, on_failure: str):
     # In a worker: the same call a serial build makes, so the same certificate, cached there.
     lower, upper, degree, reference = request
-    cache = False if directory is None else CertificateCache(directory)
+    cache = False if directory is None else CertificateCache(directory, max_bytes=max_bytes)
     try:
         return get_certificate(lower, upper, degree, cache=cache, solve=True, reference=reference, on_failure=on_failure)
     except SolverError as e:
@@ -100,7 +100,10 @@ def get_certificates(
             if solve is False:
                 raise
             misses.append(i)
-    serial = executor is False or solve is not True or (executor is None and len(misses) < _POOL_MIN)
+    # A daemonic process (a multiprocessing.Pool's worker) may not start a pool of its own.
+    serial = executor is False or solve is not True or (
+        executor is None and (len(misses) < _POOL_MIN or multiprocessing.current_process().daemon)
+    )
     if misses and serial:
         for i in _progress(misses, label):
             lower, upper, degree, reference = requests[i]
@@ -111,12 +114,12 @@ def get_certificates(
                 out[i] = e
     elif misses:
         pool = _default_executor(len(misses)) if executor is None else executor
-        directory = None if store is None else str(store.directory)
+        directory, max_bytes = (None, None) if store is None else (str(store.directory), store.max_bytes)
         try:
             with warnings.catch_warnings():
                 # JAX warns at every fork that its threads do not survive one; the workers use none.
                 warnings.filterwarnings("ignore", message=r"os\.fork\(\) was called", category=RuntimeWarning)
-                futures = {pool.submit(_fit, requests[i], directory, "raise"): i for i in misses}
+                futures = {pool.submit(_fit, requests[i], directory, max_bytes, "raise"): i for i in misses}
             for future in _progress(concurrent.futures.as_completed(futures), label, total=len(futures)):
                 out[futures[future]] = future.result()
         finally:

@@ -220,7 +220,7 @@ def test_atlas_members_are_cached_by_reference(tmp_path, monkeypatch):
         assert get_certificate(*K, D, cache=cache, reference=r1) == first
     get_certificate(*K, D, cache=cache, reference=r2)
     get_certificate(*K, D, cache=cache)
-    assert len(calls) == 3 and len(list(tmp_path.glob("*.json"))) == 3
+    assert len(calls) == 3 and len(list(tmp_path.glob("??/*.json"))) == 3
     paths = {cache.path(*K, D), cache.path(*K, D, reference=r1), cache.path(*K, D, reference=r2)}
     assert len(paths) == 3
     # An entry holding another reference's certificate is a miss, with a warning.

@@ -74,11 +74,11 @@ def test_a_failed_fit_is_valid_marked_and_never_cached(tmp_path, failing_lp):
     message = str(info.value)
     digest = certificate_module.reference_digest(m)
     assert "lower=0.5, upper=1.0, degree=12" in message and digest in message and "'best_iterate'" in message
-    assert not list(tmp_path.glob("*.json"))
+    assert not list(tmp_path.glob("??/*.json"))
     with pytest.warns(CertificateCacheWarning, match="did not converge.*best_iterate.*not cached"):
         fallback = get_certificate(*K, D, reference=m, cache=cache, on_failure="warn")
     assert fallback.status == "best_iterate" and dense_valid(fallback)
-    assert not list(tmp_path.glob("*.json"))
+    assert not list(tmp_path.glob("??/*.json"))
     with pytest.raises(MomriskError, match="did not converge"):
         cache.put(fallback)
     with pytest.raises(MomriskError, match="on_failure"):
