@@ -4,11 +4,11 @@ Each method gives, for the mean position $s_t$, the square-root covariance $L_t$
 the position error and the obstacles' reference points $c_j(t)$, one number per
 obstacle for the chance constraints:
 
-- `momrisk`: the certified upper bound of `momrisk_jax.LocalModel` (moment-SOS
-  indicator certificates for a grid of intervals, $z$ scaled over each step's own
-  noise box; the noise is $N(0, I)$ truncated at $\pm k$ per standardised component,
-  and the Gaussian mass beyond is added), or of `momrisk_jax.TiledModel` (tiles of the
-  whole map). The library localises it itself: where a step's box cannot reach an
+- `momrisk`: the certified upper bound of `momrisk_jax.risk_model` with a per-state
+  cover (moment-SOS indicator certificates for a grid of intervals, $z$ scaled over
+  each step's own noise box; the noise is $N(0, I)$ truncated at $\pm k$ per
+  standardised component, and the Gaussian mass beyond is added), or a tiled one
+  (tiles of the whole map). The library localises it itself: where a step's box cannot reach an
   obstacle the bound is exactly the tail mass.
 - `cantelli`: the two-moment bound $P(f \ge l) \le \sigma^2 / (\sigma^2 + (l - \mu)^2)$,
   $\mu < l$, with the exact mean and variance of each constraint polynomial $f$
@@ -173,7 +173,7 @@ def momrisk_models(
     method: str = "fitted",
     model: str = "tiled",
     grid: int | None = None,
-) -> tuple[mr.TiledModel | mr.LocalModel, ...]:
+) -> tuple[mr.AbstractRiskModel, ...]:
     """One model per obstacle for the steps of `window`, over the whole map.
 
     Its state box is the map (`Scenario.extent`) in the obstacle's local coordinates,
@@ -181,17 +181,24 @@ def momrisk_models(
     bound the largest $|L_t|$ of the window. Off the map the bounds are `(0, 1)` (the
     model's `state_outside_workspace`). The library does the localisation:
 
-    - `model="tiled"` (default): a `TiledModel`. The tiles (by default as wide as that
-      noise box) each have their own scaling and fitted certificates, so the bound at
-      a position does not depend on how big the map is; with the local support
-      (default) it is exactly 0 (plus the tail mass) wherever the step's own noise
-      box cannot reach the obstacle. `local_support`, `width`, `method`: passed on.
-    - `model="local"`: a `LocalModel`, which scales the obstacle polynomial over each
-      step's own box $s_t + L_t[-k, k]^2$: tighter still, and blind to the larger
-      noise of later steps (`method` passed on, and `grid` where given).
+    - `model="tiled"`: `cover=mr.Tiles(width, local_support)`. Each tile has its own
+      scaling (with `method="fitted"`, certificates composed from a per-state grid's),
+      so the bound at a position does not depend on how big the map is; with the local
+      support (default) it is exactly 0 (plus the tail mass) wherever the step's own
+      noise box cannot reach the obstacle.
+    - `model="local"`: `cover=mr.PerState(grid)`, which scales the obstacle polynomial
+      over each step's own box $s_t + L_t[-k, k]^2$: tighter still, and blind to the
+      larger noise of later steps. `width` and `local_support=False` are a tiled
+      cover's: given with it they raise, rather than be ignored.
+
+    `method`: `"fitted"` (`mr.Fitted()`) or `"paper"` (`mr.Paper()`).
     """
     if grid is not None and model != "local":
-        raise ValueError("momrisk_models: grid is a LocalModel's; pass it with model='local'")
+        raise ValueError("momrisk_models: grid is a per-state cover's; pass it with model='local'")
+    if model == "local" and (width is not None or not local_support):
+        # A per-state cover has no tiles and is exactly 0 wherever a step's box misses the
+        # obstacle by construction: say so rather than build something else than asked.
+        raise ValueError("momrisk_models: width and local_support=False are a tiled cover's; pass them with model='tiled'")
     a, b = window
     lmax = sqrt_cov_bound(scenario.sqrt_covs()[a:b])
     noise = mr.truncated_normal(0.0, 1.0, -scenario.sigmas, scenario.sigmas)
@@ -200,12 +207,13 @@ def momrisk_models(
         refs = scenario.references()[a:b, j]
         low, high = scenario.extent[0] - refs.max(axis=0), scenario.extent[1] - refs.min(axis=0)
         problem = o.problem(noise, low, high)
-        kwargs = {"sqrt_cov_bound": lmax, "gaussian_tail": True, "method": method}
+        certificates = {"fitted": mr.Fitted(), "paper": mr.Paper()}[method]
         if model == "local":
-            grids = {} if grid is None else {"grid": grid}
-            models.append(mr.LocalModel(problem, scenario.degree, **kwargs, **grids))
+            cover = mr.PerState() if grid is None else mr.PerState(grid=grid)
         else:
-            models.append(mr.TiledModel(problem, scenario.degree, width=width, local_support=local_support, **kwargs))
+            cover = mr.Tiles(width=width, local_support=local_support)
+        models.append(mr.risk_model(problem, scenario.degree, cover=cover, certificates=certificates,
+                                    sqrt_cov_bound=lmax, gaussian_tail=True))
     return tuple(models)
 
 
