@@ -1,6 +1,6 @@
 """What a user gets by default: `risk_model(problem, d)` with no options, against independent truths.
 
-Run: python benchmarks/bench_default.py [--degree 40] [--cases disk-uniform,...] [--quick] [--no-build]
+Run: python benchmarks/bench_default.py [--degree 40] [--cases disk-uniform,...] [--quick] [--no-build | --builds-only]
 
 Cases of every class the default must serve (issue 29, item 2), none of them a test's:
 
@@ -88,7 +88,9 @@ def _noise_law(noise: str):
         return lo, hi, pdf, cdf
     # Beta(2, 3) on [-0.1, 0.1]: skewed, its density vanishing linearly and quadratically at the ends.
     a, b, lo, hi = 2.0, 3.0, -0.1, 0.1
-    pdf = lambda w: scipy.stats.beta.pdf((w - lo) / (hi - lo), a, b) / (hi - lo)
+    # In closed form: scipy.stats' frozen laws cost ~100 µs a call, the nested quadratures make ~1e5.
+    norm = 1.0 / (scipy.special.beta(a, b) * (hi - lo))
+    pdf = lambda w: norm * ((w - lo) / (hi - lo)) ** (a - 1) * ((hi - w) / (hi - lo)) ** (b - 1)
     cdf = lambda w: scipy.special.betainc(a, b, (w - lo) / (hi - lo))
     return lo, hi, pdf, cdf
 
@@ -325,7 +327,9 @@ def main(argv=None) -> dict:
     parser.add_argument("--degree", type=int, default=40)
     parser.add_argument("--cases", default=None, help="comma-separated case keys (default: all)")
     parser.add_argument("--quick", action="store_true", help="fewer samples and scan points, the small map only")
+    parser.add_argument("--maps", default="small,10 m", help="which maps (default both: small,10 m)")
     parser.add_argument("--no-build", action="store_true", help="skip the cold/warm build timings")
+    parser.add_argument("--builds-only", action="store_true", help="only the cold/warm build timings")
     parser.add_argument("--build-one", help=argparse.SUPPRESS)
     parser.add_argument("--cache", help=argparse.SUPPRESS)
     args = parser.parse_args(argv)
@@ -333,7 +337,7 @@ def main(argv=None) -> dict:
         build_one(args.build_one, args.degree, args.cache)
         return {}
     samples, scan = (200_000, 12) if args.quick else (4_000_000, 40)
-    maps = {"small": 1.0} if args.quick else {"small": 1.0, "10 m": None}
+    maps = {m: (1.0 if m == "small" else None) for m in (["small"] if args.quick else args.maps.split(","))}
     all_cases = cases(samples)
     chosen = args.cases.split(",") if args.cases else list(all_cases)
     print(f"machine: {machine()}\ndegree: {args.degree}\n")
@@ -342,11 +346,16 @@ def main(argv=None) -> dict:
         case = all_cases[key]
         sizes = {m: (1.0 if s == 1.0 else 5.0 / case.half_small) for m, s in maps.items()}
         t = time.perf_counter()
-        rows += study(case, args.degree, sizes, scan)
+        if not args.builds_only:
+            mine = study(case, args.degree, sizes, scan)
+            rows += mine
+            # Each case's rows as they come (the whole table again at the end).
+            print(table(mine).split("\n", 2)[2], flush=True)
         print(f"{key}: {time.perf_counter() - t:.0f} s", flush=True)
         if not args.no_build:
             builds[key] = build_times(key, args.degree)
-    print("\n" + table(rows))
+    if rows:
+        print("\n" + table(rows))
     if builds:
         print("\n| case | cold build s | cold peak GB | warm build s | warm peak GB |\n|---|---|---|---|---|")
         for key, b in builds.items():

@@ -33,8 +33,10 @@ from jaxtyping import ArrayLike
 
 from ._cache import CertificateCache, Solver
 from ._errors import MomriskError, MomriskWarning
+from ._local import LocalModel
 from ._model import AbstractRiskModel, RiskModel
 from ._problem import Problem, load_problem
+from ._tiles import TiledModel
 
 
 # --- certificate families ---------------------------------------------------------------
@@ -124,6 +126,16 @@ class Tiles(AbstractCover):
 
     width: tuple[float, ...] | None = eqx.field(static=True, default=None)
     local_support: bool = eqx.field(static=True, default=True)
+
+    def __init__(self, width: float | Sequence[float] | None = None, local_support: bool = True):
+        # A number or one per axis, held as a tuple of floats: static, so hashable.
+        if width is not None:
+            try:
+                width = tuple(float(w) for w in np.atleast_1d(np.asarray(width, dtype=np.float64)))
+            except (TypeError, ValueError):
+                raise MomriskError(f"Tiles(width=...) must be a number or one number per state axis, got {width!r}") from None
+        self.width = width
+        self.local_support = bool(local_support)
 
 
 class PerState(AbstractCover):
@@ -227,7 +239,7 @@ def risk_model(
 
     **Returns:** an `AbstractRiskModel` (`RiskModel`, `TiledModel` or `LocalModel`),
     whose `strategy` is the `(cover, certificates)` it was built with (the automatic
-    choice resolved) and whose `description` says what was chosen and why.
+    choice resolved) and whose `describe()` says what was chosen, why, and any degradation.
     """
     if isinstance(problem, (str, os.PathLike)):
         problem = load_problem(problem)
@@ -269,14 +281,10 @@ def risk_model(
         resolved = Global(orders=model.orders, cells=False if model.cells is None else model.cells,
                           local_support=cover.local_support)
     elif isinstance(cover, Tiles):
-        from ._tiles import TiledModel
-
         model = TiledModel(problem, degree, width=cover.width, local_support=cover.local_support,
                            method="local" if fitted else "paper", **common)
         resolved = Tiles(width=tuple(float(w) for w in np.asarray(model.width)), local_support=cover.local_support)
     elif isinstance(cover, PerState):
-        from ._local import LocalModel
-
         model = LocalModel(problem, degree, grid=cover.grid, method="fitted" if fitted else "paper", **common)
         resolved = cover
     else:
