@@ -154,7 +154,12 @@ def test_check_bounds_flags_what_it_should():
 DEFAULT_DEGREES = (10, 20)
 
 
-@pytest.mark.parametrize("index", range(12))
+# Cases 1, 3 and 10 build for a minute or more on 2 cores (10: four minutes, its fits at
+# d = 20 for a belief): the slow tier's.
+_SLOW_DEFAULT = (1, 3, 10)
+
+
+@pytest.mark.parametrize("index", [pytest.param(i, marks=pytest.mark.slow) if i in _SLOW_DEFAULT else i for i in range(12)])
 def test_the_default_models_bounds_bracket_the_truth(index):
     case = draw_case(CI_SEED, index, degrees=DEFAULT_DEGREES)
     for r in run_case(case):
