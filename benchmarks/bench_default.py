@@ -226,9 +226,9 @@ def cases(samples: int) -> dict[str, Case]:
         FRACTION * L_CORRELATED, disk_truth_belief(FRACTION * L_CORRELATED), ang, (0.30, 0.65), 1.0,
     )
     ex1 = mr.load_problem(Path(__file__).parents[1] / "examples/problems/example1_state.toml")
-    ex1 = within(dataclasses.replace(ex1, degree=None), 1.0)
+    ex1 = within(dataclasses.replace(ex1, degree=None), 1.2)
     out["example1"] = Case("Example 1's quartic, uniform noise", ex1, {}, None,
-                           monte_carlo_truth(ex1, None, samples, 1), np.array([0.0, 1.0]), (-0.05, 0.30), 1.0)
+                           monte_carlo_truth(ex1, None, samples, 1), np.array([0.0, 1.0]), (0.60, 0.70), 1.2)
     std = mr.truncated_normal(0.0, 1.0, -K_TAIL, K_TAIL)
     Lb = np.diag([0.05, 0.05])
     for name, obstacle, ray in (("star", star_obstacle((0.0, 0.0)), (0.95, 1.45)),
