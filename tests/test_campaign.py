@@ -148,26 +148,31 @@ def test_check_bounds_flags_what_it_should():
 # --- the seeded cases ----------------------------------------------------------------
 
 
+def assert_brackets(case, label: str, results) -> None:
+    """Every evaluation built, its truth computed, the bounds bracket it, and the truth agrees with its own Monte Carlo."""
+    assert results and not any(r.skipped for r in results)
+    for r in results:
+        where = f"{label} {case.describe()} evaluation {r.evaluation}"
+        assert r.error is None, f"{where}: {r.error}"
+        assert r.truth_error is None, f"{where}: the truth failed: {r.truth_error}"
+        assert r.invalid is None, f"{where}: {r.invalid}"
+        # The truth agrees with its own Monte Carlo cross-check (tests the truth, too).
+        assert not r.truth_disagrees, f"{where}: truth {r.truth} vs check {r.check}"
+
+
 # The library's default configuration (`risk_model` with no options: per-state scaling and
 # fitted certificates for a state and one constraint), as a user gets it, on the first
 # seeded cases at low degrees; and the paper's global model, cheap to build, on fifty.
-DEFAULT_DEGREES = (10, 20)
-
-
 # Cases 1, 3 and 10 build for a minute or more on 2 cores (10: four minutes, its fits at
 # d = 20 for a belief): the slow tier's.
+DEFAULT_DEGREES = (10, 20)
 _SLOW_DEFAULT = (1, 3, 10)
 
 
 @pytest.mark.parametrize("index", [pytest.param(i, marks=pytest.mark.slow) if i in _SLOW_DEFAULT else i for i in range(12)])
 def test_the_default_models_bounds_bracket_the_truth(index):
     case = draw_case(CI_SEED, index, degrees=DEFAULT_DEGREES)
-    for r in run_case(case):
-        where = f"default model {case.describe()} evaluation {r.evaluation}"
-        assert r.error is None, f"{where}: {r.error}"
-        assert r.truth_error is None, f"{where}: the truth failed: {r.truth_error}"
-        assert r.invalid is None, f"{where}: {r.invalid}"
-        assert not r.truth_disagrees, f"{where}: truth {r.truth} vs check {r.check}"
+    assert_brackets(case, "default model", run_case(case))
 
 
 @pytest.mark.parametrize("index", range(50))
@@ -175,13 +180,7 @@ def test_random_problem_bounds_bracket_the_truth(index, monkeypatch):
     monkeypatch.setenv("MOMRISK_CAMPAIGN_MODEL", "risk")
     monkeypatch.setenv("MOMRISK_CAMPAIGN_METHOD", "paper")
     case = draw_case(CI_SEED, index, degrees=CI_DEGREES)
-    for r in run_case(case):
-        where = f"{case.describe()} evaluation {r.evaluation}"
-        assert r.error is None, f"{where}: {r.error}"
-        assert r.truth_error is None, f"{where}: the truth failed: {r.truth_error}"
-        assert r.invalid is None, f"{where}: {r.invalid}"
-        # The truth agrees with its own Monte Carlo cross-check (tests the truth, too).
-        assert not r.truth_disagrees, f"{where}: truth {r.truth} vs check {r.check}"
+    assert_brackets(case, "paper global model", run_case(case))
 
 
 # LocalModel on the seeded cases it takes (a state and one constraint), at low degrees:
@@ -195,19 +194,11 @@ LOCAL_CASES = [
 
 @pytest.mark.parametrize("index", LOCAL_CASES)
 def test_local_model_bounds_bracket_the_truth(index, monkeypatch):
-    # The paper's certificates (the campaign's default): the build needs no laws.
+    # The paper's certificates: the build needs no laws.
     monkeypatch.setenv("MOMRISK_CAMPAIGN_MODEL", "local")
     monkeypatch.setenv("MOMRISK_CAMPAIGN_METHOD", "paper")
     case = draw_case(CI_SEED, index, degrees=LOCAL_DEGREES)
-    results = run_case(case)
-    assert results and not any(r.skipped for r in results)
-    for r in results:
-        where = f"LocalModel {case.describe()} evaluation {r.evaluation}"
-        assert r.error is None, f"{where}: {r.error}"
-        assert r.truth_error is None, f"{where}: the truth failed: {r.truth_error}"
-        assert r.invalid is None, f"{where}: {r.invalid}"
-        assert not r.truth_disagrees, f"{where}: truth {r.truth} vs check {r.check}"
-
+    assert_brackets(case, "LocalModel", run_case(case))
 
 
 def test_build_warnings_are_recorded_and_counted_not_hidden(monkeypatch):
