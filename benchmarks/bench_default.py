@@ -51,7 +51,7 @@ import momrisk_jax as mr  # noqa: E402
 sys.path.insert(0, str(Path(__file__).parent))
 sys.path.insert(0, str(Path(__file__).parents[1]))
 from _common import machine  # noqa: E402
-from bench_tightness import sharp_at  # noqa: E402
+from bench_tightness import disk_quadrature, sharp_at  # noqa: E402
 
 R = (0.25, 0.35)
 SIGMA = 0.04
@@ -96,24 +96,8 @@ def _noise_law(noise: str):
 
 
 def disk_truth_bounded(noise: str):
-    lo, hi, pdf, cdf = _noise_law(noise)
-    clip = lambda w: min(max(w, lo), hi)
-
-    def truth(s):
-        def given_r(r):
-            def inner(w1):
-                x1 = s[0] + w1
-                if abs(x1) >= r:
-                    return 0.0
-                h = math.sqrt(r * r - x1 * x1)
-                return pdf(w1) * max(cdf(clip(h - s[1])) - cdf(clip(-h - s[1])), 0.0)
-
-            a, b = max(lo, -r - s[0]), min(hi, r - s[0])
-            return 0.0 if a >= b else scipy.integrate.quad(inner, a, b, epsabs=0, epsrel=1e-10, limit=200)[0]
-
-        return scipy.integrate.quad(given_r, *R, epsabs=0, epsrel=1e-9, limit=100)[0] / (R[1] - R[0]), 0.0
-
-    return truth
+    law = _noise_law(noise)
+    return lambda s: (disk_quadrature(s, *law), 0.0)
 
 
 def disk_truth_belief(L: np.ndarray):

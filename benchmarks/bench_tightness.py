@@ -86,14 +86,20 @@ def truth(noise: str, s: np.ndarray) -> float:
         pdf = lambda w: np.exp(-0.5 * (w / SIGMA) ** 2) / (SIGMA * np.sqrt(2 * np.pi) * mass) if lo <= w <= hi else 0.0
         cdf = lambda w: min(max((scipy.special.ndtr(w / SIGMA) - scipy.special.ndtr(-3.0)) / mass, 0.0), 1.0)
 
+    return disk_quadrature(s, lo, hi, pdf, cdf)
+
+
+def disk_quadrature(s: np.ndarray, lo: float, hi: float, pdf, cdf) -> float:
+    """P(|s + w| <= r), w1, w2 i.i.d. with `pdf` and `cdf` on `[lo, hi]`, r ~ U(R): nested quadrature."""
+    clip = lambda w: min(max(w, lo), hi)
+
     def given_r(r):
         def inner(w1):
             x1 = s[0] + w1
             if abs(x1) >= r:
                 return 0.0
             h = np.sqrt(r * r - x1 * x1)
-            a, b = -h - s[1], h - s[1]
-            return pdf(w1) * max(cdf(b) - cdf(a), 0.0)
+            return pdf(w1) * max(cdf(clip(h - s[1])) - cdf(clip(-h - s[1])), 0.0)
 
         # The hit interval in w1 is where |s1 + w1| < r.
         a, b = max(lo, -r - s[0]), min(hi, r - s[0])
