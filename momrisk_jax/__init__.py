@@ -72,7 +72,6 @@ _MOVED = {
 
 def __getattr__(name: str):
     if name in _MOVED:
-        import importlib
         import warnings
 
         module, new = _MOVED[name]
@@ -81,7 +80,7 @@ def __getattr__(name: str):
             DeprecationWarning,
             stacklevel=2,
         )
-        return getattr(importlib.import_module(module), new)
+        return getattr(advanced, new) if module == "momrisk_jax.advanced" else globals()[new]
     raise AttributeError(f"module 'momrisk_jax' has no attribute {name!r}")
 
 

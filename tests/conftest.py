@@ -51,3 +51,12 @@ _LONGEST_FIRST = ("test_notebooks.py", "test_readme.py", "test_benchmarks.py", "
 def pytest_collection_modifyitems(items):
     rank = {name: i for i, name in enumerate(_LONGEST_FIRST)}
     items.sort(key=lambda item: rank.get(item.path.name, len(rank)))
+
+
+def pytest_unconfigure(config):
+    # The session's certificate cache goes with the session. Only the controller removes
+    # it (under pytest-xdist it unconfigures after every worker has exited).
+    if not hasattr(config, "workerinput"):
+        import shutil
+
+        shutil.rmtree(_CACHE, ignore_errors=True)

@@ -1,4 +1,10 @@
-"""`python -m examples.trajopt --out DIR [--quick | --tiny]`: run the trajectory-optimisation example."""
+"""`python -m examples.trajopt --out DIR [--quick | --full]`: run the trajectory-optimisation example.
+
+By default a small instance that shows the whole method in a few minutes from an empty
+certificate cache (two static obstacles, 12 steps, degree 12: the tests' instance);
+`--quick` three obstacles at degree 20, `--full` the study's size (degree 30, 40 steps;
+about 25 minutes the first time on 2 cores, most of it fitting certificates).
+"""
 
 import jax
 
@@ -16,12 +22,13 @@ def main(argv=None) -> None:
     parser = argparse.ArgumentParser(prog="python -m examples.trajopt", description=__doc__)
     parser.add_argument("--out", default="trajopt_out", help="output directory (default: trajopt_out)")
     size = parser.add_mutually_exclusive_group()
-    size.add_argument("--quick", action="store_true", help="a small instance (20 steps, degree 20, grids of 32)")
+    size.add_argument("--quick", action="store_true", help="three obstacles, 20 steps, degree 20, grids of 32")
+    size.add_argument("--full", action="store_true", help="the study's size: 40 steps, degree 30 (about 25 min cold)")
     size.add_argument(
-        "--tiny", action="store_true", help="the tests' instance (two static obstacles, 12 steps, degree 12, grids of 8)"
+        "--tiny", action="store_true", help="the default: two static obstacles, 12 steps, degree 12, grids of 8"
     )
     parser.add_argument("--mc-samples", type=int, help="Monte Carlo runs per trajectory (default 100000)")
-    parser.add_argument("--degree", type=int, help="certificate degree (default 30; 20 with --quick)")
+    parser.add_argument("--degree", type=int, help="certificate degree (default 12; 20 with --quick, 30 with --full)")
     parser.add_argument("--method", choices=("fitted", "paper"), help="momrisk's certificates (default fitted)")
     parser.add_argument("--delta", type=float, help="total risk budget Delta (default 0.05; per step 0.4 Delta)")
     parser.add_argument("--model", choices=("local", "tiled"), help="momrisk's models: LocalModel (default) or TiledModel")
@@ -31,7 +38,7 @@ def main(argv=None) -> None:
     parser.add_argument("--no-local-support", action="store_true", help="momrisk's tiled models without local support (with --model tiled)")
     parser.add_argument("--momrisk-start", choices=("warm", "cantelli"), help="momrisk's SLSQP start (default cantelli)")
     args = parser.parse_args(argv)
-    config = Config.tiny() if args.tiny else Config.quick() if args.quick else Config.full()
+    config = Config.full() if args.full else Config.quick() if args.quick else Config.tiny()
     overrides = {
         "mc_samples": args.mc_samples,
         "degree": args.degree,
