@@ -13,23 +13,16 @@ from hypothesis import strategies as st
 from numpy.polynomial import chebyshev as C
 
 import momrisk_jax as mr
-from momrisk_jax import (
-    Certificate,
-    CertificateCache,
-    CertificateCacheWarning,
-    MomriskError,
-    default_references,
-    exact_minimum,
-    get_certificate,
-)
-from momrisk_jax import verify_certificate as verify
+from momrisk_jax import CertificateCache, MomriskError
+from momrisk_jax.advanced import Certificate, CertificateCacheWarning, default_references, exact_minimum, get_certificate
+from momrisk_jax.advanced import verify_certificate as verify
 from momrisk_jax._atlas import beta_moments, truncated_normal_moments
 from momrisk_jax._verification import integral_weights
 from momrisk_jax.offline import atlas_bounds, fit_certificate, sharp_bounds
 
 
 def fit_atlas(lower, upper, degree, references, cache=None):
-    atlas = mr.get_atlas(lower, upper, degree, references, cache=cache)
+    atlas = mr.advanced.get_atlas(lower, upper, degree, references, cache=cache)
     return atlas.inside, atlas.outside
 from tests.test_certificate import dense_minimum
 

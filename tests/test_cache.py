@@ -13,15 +13,8 @@ import numpy as np
 import pytest
 
 import momrisk_jax.offline as offline
-from momrisk_jax import (
-    Certificate,
-    CertificateCache,
-    CertificateCacheWarning,
-    get_certificate,
-    load_certificate,
-    save_certificate,
-    verify_certificate as verify,
-)
+from momrisk_jax import CertificateCache
+from momrisk_jax.advanced import Certificate, CertificateCacheWarning, get_certificate, load_certificate, save_certificate, verify_certificate as verify
 from momrisk_jax._certificate import FORMULATION_VERSION
 from momrisk_jax._errors import MomriskError
 

@@ -11,14 +11,7 @@ import scipy.optimize
 import scipy.stats
 from numpy.polynomial import chebyshev as C
 
-from momrisk_jax import (
-    MAX_DEGREE,
-    Certificate,
-    exact_minimum,
-    get_certificate,
-    verify_and_lift,
-    verify_certificate as verify,
-)
+from momrisk_jax.advanced import MAX_DEGREE, Certificate, exact_minimum, get_certificate, verify_and_lift, verify_certificate as verify
 from momrisk_jax._errors import MomriskError
 from momrisk_jax.offline import fit_certificate
 

@@ -11,7 +11,8 @@ from numpy.polynomial import chebyshev as C
 
 import momrisk_jax._certificate as certificate_module
 import momrisk_jax.offline as offline
-from momrisk_jax import Certificate, CertificateCache, CertificateCacheWarning, MomriskError, get_certificate
+from momrisk_jax import CertificateCache, MomriskError
+from momrisk_jax.advanced import Certificate, CertificateCacheWarning, get_certificate
 from momrisk_jax._atlas import truncated_normal_moments
 from momrisk_jax._certificate import load_certificate
 from momrisk_jax._errors import SolverError

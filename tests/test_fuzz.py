@@ -22,7 +22,8 @@ from hypothesis import HealthCheck, assume, example, given, settings
 from hypothesis import strategies as st
 
 import momrisk_jax
-from momrisk_jax import MomriskError, parse_polynomial, parse_problem
+from momrisk_jax import MomriskError, parse_polynomial
+from momrisk_jax.advanced import parse_problem
 from momrisk_jax._cli import main
 
 REPO = pathlib.Path(__file__).resolve().parent.parent
@@ -266,7 +267,8 @@ def test_deeply_nested_toml_is_a_momrisk_error(text):
 
 _DOTTED = """
 import sys, time
-from momrisk_jax import MomriskError, parse_problem
+from momrisk_jax import MomriskError
+from momrisk_jax.advanced import parse_problem
 text = "a" + ".a" * 40_000 + " = 1"  # an 80 kB file
 try:
     parse_problem(text)

@@ -10,7 +10,7 @@ import numpy as np
 from matplotlib.lines import Line2D
 from matplotlib.patches import Ellipse
 
-from momrisk_jax import gaussian_tail_mass
+from momrisk_jax.advanced import gaussian_tail_mass
 
 from .scenario import STATE, Obstacle, Scenario
 

@@ -155,7 +155,7 @@ def sqrt_cov_bound(sqrt_covs: np.ndarray) -> np.ndarray:
 
 def localisations(scenario: Scenario, width: float) -> tuple[Localisation, ...]:
     """One `Localisation` per obstacle of `scenario`."""
-    tail = mr.gaussian_tail_mass([scenario.sigmas] * 2)
+    tail = mr.advanced.gaussian_tail_mass([scenario.sigmas] * 2)
     return tuple(Localisation(o.hull, scenario.sigmas, width, tail) for o in scenario.obstacles)
 
 

@@ -24,7 +24,8 @@ from collections.abc import Mapping
 
 import numpy as np
 
-from momrisk_jax import Constraint, Distribution, Polynomial, Problem, StateSpec, beta, parse_polynomial, uniform
+from momrisk_jax import Constraint, Polynomial, Problem, StateSpec, beta, parse_polynomial, uniform
+from momrisk_jax.advanced import Distribution
 
 STATE = ("x1", "x2")
 
