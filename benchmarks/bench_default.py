@@ -198,7 +198,7 @@ def cases(samples: int) -> dict[str, Case]:
     out = {}
     for noise in ("uniform", "truncnorm", "beta"):
         out[f"disk-{noise}"] = Case(f"disk, {noise} noise", disk(noise, 1.0), {}, None,
-                                    disk_truth_bounded(noise), ang, (0.30, 0.46), 1.0)
+                                    disk_truth_bounded(noise), ang, (0.30, 0.52), 1.0)
     diag = np.diag([SIGMA, SIGMA])
     belief = {"gaussian_tail": True}
     out["disk-belief-diag"] = Case(
@@ -238,7 +238,17 @@ def pick_states(case: Case, scan: int) -> list[tuple[str, np.ndarray]]:
         if not len(ok):
             break
         k = ok[np.argmin(np.abs(np.log(risks[ok]) - math.log(target)))]
-        picked.append((f"{target:.0e}", ts[k] * case.direction))
+        t = ts[k]
+        # Where the risk falls past the target between two scan points (a bounded law's
+        # edge drops it from 1e-3 to 0 within one step), bisect on the truth.
+        after = np.flatnonzero((ts > t) & (risks < target))
+        if risks[k] > 3 * target and len(after):
+            lo, hi = t, ts[after[0]]
+            for _ in range(20):
+                mid = 0.5 * (lo + hi)
+                lo, hi = (mid, hi) if case.truth(mid * case.direction)[0] > target else (lo, mid)
+            t = lo
+        picked.append((f"{target:.0e}", t * case.direction))
     picked.append(("far", (case.ray[1] + 0.3) * case.direction))
     return picked
 
