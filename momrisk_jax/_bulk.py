@@ -17,12 +17,15 @@ import os
 import sys
 import warnings
 from collections.abc import Sequence
+from pathlib import Path
 
 import numpy as np
 
 from ._cache import CertificateCache, Solver, _resolve_cache, get_certificate
-from ._certificate import Certificate
+from ._certificate import CONVERGED, Certificate
+from ._chebyshev import lobatto_points
 from ._errors import MomriskError, SolverError
+from ._pack import GRID, canonical_members, find_many_in_packs, pack_intervals, write_pack
 
 # (lower, upper, degree, reference or None): what defines a certificate.
 Request = tuple[float, float, int, np.ndarray | None]
@@ -92,7 +95,18 @@ def get_certificates(
     store = _resolve_cache(cache)
     out: list = [None] * len(requests)
     misses = []
+    # The read-only packs first, each pack's rows verified together (`verify_many`).
+    if store is not None and store.read_only:
+        found = find_many_in_packs(store.read_only, requests)
+        for i, cert in enumerate(found):
+            if cert is not None and cert.status in CONVERGED:
+                out[i] = cert
+        hits = sum(c is not None for c in out)
+        if hits:
+            store._state.count(*(["pack_hits"] * hits))
     for i, (lower, upper, degree, reference) in enumerate(requests):
+        if out[i] is not None:
+            continue
         try:
             out[i] = get_certificate(lower, upper, degree, cache=store if store is not None else False,
                                      solve=False, reference=reference)
@@ -141,3 +155,36 @@ def _progress(items, label: str, total: int | None = None):
     except ImportError:  # tqdm is a dependency; a stripped install still fits, silently
         return items
     return tqdm(items, total=n, desc=label, unit="fit", leave=False)
+
+
+def build_pack(
+    degree: int,
+    directory: str | os.PathLike,
+    *,
+    grid: int = GRID,
+    name: str = "canonical",
+    executor: concurrent.futures.Executor | None | bool = None,
+    solve: bool | Solver = True,
+    intervals: Sequence[tuple[int, int]] | None = None,
+) -> tuple[Path, list[SolverError]]:
+    r"""Solve the canonical certificates of one degree afresh and write them as a pack (`_pack`).
+
+    Every grid interval of `pack_intervals(grid)` (or `intervals`, a slice of them) with
+    its members (`canonical_members`: the paper's, and where one-ended the canonical
+    laws'), solved with no cache (so the pack is what this solver makes, not what a
+    cache held) on `executor`, verified, and written to
+    `directory/d{degree}-lp-{name}.npz` (`write_pack`: rows sorted by key, so any
+    executor gives the same file contents).
+
+    **Returns:** `(path, failures)`: the pack, and the `SolverError` of each member whose
+    fit did not converge (left out of the pack: a model that needs it solves it).
+    """
+    d = int(degree)
+    g = lobatto_points(grid)
+    pairs = pack_intervals(grid) if intervals is None else [tuple(map(int, ik)) for ik in intervals]
+    requests = [(g[i], g[k], d, ref) for i, k in pairs for ref in canonical_members(i, k, d, grid)]
+    got = get_certificates(requests, cache=False, solve=solve, executor=executor, on_failure="return",
+                           label=f"pack, degree {d}")
+    failures = [c for c in got if isinstance(c, SolverError)]
+    path = write_pack([c for c in got if not isinstance(c, SolverError)], Path(directory) / f"d{d}-lp-{name}.npz")
+    return path, failures

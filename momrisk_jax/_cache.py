@@ -17,7 +17,7 @@ import tempfile
 import threading
 import time
 import warnings
-from collections.abc import Callable, Iterator
+from collections.abc import Callable, Iterator, Sequence
 from dataclasses import dataclass, field
 from pathlib import Path
 from typing import Any
@@ -43,11 +43,8 @@ from ._certificate import (
     reference_digest,
     verify,
 )
-from ._errors import MomriskError, SolverError
-
-
-class CertificateCacheWarning(UserWarning):
-    """A cache entry was unusable (it is re-solved) or the cache could not be written."""
+from ._errors import CertificateCacheWarning, MomriskError, SolverError
+from ._pack import certificate_key, find_in_packs, pack_directories
 
 
 def _default_cache_directory() -> Path:
@@ -95,7 +92,13 @@ class CertificateCache:
     rejected entries; `stats.json` adds up those of every process (`stored_stats`).
     """
 
-    def __init__(self, directory: str | os.PathLike | None = None, *, max_bytes: int | None = None):
+    def __init__(
+        self,
+        directory: str | os.PathLike | None = None,
+        *,
+        max_bytes: int | None = None,
+        read_only: Sequence[str | os.PathLike] | None = None,
+    ):
         """**Arguments:**
 
         - `directory`: where the files live. Default: `$MOMRISK_CACHE_DIR`, else
@@ -103,9 +106,13 @@ class CertificateCache:
           `~/.cache/momrisk-jax/certificates`.
         - `max_bytes`: the size limit of the entries. Default: `$MOMRISK_CACHE_MAX_BYTES`
           (bytes, or with a binary suffix: `500M`, `2G`), else 2 GiB.
+        - `read_only`: directories of certificate packs (`_pack`), searched in order
+          before `directory` and never written. Default `pack_directories()`: the
+          package's shipped pack, then `$MOMRISK_CERTIFICATE_PATH`; `()` for none.
         """
         self.directory = Path(directory) if directory is not None else _default_cache_directory()
         self.max_bytes = _default_max_bytes() if max_bytes is None else _check_max_bytes(max_bytes, "max_bytes")
+        self.read_only = pack_directories() if read_only is None else tuple(Path(p) for p in read_only)
         self._key: bytes | None = None
 
     def _stamp_key(self, create: bool = False) -> bytes | None:
@@ -138,7 +145,7 @@ class CertificateCache:
         return key
 
     def __repr__(self) -> str:
-        return f"CertificateCache({str(self.directory)!r}, max_bytes={self.max_bytes})"
+        return f"CertificateCache({str(self.directory)!r}, max_bytes={self.max_bytes}, read_only={[str(p) for p in self.read_only]!r})"
 
     @property
     def _state(self) -> "_DirectoryState":
@@ -151,7 +158,7 @@ class CertificateCache:
     def stats(self) -> dict[str, int]:
         """This process's counts for this directory (every `CertificateCache` of it together).
 
-        `hits` (entries served), `misses` (no usable entry), `reverified` (hits whose
+        `pack_hits` (certificates served from a read-only pack), `hits` (entries served), `misses` (no usable entry), `reverified` (hits whose
         stamp did not match, so verified in full), `rejected` (entries refused: damaged,
         for another key, not converged; each also a miss), `writes`, `evicted` (entries
         this process removed to keep the size limit).
@@ -271,10 +278,7 @@ class CertificateCache:
     def path(self, lower: float, upper: float, degree: int, formulation: str = "lp", reference=None) -> Path:
         """The file that holds (or would hold) the certificate for this key (`reference`: see `get_certificate`)."""
         lo, hi, d, form = check_request(lower, upper, degree, formulation)
-        key = f"{lo.hex()}|{hi.hex()}|{d}|{FORMULATION_VERSION}|{form}"
-        if reference is not None:
-            key += f"|reference={reference_digest(check_reference(reference, d))}"
-        digest = hashlib.sha256(key.encode()).hexdigest()[:32]
+        digest = hashlib.sha256(certificate_key(lo, hi, d, form, reference).encode()).hexdigest()[:32]
         return self.directory / digest[:2] / f"d{d}-{form}-{digest}.json"
 
     def _flat_path(self, sharded: Path) -> Path:
@@ -301,7 +305,7 @@ class CertificateCache:
     def get(
         self, lower: float, upper: float, degree: int, formulation: str = "lp", reference=None
     ) -> Certificate | None:
-        """The cached, re-verified certificate for this key, or `None` on a miss.
+        """The certificate for this key from a read-only pack, else the cached one (re-verified), or `None` on a miss.
 
         An entry that is unreadable or fails verification, that holds a certificate
         for another key, or one whose solve did not converge, warns that it will be
@@ -310,6 +314,11 @@ class CertificateCache:
         lo, hi, d, form = check_request(lower, upper, degree, formulation)
         ref = None if reference is None else canonical_reference(check_reference(reference, d))
         state = self._state
+        if self.read_only:
+            cert = find_in_packs(self.read_only, lo, hi, d, form, ref)
+            if cert is not None and cert.status in CONVERGED:
+                state.count("pack_hits")
+                return cert
         path = self._find(self.path(lo, hi, d, form, ref))
         if path is None:
             state.count("misses")
@@ -403,7 +412,7 @@ _SCAN_EVERY = 256
 _EVICT_TO = 0.9
 # This process's counts are added to stats.json at most every _STATS_EVERY operations, and at exit.
 _STATS_EVERY = 256
-_COUNTERS = ("hits", "misses", "reverified", "rejected", "writes", "evicted")
+_COUNTERS = ("pack_hits", "hits", "misses", "reverified", "rejected", "writes", "evicted")
 _SHARD = re.compile(r"[0-9a-f]{2}")
 _FLAT_ENTRY = re.compile(r"d[0-9]+-.+\.json")
 _SIZE = re.compile(r"([0-9]+(?:\.[0-9]*)?(?:e[0-9]+)?)\s*(?:([kmgt])(?:i?b)?)?", re.IGNORECASE)

@@ -30,6 +30,7 @@ import hmac
 import json
 import os
 import tempfile
+from collections.abc import Sequence
 from pathlib import Path
 from typing import Any
 
@@ -37,7 +38,7 @@ import numpy as np
 
 from ._errors import MomriskError
 from ._validation import check_degree, finite_number, float_vector
-from ._verification import check_interval, critical_points, deficit, ge1_pieces, integral
+from ._verification import check_interval, critical_points, deficit, deficits, ge1_pieces, integral, integrals
 
 FORMULATION_VERSION = "5"
 """Version of the offline solve. Bump it whenever the solve changes, so cached
@@ -283,6 +284,45 @@ def verify(cert: Certificate) -> None:
         exact = integral(coeffs)
         if abs(objective - exact) > 1e-12 * max(1.0, float(np.sum(np.abs(coeffs)))):
             raise MomriskError(f"objective_{side} is {objective!r} but the polynomial integrates to {exact!r}")
+
+
+def verify_many(certs: Sequence[Certificate]) -> list[str | None]:
+    """`verify` of many certificates at once (the same exact check, batched): per certificate, `None` or why it fails."""
+    certs = list(certs)
+    if not certs:
+        return []
+    lo = np.array([c.lower for c in certs])
+    hi = np.array([c.upper for c in certs])
+    none = np.array([1.0, -1.0])  # a > b: no piece
+    pieces = {
+        "inside": np.stack([lo, hi], axis=-1)[:, None, :],
+        "outside": np.stack([
+            np.where((lo > -1.0)[:, None], np.stack([-np.ones_like(lo), lo], axis=-1), none),
+            np.where((hi < 1.0)[:, None], np.stack([hi, np.ones_like(hi)], axis=-1), none),
+        ], axis=1),
+    }
+    out: list[str | None] = [None] * len(certs)
+    for side in ("inside", "outside"):
+        by_degree: dict[int, list[int]] = {}
+        for i, c in enumerate(certs):
+            by_degree.setdefault(c.degree, []).append(i)
+        for rows in by_degree.values():
+            coeffs = np.stack([getattr(certs[i], side) for i in rows])
+            short = deficits(coeffs, pieces[side][rows])
+            exact = integrals(coeffs)
+            for j, i in enumerate(rows):
+                if out[i] is not None:
+                    continue
+                c = certs[i]
+                if short[j] > 0.0:
+                    what = "p_K" if side == "inside" else "p_Kbar"
+                    out[i] = (f"{side}: {what} for K = [{c.lower!r}, {c.upper!r}] falls short of its constraints "
+                              f"by {short[j]:.3e}; it does not certify the bound (re-solve it)")
+                    continue
+                objective = getattr(c, f"objective_{side}")
+                if abs(objective - exact[j]) > 1e-12 * max(1.0, float(np.sum(np.abs(coeffs[j])))):
+                    out[i] = f"objective_{side} is {objective!r} but the polynomial integrates to {float(exact[j])!r}"
+    return out
 
 
 # --- files --------------------------------------------------------------------------

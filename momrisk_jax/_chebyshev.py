@@ -7,6 +7,7 @@ got in a jit-able form.
 
 from __future__ import annotations
 
+import decimal
 import functools
 
 import jax
@@ -39,11 +40,55 @@ def chebyshev_moments(
 
 
 @functools.lru_cache(maxsize=None)
+@functools.lru_cache(maxsize=None)
+def _lobatto_points(n: int) -> tuple[float, ...]:
+    with decimal.localcontext() as ctx:
+        ctx.prec = 50
+        pi = _decimal_pi()
+        half = [float(-_decimal_cos(pi * i / n)) for i in range((n + 1) // 2)]
+    # Mirrored, the middle point (n even) exactly 0.
+    return tuple(half + ([0.0] if n % 2 == 0 else []) + [-x for x in reversed(half)])
+
+
+def _decimal_pi() -> decimal.Decimal:
+    # The decimal module's recipe: pi to the context's precision.
+    decimal.getcontext().prec += 2
+    three = decimal.Decimal(3)
+    lasts, t, s, n, na, d, da = 0, three, 3, 1, 0, 0, 24
+    while s != lasts:
+        lasts = s
+        n, na = n + na, na + 8
+        d, da = d + da, da + 32
+        t = (t * n) / d
+        s += t
+    decimal.getcontext().prec -= 2
+    return +s
+
+
+def _decimal_cos(x: decimal.Decimal) -> decimal.Decimal:
+    # Taylor series (|x| <= pi: converges in a few dozen terms at 50 digits).
+    decimal.getcontext().prec += 2
+    i, lasts, s, fact, num, sign = 0, 0, 1, 1, 1, 1
+    while s != lasts:
+        lasts = s
+        i += 2
+        fact *= i * (i - 1)
+        num *= x * x
+        sign *= -1
+        s += num / fact * sign
+    decimal.getcontext().prec -= 2
+    return +s
+
+
 def lobatto_points(n: int) -> np.ndarray:
-    r"""The $n + 1$ Chebyshev–Lobatto points of $[-1, 1]$ in increasing order, $-\cos(\pi i / n)$, with the ends exactly $\pm 1$."""
-    g = -np.cos(np.pi * np.arange(n + 1) / n)
-    g[0], g[-1] = -1.0, 1.0
-    return g
+    r"""The $n + 1$ Chebyshev–Lobatto points of $[-1, 1]$ in increasing order, $-\cos(\pi i / n)$.
+
+    Each computed to 50 digits and rounded once to float64, so the same bits on every
+    machine (a libm's `cos` may differ in the last one): the grid's intervals are
+    certificate keys, shipped in packs (`_pack`). The ends are exactly $\pm 1$ and the
+    points exactly antisymmetric.
+    """
+    return np.array(_lobatto_points(int(n)), dtype=np.float64)
 
 
 def lobatto_compression(degree: int) -> tuple[np.ndarray, np.ndarray]:

@@ -21,9 +21,11 @@ import math
 import os
 import re
 import sys
+import time
 import traceback
 import warnings
 from collections.abc import Sequence
+from pathlib import Path
 
 import jax
 
@@ -354,12 +356,65 @@ def _run_cache_prune(args) -> str:
     return "\n".join(lines)
 
 
+def _degree_list(text: str) -> tuple[int, ...]:
+    try:
+        return tuple(_degree(t) for t in text.split(",") if t.strip())
+    except (ValueError, argparse.ArgumentTypeError):
+        raise argparse.ArgumentTypeError(f"expected degrees separated by commas (e.g. 20,30,40), got {text!r}") from None
+
+
+def _run_certificates_build(args) -> str:
+    from ._bulk import build_pack
+
+    executor = None
+    if args.dask:
+        try:
+            from dask.distributed import Client
+        except ImportError:
+            raise MomriskError("--dask needs the dask extra: pip install 'momrisk-jax[dask]'") from None
+        client = Client(args.dask)
+        executor = client.get_executor()
+    elif args.workers is not None:
+        import concurrent.futures
+        import multiprocessing
+
+        executor = concurrent.futures.ProcessPoolExecutor(args.workers, mp_context=multiprocessing.get_context("fork"))
+    lines = []
+    try:
+        for d in args.degrees:
+            target = Path(args.out) / f"d{d}-lp-{args.name}.npz"
+            if target.exists():
+                raise MomriskError(f"--out: {target} exists; remove it first or pass another --out (nothing is overwritten)")
+            start = time.perf_counter()
+            path, failures = build_pack(d, args.out, grid=args.grid, name=args.name, executor=executor)
+            lines.append(f"degree {d}: {path} ({_size(path.stat().st_size)}), {len(failures)} member(s) did not "
+                         f"converge and were left out, {time.perf_counter() - start:.0f} s")
+    finally:
+        if executor is not None:
+            executor.shutdown()
+    return "\n".join(lines)
+
+
+def _run_certificates_list(args) -> str:
+    from ._pack import CertificatePack, pack_directories
+
+    rows = []
+    for directory in pack_directories():
+        for path in sorted(directory.glob("d*-*.npz")):
+            pack = CertificatePack(path)
+            if args.verify:
+                pack.certificates()  # every row, verified exactly (raises on the first that fails)
+            rows.append((str(path), f"degree {pack.degree}, {len(pack)} certificates, {_size(path.stat().st_size)}"
+                         + (", all verified" if args.verify else "")))
+    return _table(rows) if rows else "no certificate packs found"
+
+
 def _parser() -> argparse.ArgumentParser:
     parser = _ArgumentParser(
         prog=PROG,
         description="Certified bounds on the probability of collision (moment-SOS risk bounds).",
     )
-    commands = parser.add_subparsers(dest="command", metavar="{bounds,mc,fit,cache}", required=True)
+    commands = parser.add_subparsers(dest="command", metavar="{bounds,mc,fit,cache,certificates}", required=True)
 
     bounds = commands.add_parser("bounds", help="certified lower and upper bounds on the risk")
     bounds.add_argument("file", help="problem file (.toml)")
@@ -432,6 +487,32 @@ def _parser() -> argparse.ArgumentParser:
     which.add_argument("--all", action="store_true", help="remove every entry")
     prune.add_argument("--dry-run", action="store_true", help="list what would be removed, remove nothing")
     prune.set_defaults(run=_run_cache_prune)
+
+    certs = commands.add_parser(
+        "certificates",
+        help="build or list certificate packs (certificates solved once, shipped read-only)",
+        description="Certificate packs: the canonical certificates of one degree in one file, looked up before "
+        "the cache (the package's own first, then $MOMRISK_CERTIFICATE_PATH, a list of directories).",
+    )
+    acts = certs.add_subparsers(dest="certificates_command", metavar="{build,list}", required=True)
+    build = acts.add_parser(
+        "build",
+        help="solve the canonical certificates of some degrees afresh and write a pack per degree",
+        description="Solves every grid interval's canonical members with no cache (the paper's certificate, "
+        "and on intervals with an end at -1 or 1 one per law of the canonical Beta family) and writes "
+        "OUT/d{degree}-lp-{name}.npz, rows sorted by key: any executor gives the same contents.",
+    )
+    build.add_argument("--degrees", type=_degree_list, required=True, metavar="D1,D2,...", help="e.g. 20,30,40")
+    build.add_argument("--out", required=True, help="directory to write the packs to (existing packs are not replaced)")
+    build.add_argument("--grid", type=int, default=64, help="intervals of the Lobatto grid (default 64, PerState's)")
+    build.add_argument("--name", default="canonical", help="the packs' name (default canonical)")
+    where = build.add_mutually_exclusive_group()
+    where.add_argument("--workers", type=int, help="processes of a local pool (default: one per core)")
+    where.add_argument("--dask", metavar="ADDRESS", help="a Dask scheduler to fit on (pip install 'momrisk-jax[dask]')")
+    build.set_defaults(run=_run_certificates_build)
+    listing = acts.add_parser("list", help="the packs found, in lookup order")
+    listing.add_argument("--verify", action="store_true", help="verify every certificate of every pack exactly")
+    listing.set_defaults(run=_run_certificates_list)
     return parser
 
 

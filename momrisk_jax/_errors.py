@@ -34,6 +34,10 @@ def show(value) -> str:
     return repr(plain(value))
 
 
+class CertificateCacheWarning(UserWarning):
+    """A cache entry or pack row was unusable (it is re-solved) or the cache could not be written."""
+
+
 class MomriskWarning(UserWarning):
     """A build chose something less than what was asked (a fallback, a coarsened grid, a wider tile).
 

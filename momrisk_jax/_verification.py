@@ -217,3 +217,100 @@ def lift(
         c[0] += step
         total += step
     raise MomriskError(f"coeffs: could not lift the polynomial to feasibility (deficit {short:.3e} remains)")
+
+
+# --- the same check, many polynomials at once ------------------------------------------
+
+
+def _clenshaw(c: np.ndarray, t: np.ndarray) -> np.ndarray:
+    """`chebval` row by row, `c` `(N, n)`, `t` `(N, m)`: the same operations in the same order, so the same bits."""
+    if c.shape[1] == 1:
+        return np.broadcast_to(c[:, :1], t.shape).copy()
+    if c.shape[1] == 2:
+        return c[:, :1] + c[:, 1:2] * t
+    x2 = 2 * t
+    c0, c1 = c[:, -2:-1], c[:, -1:]
+    for i in range(3, c.shape[1] + 1):
+        tmp = c0
+        c0 = c[:, -i : c.shape[1] - i + 1] - c1
+        c1 = tmp + c1 * x2
+    return c0 + c1 * t
+
+
+def _critical_points_many(c: np.ndarray) -> np.ndarray:
+    """`critical_points` of each row of `c` `(N, n)`, whose last coefficient is nonzero; padded with -1 (harmless)."""
+    n = c.shape[1]
+    if n <= 1:
+        return np.full((len(c), 0), -1.0)
+    dc = C.chebder(c, axis=1)
+    if n == 2:  # p' constant, nonzero: no critical point
+        return np.full((len(c), 0), -1.0)
+    if n == 3:  # chebroots of a line: -c0 / c1
+        roots = (-dc[:, 0] / dc[:, 1])[:, None]
+    else:
+        m = n - 2
+        # `chebcompanion`, rotated as `chebroots` takes it, for every row at once.
+        mat = np.zeros((len(c), m, m))
+        scl = np.array([1.0] + [np.sqrt(0.5)] * (m - 1))
+        idx = np.arange(m - 1)
+        mat[:, idx, idx + 1] = np.r_[np.sqrt(0.5), np.full(m - 2, 0.5)] if m > 1 else []
+        mat[:, idx + 1, idx] = mat[:, idx, idx + 1]
+        mat[:, :, -1] -= (dc[:, :-1] / dc[:, -1:]) * (scl / scl[-1]) * 0.5
+        roots = np.sort(np.linalg.eigvals(mat[:, ::-1, ::-1]), axis=1)
+    roots = np.real(roots)
+    roots = np.where(np.isfinite(roots) & (np.abs(roots) <= 2.0), roots, -1.0)
+    ddc = C.chebder(dc, axis=1)
+    polished = roots.copy()
+    for _ in range(2):
+        slope = _clenshaw(ddc, polished)
+        with np.errstate(divide="ignore", invalid="ignore"):
+            step = _clenshaw(dc, polished) / slope
+        polished = np.where(np.isfinite(step) & (slope != 0.0), polished - step, polished)
+        polished = np.clip(polished, -1.0, 1.0)
+    return np.concatenate([roots, polished], axis=1)
+
+
+def deficits(coeffs: np.ndarray, pieces: np.ndarray) -> np.ndarray:
+    r"""`deficit` of many polynomials at once: how far each falls short of $\ge 0$ on $[-1, 1]$ and $\ge 1$ on its pieces.
+
+    **Arguments:**
+
+    - `coeffs`: Chebyshev coefficients, `(N, d + 1)`.
+    - `pieces`: each row's intervals where it must be $\ge 1$, `(N, k, 2)`; a piece
+      with $a > b$ is no piece ($a = b$ is one point).
+
+    **Returns:** `(N,)`, each $\max(-\min_{[-1, 1]} p,\ \max_I (1 - \min_I p))$, as
+    `exact_minimum` bounds them: the ends and every root of $p'$, less the rounding
+    margin $4 (d + 1)^2 \epsilon \sum |c_k|$. Rows are grouped by their actual degree
+    (trailing zeros dropped, as `chebroots` does).
+    """
+    c = np.asarray(coeffs, dtype=np.float64)
+    pieces = np.asarray(pieces, dtype=np.float64)
+    nonzero = c != 0.0
+    length = np.where(nonzero.any(axis=1), c.shape[1] - np.argmax(nonzero[:, ::-1], axis=1), 1)
+    out = np.empty(len(c))
+    for n in np.unique(length):
+        rows = np.flatnonzero(length == n)
+        cr = c[rows, :n]
+        crit = _critical_points_many(cr)
+        margin = 0.0 if n == 1 else 4.0 * n**2 * EPS * np.sum(np.abs(c[rows]), axis=1)
+
+        def minimum(a, b):
+            t = np.concatenate([a[:, None], b[:, None], np.clip(crit, a[:, None], b[:, None])], axis=1)
+            return np.min(_clenshaw(cr, t), axis=1) - margin
+
+        short = -minimum(np.full(len(rows), -1.0), np.full(len(rows), 1.0))
+        for k in range(pieces.shape[1]):
+            a, b = pieces[rows, k, 0], pieces[rows, k, 1]
+            real = b >= a
+            if real.any():
+                short = np.where(real, np.maximum(short, 1.0 - minimum(a, np.where(real, b, a))), short)
+        out[rows] = short
+    return out
+
+
+def integrals(coeffs: np.ndarray) -> np.ndarray:
+    r"""`integral` of each row of `coeffs` `(N, d + 1)`."""
+    c = np.asarray(coeffs, dtype=np.float64)
+    ci = C.chebint(c, lbnd=-1.0, axis=1)
+    return _clenshaw(ci, np.ones((len(c), 1)))[:, 0]
