@@ -6,7 +6,7 @@ Chebyshev moments ``m_k = E[T_k(z)]`` computed exactly in JAX.
 
 Build a model with ``risk_model(problem, degree)``; how it covers the state
 (``Global``, ``Tiles``, ``PerState``, ``AutoCover``) and which certificates it uses
-(``Paper``, ``Fitted``) are small objects. The stages underneath are in
+(``Canonical``, ``Fitted``, ``Paper``) are small objects. The stages underneath are in
 ``momrisk_jax.advanced``.
 
 Bounds are float64 only: enable ``jax.config.update("jax_enable_x64", True)``
@@ -18,6 +18,7 @@ from importlib.metadata import PackageNotFoundError as _PackageNotFoundError, ve
 from . import advanced as advanced
 from ._build import (
     AutoCover as AutoCover,
+    Canonical as Canonical,
     Fitted as Fitted,
     Global as Global,
     Paper as Paper,
@@ -38,7 +39,6 @@ from ._model import (
     RESULTS as RESULTS,
     AbstractRiskModel as AbstractRiskModel,
     Bounds as Bounds,
-    stack_models as stack_models,
     union_bounds as union_bounds,
 )
 from ._montecarlo import monte_carlo as monte_carlo
@@ -64,7 +64,7 @@ _MOVED = {
             "RiskModel", "certify", "model_references", "plan", "Expectation", "MomentPlan", "plan_moments",
             "z_moments", "PolynomialFunction", "parse_problem", "ProblemScaling", "Scaling", "scale",
             "LocalSupport", "local_support", "support_weights", "MAX_TILES", "TiledModel", "tile_width",
-            "MAX_DEGREE", "exact_minimum", "verify_and_lift",
+            "MAX_DEGREE", "exact_minimum", "verify_and_lift", "stack_models",
         )
     },
 }

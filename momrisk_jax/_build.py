@@ -7,9 +7,11 @@ diffrax's controllers:
   workspace, `RiskModel`), `Tiles` (overlapping tiles each with its own scaling,
   `TiledModel`), `PerState` ($z$ scaled over each state's own range, `LocalModel`), or
   `AutoCover`, which picks one by a written rule (`AutoCover.select`);
-- **which certificates** (`certificates=`): `Paper` (the paper's, $\min \int p$) or
-  `Fitted` (the paper's and ones fitted to laws of $z$, the least bound of all; every
-  one is verified, so every choice is valid).
+- **which certificates** (`certificates=`): `Paper` (the paper's, $\min \int p$),
+  `Canonical` (the paper's and ones fitted to a fixed family of laws of $z$, shipped:
+  the default with `PerState`) or `Fitted` (the paper's and ones fitted to this
+  problem's laws of $z$; the default otherwise). The bound is the least of a model's
+  certificates; every one is verified, so every choice is valid.
 
 Every model returned is an `AbstractRiskModel`: `bounds`, `upper`, `lower`,
 `batch_bounds`, one `Bounds` (which unpacks to `(lower, upper)`), under `jit`, `vmap`
@@ -51,6 +53,19 @@ class Paper(AbstractCertificates):
 
     The cheapest to build and to evaluate, and the paper's bounds: loose where the law
     of $z$ is concentrated (far from the obstacle, at low risk).
+    """
+
+
+class Canonical(AbstractCertificates):
+    r"""The paper's certificate and ones fitted to a fixed family of laws of $z$: problem-independent, shipped.
+
+    With `PerState` (the default there): every grid interval with an end at $\pm 1$
+    holds one member per law of the canonical family ($z = 2x - 1$,
+    $x \sim \mathrm{Beta}(\alpha, \beta)$, $\alpha, \beta \in \{1, 2, 4, 8, 16, 32\}$;
+    see `momrisk_jax._pack`), the others the paper's; the bound is the least. Nothing
+    depends on the problem, so the package ships them (for `SHIPPED_DEGREES` =
+    12, 16, 20, 30, 40): a model at those degrees solves nothing and needs no cvxpy.
+    On the project's benchmarks within 1.1x of `Fitted` (the problem's own laws).
     """
 
 
@@ -168,9 +183,10 @@ class AutoCover(AbstractCover):
            constraint; one model per constraint and `union_bounds` is the other way).
         3. A state and one constraint: `PerState`. $z$ fills $[-1, 1]$ at every state, so
            the bound does not depend on the map's size, is exactly 0 where the state's
-           box misses the unsafe set, and with `Fitted` is within a few times the truth
-           down to risks of 1e-5 on the project's benchmarks (`Global` is 30x-1000x
-           there, more on larger maps). Its cost: the law of $z$ at each state online.
+           box misses the unsafe set, and with `Canonical` (its default) is within a
+           few times the truth down to risks of 1e-5 on the project's benchmarks
+           (`Global` is 30x-1000x there, more on larger maps), built from the shipped
+           certificates. Its cost: the law of $z$ at each state online.
 
         **Returns:** `(cover, reason)`.
         """
@@ -221,7 +237,8 @@ def risk_model(
     - `degree`: the certificates' degree $d$; default `like.degree`, else `problem.degree`.
     - `cover`: `Global()`, `Tiles()`, `PerState()` or `AutoCover()` (the default: see
       `AutoCover.select`).
-    - `certificates`: `Fitted()` (the default) or `Paper()`.
+    - `certificates`: `Canonical()`, `Fitted()` or `Paper()`; default the cover's own:
+      `Canonical()` with `PerState`, `Fitted()` with `Global` and `Tiles`.
     - `like`: a model from `risk_model` whose structure (degree, cover, certificates,
       orders and cells) this one takes, so that both run one compiled program; then
       `cover` and `certificates` must not be given.
@@ -253,10 +270,9 @@ def risk_model(
         degree = like.degree if degree is None else degree
         # The reason is static, so the second model keeps the first's: one compilation for both.
         reason = like.reason
-    certificates = Fitted() if certificates is None else certificates
-    if not isinstance(certificates, AbstractCertificates):
+    if certificates is not None and not isinstance(certificates, AbstractCertificates):
         raise MomriskError(
-            f"certificates must be Paper() or Fitted(), got {type(certificates).__name__}; "
+            f"certificates must be Canonical(), Fitted() or Paper(), got {type(certificates).__name__}; "
             "e.g. risk_model(problem, 40, certificates=mr.Paper())"
         )
     cover = AutoCover() if cover is None else cover
@@ -269,6 +285,13 @@ def risk_model(
         cover, reason = cover.select(problem, certificates)
     elif reason is None:
         reason = "given"
+    if certificates is None:
+        certificates = Canonical() if isinstance(cover, PerState) else Fitted()
+    if isinstance(certificates, Canonical) and not isinstance(cover, PerState):
+        raise MomriskError(
+            f"certificates=Canonical() goes with cover=PerState() (its grid of intervals is what makes them "
+            f"problem-independent), not {type(cover).__name__}(); use Fitted() or Paper() there"
+        )
     common = dict(sqrt_cov_bound=sqrt_cov_bound, gaussian_tail=gaussian_tail, cache=cache, solve=solve,
                   executor=executor)
     fitted = isinstance(certificates, Fitted)
@@ -285,7 +308,8 @@ def risk_model(
                            method="local" if fitted else "paper", **common)
         resolved = Tiles(width=tuple(float(w) for w in np.asarray(model.width)), local_support=cover.local_support)
     elif isinstance(cover, PerState):
-        model = LocalModel(problem, degree, grid=cover.grid, method="fitted" if fitted else "paper", **common)
+        method = "canonical" if isinstance(certificates, Canonical) else ("fitted" if fitted else "paper")
+        model = LocalModel(problem, degree, grid=cover.grid, method=method, **common)
         resolved = cover
     else:
         raise MomriskError(f"cover: {type(cover).__name__} is not a cover this version knows")

@@ -80,15 +80,14 @@ from ._model import (
     support_intervals,
 )
 from ._chebyshev import lobatto_points
+from ._pack import GRID, canonical_laws, canonical_members
 from ._moments import MomentPlan, _weighted_moments, check_x64, local_scaling, plan_moments
 from ._problem import Problem
 from ._reduce import least
 from ._scaling import BELIEF_FRACTIONS, WEIGHT_FLOOR, _noise_half_widths, prepare
 from ._support import BLEND, LocalSupport, _smootherstep
 
-METHODS = ("fitted", "paper")
-# Intervals of the default grid (G + 1 Chebyshev-Lobatto points of [-1, 1]).
-GRID = 64
+METHODS = ("canonical", "fitted", "paper")
 # Sample states for the fitted laws: spaced this fraction of the state's own box's
 # half-width along each axis, at most this many (coarsened by whole factors). In the far
 # tail K(s)'s end crosses a grid interval within a few such steps, so at 0.25 an interval
@@ -360,7 +359,7 @@ class LocalModel(AbstractRiskModel):
         degree: int | None = None,
         *,
         grid: int = GRID,
-        method: str = "fitted",
+        method: str = "canonical",
         cache: CertificateCache | None | bool = None,
         solve: bool | Solver = True,
         sqrt_cov_bound: ArrayLike | None = None,
@@ -377,7 +376,10 @@ class LocalModel(AbstractRiskModel):
         - `grid`: $G$, the intervals of the grid of $[-1, 1]$ the certificates are
           solved for; finer is tighter (by at most one grid step at each end of
           $K(s)$) and solves more certificates, once, then cached.
-        - `method`: `"fitted"` (default) or `"paper"`, see the module docs.
+        - `method`: `"canonical"` (default: the paper's and the canonical family's
+          certificates, `_pack`: problem-independent, shipped for `SHIPPED_DEGREES`),
+          `"fitted"` (the paper's and ones fitted to this problem's sample laws) or
+          `"paper"`, see the module docs.
         - `cache`, `solve`, `sqrt_cov_bound`, `gaussian_tail`: as for `RiskModel`.
         - `on_failure`: a grid interval's certificate that fails to solve raises
           `SolverError` (`"raise"`, the default, as everywhere), or (`"warn"`) its bounds
@@ -425,8 +427,9 @@ class LocalModel(AbstractRiskModel):
         groups, pairs = self._samples(sc, laws=method == "fitted", notes=notes)
         e0 = np.eye(d + 1)[0]
         # The paper's, then (fitted) per group of sample laws (a fraction of L's bound)
-        # one for their mixture, and after all those one for the group's faintest law.
-        members = 1 + 2 * len(groups) if method == "fitted" else 1
+        # one for their mixture, and after all those one for the group's faintest law;
+        # (canonical) one per law of the canonical family.
+        members = {"fitted": 1 + 2 * len(groups), "canonical": 1 + len(canonical_laws(d)), "paper": 1}[method]
         inside = np.tile(e0, (grid + 1, grid + 1, members, 1))
         outside = np.tile(e0, (grid + 1, grid + 1, members, 1))
         # [-1, 1] itself: K covers everything z can be, upper = lower = 1.
@@ -447,36 +450,50 @@ class LocalModel(AbstractRiskModel):
                     failed.append((ik, ref is not None, cert))
             return [None if isinstance(cert, SolverError) else cert for cert in got]
 
-        paper = {ik: cert for ik, cert in zip(solved, certificates([(ik, None) for ik in solved])) if cert is not None}
-        if solved and not paper:
-            raise failed[0][2]
-        for ik, cert in paper.items():
-            inside[ik][:] = cert.inside
-            outside[ik][:] = cert.outside
-        fits = []  # (slot, interval, reference): every group's, solved together
-        for member, (m, squeezed, (ui, uj, uw), (li, lj, lw)) in enumerate(groups if members > 1 else (), start=1):
-            # The paper's bounds at the samples weigh their laws (relative fit).
-            paper_at = lambda laws: np.einsum("skd,skd->sk", inside[ui, uj, 0], laws)
-            upper = np.asarray(_least_family(uw, np.minimum(paper_at(m[:, None, :]), paper_at(squeezed))))
-            weight = 1.0 / np.maximum(upper, WEIGHT_FLOOR)
-            mixture, faintest = {}, {}
-            # Each interval is fitted to the laws it is applied to: squeezed (upper), as they are (lower).
-            for rows, cols, ws, laws in ((ui, uj, uw, squeezed), (li, lj, lw, np.repeat(m[:, None], 4, axis=1))):
-                for c in range(rows.shape[1]):
-                    for s in np.flatnonzero(ws[:, c] > 0):
-                        ik = (int(rows[s, c]), int(cols[s, c]))
-                        if ik in paper:
-                            acc = mixture.setdefault(ik, [np.zeros(d + 1), 0.0])
-                            acc[0] += weight[s] * laws[s, c]
-                            acc[1] += weight[s]
-                            if weight[s] > faintest.get(ik, (0.0, None))[0]:
-                                faintest[ik] = (weight[s], laws[s, c])
-            fits += [(member, ik, total / wsum) for ik, (total, wsum) in mixture.items()]
-            fits += [(len(groups) + member, ik, law / law[0]) for ik, (_, law) in faintest.items()]
-        for (slot, ik, _), cert in zip(fits, certificates([(ik, ref) for _, ik, ref in fits])):
-            if cert is not None:
-                inside[ik][slot] = cert.inside
-                outside[ik][slot] = cert.outside
+        if method == "canonical":
+            # Problem-independent members (`canonical_members`): from a shipped pack at its
+            # degrees, else solved once for every problem; all in one batch.
+            fits = [(slot, ik, ref) for ik in solved for slot, ref in enumerate(canonical_members(*ik, d, grid))]
+            paper = {}
+            for (slot, ik, _), cert in zip(fits, certificates([(ik, ref) for _, ik, ref in fits])):
+                if cert is not None:
+                    inside[ik][slot] = cert.inside
+                    outside[ik][slot] = cert.outside
+                    if slot == 0:
+                        paper[ik] = cert
+            if solved and not paper:
+                raise failed[0][2]
+        else:
+            paper = {ik: cert for ik, cert in zip(solved, certificates([(ik, None) for ik in solved])) if cert is not None}
+            if solved and not paper:
+                raise failed[0][2]
+            for ik, cert in paper.items():
+                inside[ik][:] = cert.inside
+                outside[ik][:] = cert.outside
+            fits = []  # (slot, interval, reference): every group's, solved together
+            for member, (m, squeezed, (ui, uj, uw), (li, lj, lw)) in enumerate(groups if members > 1 else (), start=1):
+                # The paper's bounds at the samples weigh their laws (relative fit).
+                paper_at = lambda laws: np.einsum("skd,skd->sk", inside[ui, uj, 0], laws)
+                upper = np.asarray(_least_family(uw, np.minimum(paper_at(m[:, None, :]), paper_at(squeezed))))
+                weight = 1.0 / np.maximum(upper, WEIGHT_FLOOR)
+                mixture, faintest = {}, {}
+                # Each interval is fitted to the laws it is applied to: squeezed (upper), as they are (lower).
+                for rows, cols, ws, laws in ((ui, uj, uw, squeezed), (li, lj, lw, np.repeat(m[:, None], 4, axis=1))):
+                    for c in range(rows.shape[1]):
+                        for s in np.flatnonzero(ws[:, c] > 0):
+                            ik = (int(rows[s, c]), int(cols[s, c]))
+                            if ik in paper:
+                                acc = mixture.setdefault(ik, [np.zeros(d + 1), 0.0])
+                                acc[0] += weight[s] * laws[s, c]
+                                acc[1] += weight[s]
+                                if weight[s] > faintest.get(ik, (0.0, None))[0]:
+                                    faintest[ik] = (weight[s], laws[s, c])
+                fits += [(member, ik, total / wsum) for ik, (total, wsum) in mixture.items()]
+                fits += [(len(groups) + member, ik, law / law[0]) for ik, (_, law) in faintest.items()]
+            for (slot, ik, _), cert in zip(fits, certificates([(ik, ref) for _, ik, ref in fits])):
+                if cert is not None:
+                    inside[ik][slot] = cert.inside
+                    outside[ik][slot] = cert.outside
         _fill(inside, outside, set(paper), g)
         if failed:
             fits = sum(fit for _, fit, _ in failed)
@@ -487,11 +504,11 @@ class LocalModel(AbstractRiskModel):
                 "nearest solved intervals instead (still valid, less tight). A lower degree or a coarser grid "
                 "avoids the narrowest intervals"
             ))
-        margin = lambda c: _rounding_margin(float(np.abs(c).sum()), d)
+        margin = lambda c: _rounding_margin(np.abs(c).sum(axis=-1), d)
         self.notes = tuple(notes)
         self.inside, self.outside = f64(inside), f64(outside)
-        self.margin_inside = f64(np.apply_along_axis(margin, -1, inside))
-        self.margin_outside = f64(np.apply_along_axis(margin, -1, outside))
+        self.margin_inside = f64(margin(inside))
+        self.margin_outside = f64(margin(outside))
 
     @property
     def support(self) -> LocalSupport:

@@ -8,6 +8,7 @@ name is documented where it is defined; nothing here is needed to get bounds.
 """
 
 from ._atlas import Atlas as Atlas, default_references as default_references, get_atlas as get_atlas
+from ._bulk import build_pack as build_pack, get_certificates as get_certificates
 from ._cache import CertificateCacheWarning as CertificateCacheWarning, get_certificate as get_certificate
 from ._certificate import (
     Certificate as Certificate,
@@ -25,6 +26,15 @@ from ._model import (
     certify as certify,
     model_references as model_references,
     plan as plan,
+    stack_models as stack_models,
+)
+from ._pack import (
+    BETA_SHAPES as BETA_SHAPES,
+    SHIPPED_DEGREES as SHIPPED_DEGREES,
+    CertificatePack as CertificatePack,
+    canonical_laws as canonical_laws,
+    pack_directories as pack_directories,
+    write_pack as write_pack,
 )
 from ._moments import (
     Expectation as Expectation,

@@ -839,7 +839,8 @@ def build_model(case: Case, cache=None):
     problem = Problem(variables=variables, constraints=constraints, scaling="auto", state=state)
     # The certificates and the cover (`--certificates`, `--model`): the spawned workers
     # read them from the environment. By default the library's own default, as a user gets it.
-    family = {"paper": mr.Paper(), "fitted": mr.Fitted()}[os.environ.get("MOMRISK_CAMPAIGN_METHOD", "fitted")]
+    family = {"default": None, "canonical": mr.Canonical(), "paper": mr.Paper(), "fitted": mr.Fitted()}[
+        os.environ.get("MOMRISK_CAMPAIGN_METHOD", "default")]
     cover = {"default": None, "risk": mr.Global(), "local": mr.PerState()}[campaign_model()]
     kwargs = dict(cache=cache, sqrt_cov_bound=case.sqrt_cov_bound, gaussian_tail=case.gaussian_tail)
     return mr.risk_model(problem, case.degree, cover=cover, certificates=family, **kwargs)
@@ -1002,8 +1003,10 @@ def main(argv=None) -> int:
     parser.add_argument("--cache-dir", help="certificate cache to use (default: a fresh temporary one)")
     parser.add_argument("--jobs", type=int, default=2, help="worker processes (default 2)")
     parser.add_argument("-v", "--verbose", action="store_true", help="print every case")
-    parser.add_argument("--certificates", "--method", dest="certificates", choices=("fitted", "paper", "atlas"),
-                        default="fitted", help="certificates (default fitted, the library's default; atlas: its old name)")
+    parser.add_argument("--certificates", "--method", dest="certificates",
+                        choices=("default", "canonical", "fitted", "paper", "atlas"), default="default",
+                        help="certificates (default: the library's default for the cover, canonical with the per-state "
+                        "cover and fitted otherwise; atlas: fitted's old name)")
     parser.add_argument("--model", choices=("default", "risk", "local"), default="default",
                         help="the cover: risk_model's default choice (default), Global, or PerState (cases with "
                         "a state and one constraint only)")

@@ -54,9 +54,9 @@ def test_every_cover_brackets_the_closed_form(cover, certificates):
         assert float(lo) - 1e-12 <= t <= float(up) + 1e-12, (s, float(lo), t, float(up))
 
 
-def test_the_default_is_per_state_fitted_and_says_why(default_model):
+def test_the_default_is_per_state_canonical_and_says_why(default_model):
     cover, certificates = default_model.strategy
-    assert isinstance(cover, mr.PerState) and isinstance(certificates, mr.Fitted)
+    assert isinstance(cover, mr.PerState) and isinstance(certificates, mr.Canonical)
     info = default_model.describe()
     assert info["model"] == "LocalModel" and "per-state" in info["reason"].replace("each state", "per-state")
     assert info["notes"] == []
@@ -142,6 +142,7 @@ def test_several_constraints_with_fitted_certificates_warn_and_say_so():
         ({"cover": "global"}, "cover must be"),
         ({"certificates": "paper"}, "certificates must be"),
         ({"cover": mr.Global(), "like": "x"}, "like= fixes cover"),
+        ({"cover": mr.Global(), "certificates": mr.Canonical()}, r"Canonical\(\) goes with cover=PerState\(\)"),
     ],
 )
 def test_bad_strategies_name_the_argument(kwargs, match):

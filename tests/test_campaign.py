@@ -161,11 +161,12 @@ def assert_brackets(case, label: str, results) -> None:
 
 
 # The library's default configuration (`risk_model` with no options: per-state scaling and
-# fitted certificates for a state and one constraint), as a user gets it, on the first
-# seeded cases at low degrees; and the paper's global model, cheap to build, on fifty.
+# the shipped canonical certificates for a state and one constraint, else one scaling with
+# fitted ones), as a user gets it, on the first seeded cases at two shipped degrees; and
+# the paper's global model, cheap to build, on fifty.
 # Cases 1, 3 and 10 build for a minute or more on 2 cores (10: four minutes, its fits at
 # d = 20 for a belief): the slow tier's.
-DEFAULT_DEGREES = (10, 20)
+DEFAULT_DEGREES = (12, 20)
 _SLOW_DEFAULT = (1, 3, 10)
 
 

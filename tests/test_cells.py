@@ -163,7 +163,7 @@ def test_models_on_the_same_cells_share_one_compilation(problem, pair):
     assert jax.tree_util.tree_structure(second) == jax.tree_util.tree_structure(celled)
     f = jax.jit(eqx.debug.assert_max_traces(lambda m, s: m.upper(s), max_traces=1))
     f(celled, jnp.asarray(PATH[3])), f(second, jnp.asarray(PATH[3]))
-    stacked = mr.stack_models([celled, second])
+    stacked = mr.advanced.stack_models([celled, second])
     uppers = jax.vmap(lambda m: m.upper(jnp.asarray(PATH[3])))(stacked)
     np.testing.assert_allclose(uppers, [celled.upper(jnp.asarray(PATH[3])), second.upper(jnp.asarray(PATH[3]))],
                                atol=1e-14, rtol=0)

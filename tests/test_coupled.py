@@ -145,7 +145,7 @@ def test_orders_fix_the_structure_and_models_stack(problem, models):
     lower = dataclasses.replace(problem.constraints[0], lower=0.86)
     other = mr.advanced.RiskModel(dataclasses.replace(problem, constraints=(lower,)), D, orders=model.orders, cells=model.cells, local_support=False, method="paper")
     assert other.orders == model.orders and other.cells == model.cells
-    both = mr.stack_models([model, other])
+    both = mr.advanced.stack_models([model, other])
     s = jnp.asarray(STATES[1])
     uppers = jax.vmap(lambda m: m.upper(s))(both)
     np.testing.assert_allclose(uppers, [model.upper(s), other.upper(s)], rtol=0, atol=1e-14)

@@ -30,13 +30,19 @@ def uniform():
 
 @pytest.fixture(scope="module")
 def local(uniform):
-    return mr.advanced.LocalModel(within(uniform, 1.0), D, grid=GRID)
+    return mr.advanced.LocalModel(within(uniform, 1.0), D, grid=GRID, method="fitted")
 
 
 @pytest.fixture(scope="module")
 def belief():
     problem, kwargs = disk_problem("belief")
-    return mr.advanced.LocalModel(within(problem, 1.0), D, grid=GRID, **kwargs)
+    return mr.advanced.LocalModel(within(problem, 1.0), D, grid=GRID, method="fitted", **kwargs)
+
+
+@pytest.fixture(scope="module")
+def default(uniform):
+    # The default: canonical certificates on the 64-interval grid, from the shipped pack.
+    return mr.risk_model(within(uniform, 1.0), D)
 
 
 @pytest.fixture(scope="module")
@@ -46,14 +52,14 @@ def fns():
 
 
 
-@pytest.mark.parametrize("kind,scale", [("uniform", None), ("belief", 1.0), ("belief", 0.4)])
-def test_bounds_bracket_the_quadrature_truth(kind, scale, local, belief, fns):
+@pytest.mark.parametrize("kind,scale", [("uniform", None), ("belief", 1.0), ("belief", 0.4), ("default", None)])
+def test_bounds_bracket_the_quadrature_truth(kind, scale, local, belief, default, fns):
     # A belief with L below its bound: the model scales over that state's own, smaller box.
     rng = np.random.default_rng(3)
     states = np.concatenate([STATES, rng.uniform(-0.5, 0.5, size=(5, 2))])
     for s in states:
-        if kind == "uniform":
-            t, b = truth("uniform", s), fns[0](local, jnp.asarray(s))
+        if kind in ("uniform", "default"):
+            t, b = truth("uniform", s), fns[0](local if kind == "uniform" else default, jnp.asarray(s))
         else:
             t = belief_truth(s, scale * SIGMA)
             b = fns[1](belief, jnp.asarray(s), jnp.asarray(scale * L0))
@@ -101,7 +107,7 @@ def test_a_sampling_budget_coarsens_the_samples_and_the_bounds_stay_valid(unifor
     monkeypatch.setattr(local_module, "_MAX_NODES", budget)
     p = within(uniform, 1.0)
     with pytest.warns(mr.MomriskWarning, match="sample states every"):
-        model = mr.advanced.LocalModel(p, D, grid=GRID)
+        model = mr.advanced.LocalModel(p, D, grid=GRID, method="fitted")
     assert any("sample states every" in n for n in model.notes)
     groups, _ = model._samples(mr.advanced.scale(p))
     sampled = sum(len(group[0]) for group in groups)
@@ -132,7 +138,7 @@ def test_a_failed_certificate_solve_raises_or_falls_back_to_valid_neighbours(uni
 
     monkeypatch.setattr(bulk, "get_certificate", flaky)
     # No cache, no pool: every certificate is solved here, through the patched function.
-    build = dict(grid=GRID, cache=False, executor=False)
+    build = dict(grid=GRID, cache=False, executor=False, method="fitted")
     with pytest.raises(mr.SolverError, match="simulated"):
         mr.advanced.LocalModel(within(uniform, 1.0), D, **build)
     with pytest.warns(mr.MomriskWarning, match="failed to solve at degree 12.*still valid"):
@@ -268,7 +274,7 @@ def test_bad_arguments_are_named(uniform):
     p = within(uniform, 1.0)
     with pytest.raises(mr.MomriskError, match=r"no \[state\] table"):
         mr.advanced.LocalModel(dataclasses.replace(uniform, state=None), D)
-    with pytest.raises(mr.MomriskError, match="method must be one of 'fitted', 'paper'"):
+    with pytest.raises(mr.MomriskError, match="method must be one of 'canonical', 'fitted', 'paper'"):
         mr.advanced.LocalModel(p, D, method="atlas")
     with pytest.raises(mr.MomriskError, match="grid must be an integer >= 2"):
         mr.advanced.LocalModel(p, D, grid=1)

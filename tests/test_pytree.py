@@ -66,7 +66,7 @@ def test_models_of_one_structure_share_one_compilation(problems, models):
 
 
 def test_vmap_over_stacked_models_gives_each_models_bounds(models):
-    stacked = mr.stack_models(models)
+    stacked = mr.advanced.stack_models(models)
     assert stacked.tail_mass.shape == (len(models),)
     out = jax.jit(jax.vmap(lambda m, s: m.bounds(s), in_axes=(0, None)))(stacked, STATES[1])
     assert out.lower.shape == (len(models),)
@@ -81,9 +81,9 @@ def test_vmap_over_stacked_models_gives_each_models_bounds(models):
 def test_models_of_another_structure_say_how_to_stack(problems, models):
     other = mr.advanced.RiskModel(problems[1], D, orders=(5, 5), method="paper")
     with pytest.raises(mr.MomriskError, match="orders=models\\[0\\].orders"):
-        mr.stack_models([models[0], other])
+        mr.advanced.stack_models([models[0], other])
     with pytest.raises(mr.MomriskError, match="at least one"):
-        mr.stack_models([])
+        mr.advanced.stack_models([])
 
 
 def test_a_bound_method_jits_too(models):
