@@ -33,7 +33,8 @@ import equinox as eqx
 import numpy as np
 from jaxtyping import ArrayLike
 
-from ._cache import CertificateCache, Solver
+from ._cache import CertificateCache, Solver, _resolve_cache
+from ._pack import GRID, SHIPPED_DEGREES, canonical_laws, shipped
 from ._errors import MomriskError, MomriskWarning
 from ._local import LocalModel
 from ._model import AbstractRiskModel, RiskModel
@@ -183,10 +184,14 @@ class AutoCover(AbstractCover):
            constraint; one model per constraint and `union_bounds` is the other way).
         3. A state and one constraint: `PerState`. $z$ fills $[-1, 1]$ at every state, so
            the bound does not depend on the map's size, is exactly 0 where the state's
-           box misses the unsafe set, and with `Canonical` (its default) is within a
-           few times the truth down to risks of 1e-5 on the project's benchmarks
-           (`Global` is 30x-1000x there, more on larger maps), built from the shipped
-           certificates. Its cost: the law of $z$ at each state online.
+           box misses the unsafe set, and is within a few times the truth down to
+           risks of 1e-5 on the project's benchmarks (`Global` is 30x-1000x there,
+           more on larger maps). Its cost: the law of $z$ at each state online.
+
+        Then the certificates, unless given: with `PerState`, `Canonical` where a pack
+        ships them for the degree (`SHIPPED_DEGREES` on the default grid: no solve),
+        else `Fitted` (about 3 solves per grid interval against the canonical family's
+        37); with `Global` and `Tiles`, `Fitted`. The model's `reason` says which and why.
 
         **Returns:** `(cover, reason)`.
         """
@@ -286,7 +291,8 @@ def risk_model(
     elif reason is None:
         reason = "given"
     if certificates is None:
-        certificates = Canonical() if isinstance(cover, PerState) else Fitted()
+        certificates, why = _default_certificates(problem, degree, cover, cache)
+        reason = f"{reason}; {why}"
     if isinstance(certificates, Canonical) and not isinstance(cover, PerState):
         raise MomriskError(
             f"certificates=Canonical() goes with cover=PerState() (its grid of intervals is what makes them "
@@ -314,6 +320,22 @@ def risk_model(
     else:
         raise MomriskError(f"cover: {type(cover).__name__} is not a cover this version knows")
     return _with_strategy(model, (resolved, certificates), reason)
+
+
+def _default_certificates(problem, degree, cover, cache) -> tuple[AbstractCertificates, str]:
+    """The cover's default certificates, and why: `Canonical` with `PerState` where a pack ships them, else `Fitted`."""
+    if not isinstance(cover, PerState):
+        return Fitted(), "fitted certificates (the problem's own laws of z)"
+    d = problem.degree if degree is None else degree
+    store = _resolve_cache(cache)
+    where = () if store is None else store.read_only
+    if cover.grid == GRID and isinstance(d, (int, np.integer)) and shipped(where, int(d)):
+        return Canonical(), f"canonical certificates, shipped for d = {d} (no solve)"
+    return Fitted(), (
+        f"fitted certificates: no pack ships the canonical ones for d = {d} on a {cover.grid}-interval grid "
+        f"(they would take {len(canonical_laws(1)) + 1} solves per interval; the problem's own laws take about 3). "
+        f"Shipped: d in {SHIPPED_DEGREES} on the {GRID}-interval grid"
+    )
 
 
 def _with_strategy(model, strategy, reason):

@@ -167,15 +167,27 @@ def _run_bounds(args) -> str:
     if args.degree is None and problem.degree is None:
         raise MomriskError("degree: not given; set `degree` in the problem file or pass degree=/--degree")
     degree = check_degree(problem.degree if args.degree is None else args.degree)
-    scaling = scale(problem)
     certificates = _certificates(args)
-    built = plan(scaling, certify(scaling, degree, method="paper" if certificates == "paper" else "fitted"), degree)
-    # The state was checked above, so the bounds are for it: throw=True only guards that.
-    bounds = RiskModel(built).bounds(state, throw=True)
-    lower, upper = float(bounds.lower), float(bounds.upper)
     if certificates == "sharp":
-        lower, upper = _sharp(built, state, lower, upper)
-    info = built.describe()
+        # The yardstick: the global scaling's plan and an LP for its own moments.
+        scaling = scale(problem)
+        built = plan(scaling, certify(scaling, degree, method="fitted"), degree)
+        # The state was checked above, so the bounds are for it: throw=True only guards that.
+        bounds = RiskModel(built).bounds(state, throw=True)
+        lower, upper = _sharp(built, state, float(bounds.lower), float(bounds.upper))
+        info = built.describe()
+    else:
+        from ._build import Canonical, Fitted, Paper, risk_model
+
+        family = {"default": None, "canonical": Canonical(), "fitted": Fitted(), "paper": Paper()}[certificates]
+        model = risk_model(problem, degree, certificates=family)
+        bounds = model.bounds(state, throw=True)
+        lower, upper = float(bounds.lower), float(bounds.upper)
+        info = model.describe()
+        certificates = type(model.strategy[1]).__name__.lower()
+        info["scaling"] = problem.scaling
+        info["constraints"] = [{"index": j, "polynomial": str(c.polynomial), "interval": [c.lower, c.upper]}
+                               for j, c in enumerate(problem.constraints)]
     result = {"problem": args.file, **info, "certificates": certificates, "lower": lower, "upper": upper}
     if state is not None:
         result["state_value"] = state.tolist()
@@ -191,7 +203,7 @@ def _run_bounds(args) -> str:
 def _certificates(args) -> str:
     """`--certificates`, or the deprecated `--method` (with a warning on stderr)."""
     if args.method is None:
-        return args.certificates or "fitted"
+        return args.certificates or "default"
     if args.certificates is not None and args.certificates != {"atlas": "fitted"}.get(args.method, args.method):
         raise MomriskError("--method is the old name of --certificates; give one of them")
     print("warning: --method is now --certificates (atlas is now fitted)", file=sys.stderr)
@@ -423,9 +435,10 @@ def _parser() -> argparse.ArgumentParser:
     bounds.add_argument("--json", action="store_true", help="print one JSON object")
     bounds.add_argument(
         "--certificates",
-        choices=("fitted", "paper", "sharp"),
+        choices=("default", "canonical", "fitted", "paper", "sharp"),
         default=None,
-        help="fitted (default: the paper's certificate and ones fitted to the laws z takes, never looser), "
+        help="default (risk_model's: the shipped canonical certificates for a state and one constraint, else "
+        "fitted), canonical, fitted (the paper's certificate and ones fitted to the laws z takes, never looser), "
         "the paper's alone, or sharp (an LP for this problem's own moments, the yardstick)",
     )
     # The flag of the release before ("atlas" was "fitted"'s name), kept for one release.

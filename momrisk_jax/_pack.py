@@ -333,6 +333,11 @@ def _packs_in(directory: Path, degree: int, formulation: str) -> list[Certificat
     return out
 
 
+def shipped(directories: Sequence[Path], degree: int, formulation: str = "lp") -> bool:
+    """Whether any pack in `directories` holds certificates of this degree (and formulation)."""
+    return any(_packs_in(Path(d), int(degree), formulation) for d in directories)
+
+
 def find_in_packs(
     directories: Sequence[Path], lower: float, upper: float, degree: int, formulation: str = "lp", reference=None
 ) -> Certificate | None:

@@ -65,6 +65,16 @@ def test_the_default_is_per_state_canonical_and_says_why(default_model):
         assert float(lo) - 1e-12 <= truth(float(s[0])) <= float(up) + 1e-12
 
 
+def test_the_default_certificates_are_canonical_only_where_shipped(tmp_path):
+    # d = 8 is not shipped, nor is anything with no read-only directories: the default
+    # certificates are then fitted to the problem's own laws, and the reason says so.
+    for degree, cache in ((8, None), (D, mr.CertificateCache(tmp_path, read_only=()))):
+        model = mr.risk_model(line_problem(), degree, cache=cache)
+        assert isinstance(model.strategy[1], mr.Fitted)
+        assert "no pack ships the canonical ones" in model.describe()["reason"]
+    assert "shipped for d = 12" in mr.risk_model(line_problem(), D).describe()["reason"]
+
+
 def test_the_default_is_tighter_than_the_paper_global_model(default_model):
     paper = mr.risk_model(line_problem(), D, cover=mr.Global(), certificates=mr.Paper())
     states = jnp.asarray(STATES)

@@ -186,11 +186,12 @@ def test_bounds_json_and_table(capsys, write):
     rc, out, err = cli(capsys, "bounds", path, "--json")
     assert (rc, err) == (0, [])
     result = json.loads(out)
-    assert {"lower", "upper", "degree", "constraints", "scaling"} <= set(result)
+    assert {"lower", "upper", "degree", "constraints", "scaling", "model", "cover", "reason"} <= set(result)
     assert result["degree"] == 6
     assert 0.0 <= result["lower"] <= 0.125 <= result["upper"] <= 1.0
     rc, out, _ = cli(capsys, "bounds", path, "--degree", "8")
     assert rc == 0 and re.search(r"^degree +8$", out, re.M) and "lower" in out and "upper" in out
+    # No state: one law of z, the global cover, and its default certificates, the fitted ones.
     assert re.search(r"^certificates +fitted$", out, re.M)
 
 

@@ -29,7 +29,8 @@ def main(argv=None) -> None:
     )
     parser.add_argument("--mc-samples", type=int, help="Monte Carlo runs per trajectory (default 100000)")
     parser.add_argument("--degree", type=int, help="certificate degree (default 12; 20 with --quick, 30 with --full)")
-    parser.add_argument("--method", choices=("fitted", "paper"), help="momrisk's certificates (default fitted)")
+    parser.add_argument("--method", choices=("default", "canonical", "fitted", "paper"),
+                        help="momrisk's certificates (default: the library's, shipped canonical ones at degrees 12-40)")
     parser.add_argument("--delta", type=float, help="total risk budget Delta (default 0.05; per step 0.4 Delta)")
     parser.add_argument("--model", choices=("local", "tiled"), help="momrisk's models: LocalModel (default) or TiledModel")
     parser.add_argument("--grid", type=int, help="the LocalModels' grid of intervals of [-1, 1] (default 64; 32 with --quick)")

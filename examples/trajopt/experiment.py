@@ -33,7 +33,8 @@ class Config:
     - `sampled_draws`: draws of the sampled baseline.
     - `maxiter`: SLSQP's iteration limit.
     - `seed`: the Monte Carlo seed.
-    - `method`: the momrisk `TiledModel`s' certificates, `"fitted"` (default) or `"paper"`.
+    - `method`: momrisk's certificates, `"default"` (the library's: the shipped canonical
+        ones for the per-state cover at a shipped degree), `"canonical"`, `"fitted"` or `"paper"`.
     - `local_support`: the momrisk `TiledModel`s' local support (default on).
     - `model`: momrisk's models, `"local"` (`LocalModel`, default) or `"tiled"` (`TiledModel`).
     - `grid`: the `LocalModel`s' grid of intervals (`None`: the library's default, 64).
@@ -55,7 +56,7 @@ class Config:
     sampled_draws: int = 1000
     maxiter: int = 200
     seed: int = 0
-    method: str = "fitted"
+    method: str = "default"
     local_support: bool = True
     model: str = "local"
     grid: int | None = None
@@ -73,19 +74,17 @@ class Config:
 
     @classmethod
     def quick(cls) -> "Config":
-        # Grids of 32 intervals: the same plan as 64 (cost 12.348 against 12.347, MC risk
-        # 9.0e-3 against 9.2e-3, 2026-12-22) from 2,021 certificates instead of 5,305, so a
-        # first run into an empty cache takes 6 minutes of models instead of 15.
-        return cls(steps=20, degree=20, grid=32)
+        # 20 steps at degree 20 (shipped: no solve).
+        return cls(steps=20, degree=20)
 
     @classmethod
     def tiny(cls) -> "Config":
         # The smallest instance that still plans around something: the test suite's
         # default tier (tests/test_trajopt.py). Two static obstacles (the moving
-        # dumbbell's offset couples into every step's certificates), 12 steps, degree
-        # 12, grids of 8 intervals, fewer Monte Carlo runs and sampled draws.
+        # dumbbell's offset couples the time into every step's moments), 12 steps,
+        # degree 12 (shipped: no solve), fewer Monte Carlo runs and sampled draws.
         return cls(
-            steps=12, degree=12, grid=8, mc_samples=20_000, sampled_draws=300, maxiter=100, obstacles=("example1", "star")
+            steps=12, degree=12, mc_samples=20_000, sampled_draws=300, maxiter=100, obstacles=("example1", "star")
         )
 
 

@@ -170,7 +170,7 @@ def momrisk_models(
     *,
     local_support: bool = True,
     width=None,
-    method: str = "fitted",
+    method: str = "default",
     model: str = "tiled",
     grid: int | None = None,
 ) -> tuple[mr.AbstractRiskModel, ...]:
@@ -191,7 +191,8 @@ def momrisk_models(
       larger noise of later steps. `width` and `local_support=False` are a tiled
       cover's: given with it they raise, rather than be ignored.
 
-    `method`: `"fitted"` (`mr.Fitted()`) or `"paper"` (`mr.Paper()`).
+    `method`: `"default"` (the cover's own: the shipped `mr.Canonical()` with a per-state
+    cover at a shipped degree, else `mr.Fitted()`), `"canonical"`, `"fitted"` or `"paper"`.
     """
     if grid is not None and model != "local":
         raise ValueError("momrisk_models: grid is a per-state cover's; pass it with model='local'")
@@ -207,7 +208,7 @@ def momrisk_models(
         refs = scenario.references()[a:b, j]
         low, high = scenario.extent[0] - refs.max(axis=0), scenario.extent[1] - refs.min(axis=0)
         problem = o.problem(noise, low, high)
-        certificates = {"fitted": mr.Fitted(), "paper": mr.Paper()}[method]
+        certificates = {"default": None, "canonical": mr.Canonical(), "fitted": mr.Fitted(), "paper": mr.Paper()}[method]
         if model == "local":
             cover = mr.PerState() if grid is None else mr.PerState(grid=grid)
         else:
@@ -223,7 +224,7 @@ def momrisk_method(
     *,
     local_support: bool = True,
     width=None,
-    method: str = "fitted",
+    method: str = "default",
     model: str = "tiled",
     grid: int | None = None,
 ) -> RiskMethod:
