@@ -65,6 +65,9 @@ MODES: dict[str, dict[str, list[str]]] = {
         "quick": ["--degrees", "48", "--batches", "1,100"],
         "smoke": ["--degrees", "6", "--batches", "1", "--mc-samples", "10000", "--check-samples", "10000", "--old-max-degree", "0"],
     },
+    "bench_default": {
+        "quick": ["--degree", "20", "--quick", "--cases", "disk-uniform,disk-belief-corr,example1", "--no-pack-cases", ""],
+    },
     "bench_multivariate": {
         "quick": ["--example1", "4,6,8", "--example2", "6"],
         "smoke": ["--example1", "4", "--example2", ""],

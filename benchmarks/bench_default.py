@@ -1,6 +1,6 @@
 """What a user gets by default: `risk_model(problem, d)` with no options, against independent truths.
 
-Run: python benchmarks/bench_default.py [--degree 40] [--cases disk-uniform,...] [--quick] [--no-build | --builds-only]
+Run: python benchmarks/bench_default.py [--degree 40] [--cases disk-uniform,...] [--quick] [--no-build | --builds-only] [--no-pack-cases K1,K2]
 
 Cases of every class the default must serve (issue 29, item 2), none of them a test's:
 
@@ -19,7 +19,8 @@ diagonal L, a quadrature over xi_1 of the normal CDF of the chord in xi_2 for a
 correlated one), seeded Monte Carlo with its standard error for the others. Beside
 the default: `cover=Global(), certificates=Paper()` (the paper's model) and the sharp
 degree-d bound with z scaled over the state's own box (an LP per state: what no
-certificate on that enclosure beats). Build: cold (an empty cache) and warm, seconds
+certificate on that enclosure beats). Build: cold (an empty cache, the shipped pack),
+warm (again), and with no pack (the default then fits the problem's own laws), seconds
 and peak memory, each in a fresh process.
 """
 
@@ -279,23 +280,34 @@ def study(case: Case, degree: int, maps: dict[str, float], scan: int) -> list[di
     return rows
 
 
-def build_times(name: str, degree: int) -> dict:
-    """Cold (empty cache) then warm builds of the default model, each in a fresh process."""
+def build_times(name: str, degree: int, no_pack: bool = True) -> dict:
+    """Builds of the default model, each in a fresh process: from an empty cache with the
+    shipped pack ("cold"), again ("warm"), and (`no_pack`) from an empty cache with no
+    pack, where the default falls back to fitting the problem's own laws ("no pack")."""
     out = {}
     with tempfile.TemporaryDirectory(prefix="momrisk-bench-") as cache:
         for when in ("cold", "warm"):
-            cmd = [sys.executable, __file__, "--build-one", name, "--degree", str(degree), "--cache", cache]
-            res = subprocess.run(cmd, capture_output=True, text=True, check=True)
-            out[when] = json.loads(res.stdout.strip().splitlines()[-1])
+            out[when] = _build_in_process(name, degree, cache, pack=True)
+    if no_pack:
+        with tempfile.TemporaryDirectory(prefix="momrisk-bench-") as cache:
+            out["no pack"] = _build_in_process(name, degree, cache, pack=False)
     return out
 
 
-def build_one(name: str, degree: int, cache: str) -> None:
+def _build_in_process(name: str, degree: int, cache: str, pack: bool) -> dict:
+    cmd = [sys.executable, __file__, "--build-one", name, "--degree", str(degree), "--cache", cache]
+    res = subprocess.run(cmd + ([] if pack else ["--no-pack"]), capture_output=True, text=True, check=True)
+    return json.loads(res.stdout.strip().splitlines()[-1])
+
+
+def build_one(name: str, degree: int, cache: str, pack: bool = True) -> None:
     case = cases(1000)[name]
+    store = mr.CertificateCache(cache) if pack else mr.CertificateCache(cache, read_only=())
     t = time.perf_counter()
-    mr.risk_model(case.problem, degree, cache=mr.CertificateCache(cache), **case.kwargs)
+    model = mr.risk_model(case.problem, degree, cache=store, **case.kwargs)
     seconds = time.perf_counter() - t
-    print(json.dumps({"seconds": seconds, "peak_gb": resource.getrusage(resource.RUSAGE_SELF).ru_maxrss / 1e6}))
+    print(json.dumps({"seconds": seconds, "peak_gb": resource.getrusage(resource.RUSAGE_SELF).ru_maxrss / 1e6,
+                      "certificates": type(model.strategy[1]).__name__, "stats": store.stats()}))
 
 
 def ratio(row: dict, key: str) -> str:
@@ -324,11 +336,14 @@ def main(argv=None) -> dict:
     parser.add_argument("--maps", default="small,10 m", help="which maps (default both: small,10 m)")
     parser.add_argument("--no-build", action="store_true", help="skip the cold/warm build timings")
     parser.add_argument("--builds-only", action="store_true", help="only the cold/warm build timings")
+    parser.add_argument("--no-pack-cases", default="disk-uniform,disk-belief-diag",
+                        help="the cases also built with no shipped pack (default: two disks; '' for none)")
     parser.add_argument("--build-one", help=argparse.SUPPRESS)
     parser.add_argument("--cache", help=argparse.SUPPRESS)
+    parser.add_argument("--no-pack", action="store_true", help=argparse.SUPPRESS)
     args = parser.parse_args(argv)
     if args.build_one:
-        build_one(args.build_one, args.degree, args.cache)
+        build_one(args.build_one, args.degree, args.cache, pack=not args.no_pack)
         return {}
     samples, scan = (200_000, 12) if args.quick else (4_000_000, 40)
     maps = {m: (1.0 if m == "small" else None) for m in (["small"] if args.quick else args.maps.split(","))}
@@ -347,14 +362,19 @@ def main(argv=None) -> dict:
             print(table(mine).split("\n", 2)[2], flush=True)
         print(f"{key}: {time.perf_counter() - t:.0f} s", flush=True)
         if not args.no_build:
-            builds[key] = build_times(key, args.degree)
+            builds[key] = build_times(key, args.degree, no_pack=key in args.no_pack_cases.split(","))
     if rows:
         print("\n" + table(rows))
     if builds:
-        print("\n| case | cold build s | cold peak GB | warm build s | warm peak GB |\n|---|---|---|---|---|")
+        print("\nBuilds of the default model at d = %d, each in a fresh process: cold (an empty cache, the "
+              "shipped pack), warm (again), and with no pack (an empty cache, `read_only=()`: the default "
+              "then fits the problem's own laws)." % args.degree)
+        print("\n| case | certificates | cold s | cold peak GB | warm s | warm peak GB | no pack: certificates | no pack s | no pack peak GB |\n|---|---|---|---|---|---|---|---|---|")
         for key, b in builds.items():
-            print(f"| {key} | {b['cold']['seconds']:.1f} | {b['cold']['peak_gb']:.2f} | "
-                  f"{b['warm']['seconds']:.1f} | {b['warm']['peak_gb']:.2f} |")
+            n = b.get("no pack")
+            tail = f"{n['certificates']} | {n['seconds']:.1f} | {n['peak_gb']:.2f}" if n else "- | - | -"
+            print(f"| {key} | {b['cold']['certificates']} | {b['cold']['seconds']:.1f} | {b['cold']['peak_gb']:.2f} | "
+                  f"{b['warm']['seconds']:.1f} | {b['warm']['peak_gb']:.2f} | {tail} |")
     return {"rows": rows, "builds": builds}
 
 

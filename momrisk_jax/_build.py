@@ -35,7 +35,7 @@ from jaxtyping import ArrayLike
 
 from ._cache import CertificateCache, Solver, _resolve_cache
 from ._pack import GRID, SHIPPED_DEGREES, canonical_laws, shipped
-from ._errors import MomriskError, MomriskWarning
+from ._errors import MomriskError
 from ._local import LocalModel
 from ._model import AbstractRiskModel, RiskModel
 from ._problem import Problem, load_problem

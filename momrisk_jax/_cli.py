@@ -421,6 +421,12 @@ def _run_certificates_list(args) -> str:
     return _table(rows) if rows else "no certificate packs found"
 
 
+def _command_group(commands, name: str, actions: Sequence[str], help: str, description: str):
+    """A command with sub-commands (`momrisk cache info`): its parser's sub-parsers."""
+    parser = commands.add_parser(name, help=help, description=description)
+    return parser.add_subparsers(dest=f"{name}_command", metavar="{" + ",".join(actions) + "}", required=True)
+
+
 def _parser() -> argparse.ArgumentParser:
     parser = _ArgumentParser(
         prog=PROG,
@@ -462,13 +468,11 @@ def _parser() -> argparse.ArgumentParser:
     fit.add_argument("--force", action="store_true", help="overwrite an existing --out file")
     fit.set_defaults(run=_run_fit)
 
-    cache = commands.add_parser(
-        "cache",
-        help="look at or prune the certificate cache",
-        description="The certificate cache: $MOMRISK_CACHE_DIR, else $XDG_CACHE_HOME/momrisk-jax/certificates, "
+    actions = _command_group(
+        commands, "cache", ("info", "prune"), "look at or prune the certificate cache",
+        "The certificate cache: $MOMRISK_CACHE_DIR, else $XDG_CACHE_HOME/momrisk-jax/certificates, "
         "else ~/.cache/momrisk-jax/certificates; its size limit is $MOMRISK_CACHE_MAX_BYTES (default 2 GiB).",
     )
-    actions = cache.add_subparsers(dest="cache_command", metavar="{info,prune}", required=True)
     dir_help = "the cache directory (default: the one the library uses)"
     info = actions.add_parser(
         "info",
@@ -501,13 +505,12 @@ def _parser() -> argparse.ArgumentParser:
     prune.add_argument("--dry-run", action="store_true", help="list what would be removed, remove nothing")
     prune.set_defaults(run=_run_cache_prune)
 
-    certs = commands.add_parser(
-        "certificates",
-        help="build or list certificate packs (certificates solved once, shipped read-only)",
-        description="Certificate packs: the canonical certificates of one degree in one file, looked up before "
+    acts = _command_group(
+        commands, "certificates", ("build", "list"),
+        "build or list certificate packs (certificates solved once, shipped read-only)",
+        "Certificate packs: the canonical certificates of one degree in one file, looked up before "
         "the cache (the package's own first, then $MOMRISK_CERTIFICATE_PATH, a list of directories).",
     )
-    acts = certs.add_subparsers(dest="certificates_command", metavar="{build,list}", required=True)
     build = acts.add_parser(
         "build",
         help="solve the canonical certificates of some degrees afresh and write a pack per degree",

@@ -410,3 +410,26 @@ def test_cache_bad_size_limit_in_the_environment(capsys, tmp_path, monkeypatch):
     monkeypatch.setenv("MOMRISK_CACHE_MAX_BYTES", "lots")
     rc, out, err = cli(capsys, "cache", "info", "--dir", tmp_path)
     assert rc == 2 and err == ["error: MOMRISK_CACHE_MAX_BYTES must be a whole number of bytes >= 1 such as 2147483648, 500M or 2G, got 'lots'"]
+
+
+# --- certificate packs ------------------------------------------------------------------
+
+
+def test_certificates_build_and_list(capsys, tmp_path, monkeypatch):
+    out = tmp_path / "packs"
+    args = ["certificates", "build", "--degrees", "6", "--grid", "4", "--out", out, "--workers", "1"]
+    rc, stdout, err = cli(capsys, *args)
+    assert (rc, err) == (0, []) and "degree 6" in stdout and "0 member(s) did not converge" in stdout
+    pack = out / "d6-lp-canonical.npz"
+    from momrisk_jax.advanced import CertificatePack
+
+    # 4 one-ended intervals of a 4-interval grid with the paper's and 36 canonical members,
+    # 2 more ([-1, g_1] and [g_3, 1]'s neighbours) and 3 inner ones with the paper's alone.
+    assert len(CertificatePack(pack)) == 6 * 37 + 3
+    rc, _, err = cli(capsys, *args)  # nothing is overwritten
+    assert rc == 2 and "exists" in err[0]
+    monkeypatch.setenv("MOMRISK_CERTIFICATE_PATH", str(out))
+    rc, stdout, err = cli(capsys, "certificates", "list", "--verify")
+    lines = stdout.splitlines()
+    assert rc == 0 and str(pack) in lines[-1] and "all verified" in lines[-1]
+    assert "d12-lp-canonical.npz" in lines[0]  # the package's own first
