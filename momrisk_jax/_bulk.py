@@ -97,7 +97,7 @@ def get_certificates(
     misses = []
     # The read-only packs first, each pack's rows verified together (`verify_many`).
     if store is not None and store.read_only:
-        found = find_many_in_packs(store.read_only, requests)
+        found = find_many_in_packs(store.read_only, requests, ledger=store.ledger)
         for i, cert in enumerate(found):
             if cert is not None and cert.status in CONVERGED:
                 out[i] = cert

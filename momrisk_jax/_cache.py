@@ -9,6 +9,7 @@ from __future__ import annotations
 
 import atexit
 import hashlib
+import hmac
 import json
 import math
 import os
@@ -44,7 +45,7 @@ from ._certificate import (
     verify,
 )
 from ._errors import CertificateCacheWarning, MomriskError, SolverError
-from ._pack import certificate_key, find_in_packs, pack_directories
+from ._pack import certificate_key, find_many_in_packs, pack_directories
 
 
 def _default_cache_directory() -> Path:
@@ -113,6 +114,7 @@ class CertificateCache:
         self.directory = Path(directory) if directory is not None else _default_cache_directory()
         self.max_bytes = _default_max_bytes() if max_bytes is None else _check_max_bytes(max_bytes, "max_bytes")
         self.read_only = pack_directories() if read_only is None else tuple(Path(p) for p in read_only)
+        self.ledger = _PackLedger(self)
         self._key: bytes | None = None
 
     def _stamp_key(self, create: bool = False) -> bytes | None:
@@ -315,7 +317,7 @@ class CertificateCache:
         ref = None if reference is None else canonical_reference(check_reference(reference, d))
         state = self._state
         if self.read_only:
-            cert = find_in_packs(self.read_only, lo, hi, d, form, ref)
+            (cert,) = find_many_in_packs(self.read_only, [(lo, hi, d, ref)], form, ledger=self.ledger)
             if cert is not None and cert.status in CONVERGED:
                 state.count("pack_hits")
                 return cert
@@ -400,6 +402,56 @@ class CertificateCache:
                     CertificateCacheWarning,
                     stacklevel=2,
                 )
+
+
+class _PackLedger:
+    """Which rows of each pack this cache's machine has verified: `<dir>/packs/<sha256>.json`.
+
+    The file holds a bitmap of the rows and an HMAC of (the pack's sha256, the bitmap)
+    under the cache's stamp key, so it attests only what this cache itself checked; a
+    file that does not match is ignored (every row is verified again). Like a cache
+    entry's stamp, it saves the exact re-check on later reads, never the first one.
+    """
+
+    def __init__(self, cache: "CertificateCache"):
+        self.cache = cache
+
+    def _path(self, pack) -> Path:
+        return self.cache.directory / "packs" / f"{pack.digest}.json"
+
+    def _mac(self, key: bytes, pack, bitmap: str) -> str:
+        return _stamp(key, hashlib.sha256(f"pack|{pack.digest}|{len(pack)}|{bitmap}".encode()).hexdigest())
+
+    def trusted(self, pack) -> frozenset[int]:
+        key = self.cache._stamp_key()
+        if key is None:
+            return frozenset()
+        try:
+            data = json.loads(self._path(pack).read_text(encoding="utf-8"))
+            bitmap, mac = data["rows"], data["stamp"]
+            if not (isinstance(bitmap, str) and isinstance(mac, str) and hmac.compare_digest(mac, self._mac(key, pack, bitmap))):
+                return frozenset()
+            bits = np.unpackbits(np.frombuffer(bytes.fromhex(bitmap), dtype=np.uint8))[: len(pack)]
+        except (OSError, ValueError, KeyError, TypeError):
+            return frozenset()
+        return frozenset(np.flatnonzero(bits).tolist())
+
+    def record(self, pack, rows) -> None:
+        try:
+            self.cache.directory.mkdir(parents=True, exist_ok=True)
+        except OSError:
+            return
+        key = self.cache._stamp_key(create=True)
+        if key is None:
+            return
+        bits = np.zeros(len(pack), dtype=bool)
+        bits[sorted(self.trusted(pack) | set(rows))] = True
+        bitmap = np.packbits(bits).tobytes().hex()
+        try:
+            self._path(pack).parent.mkdir(parents=True, exist_ok=True)
+            _write_atomically(self._path(pack), json.dumps({"rows": bitmap, "stamp": self._mac(key, pack, bitmap)}) + "\n")
+        except OSError:
+            pass  # an unwritable cache: verified again next time
 
 
 _KEY_NAME = ".stamp-key"

@@ -254,13 +254,20 @@ class CertificatePack:
             raise cert
         return cert
 
-    def certificates_at(self, rows: Sequence[int]) -> list[Certificate | MomriskError]:
-        """Rows as `Certificate`s, the unverified ones verified together (`verify_many`); a failing row's `MomriskError` in its place."""
+    def certificates_at(self, rows: Sequence[int], trusted: frozenset[int] = frozenset()) -> list[Certificate | MomriskError]:
+        """Rows as `Certificate`s, the unverified ones verified together (`verify_many`); a failing row's `MomriskError` in its place.
+
+        `trusted`: rows this machine verified before, as a stamp under its cache's key
+        attests (`_cache._PackLedger`): not checked again.
+        """
         with self._lock:
             out = [self._verified.get(r) for r in rows]
         todo = [i for i, c in enumerate(out) if c is None]
         fresh = [self._decode(rows[i]) for i in todo]
-        for i, cert, problem in zip(todo, fresh, verify_many(fresh)):
+        check = [j for j, i in enumerate(todo) if rows[i] not in trusted]
+        problems = dict(zip(check, verify_many([fresh[j] for j in check])))
+        for j, (i, cert) in enumerate(zip(todo, fresh)):
+            problem = problems.get(j)
             out[i] = MomriskError(f"{self.path}: {problem}") if problem is not None else cert
         with self._lock:
             for i in todo:
@@ -282,6 +289,11 @@ class CertificatePack:
             status=strings["status"],
         )
         return cert
+
+    @property
+    def digest(self) -> str:
+        """The sha256 of the pack's contents (checked when it was opened)."""
+        return self.meta["sha256"]
 
     def row(self, key: str) -> int | None:
         return self._rows.get(key)
@@ -349,9 +361,13 @@ def find_in_packs(
 
 
 def find_many_in_packs(
-    directories: Sequence[Path], requests: Sequence[tuple], formulation: str = "lp"
+    directories: Sequence[Path], requests: Sequence[tuple], formulation: str = "lp", ledger=None
 ) -> list[Certificate | None]:
-    """`find_in_packs` for many `(lower, upper, degree, reference)` requests, each pack's rows verified together."""
+    """`find_in_packs` for many `(lower, upper, degree, reference)` requests, each pack's rows verified together.
+
+    `ledger`: where this machine records the rows it verified (`trusted(pack)`,
+    `record(pack, rows)`; a cache's `_PackLedger`), so that a later process skips them.
+    """
     out: list[Certificate | None] = [None] * len(requests)
     keys, by_degree = [], {}
     for i, (lo, hi, d, ref) in enumerate(requests):
@@ -365,9 +381,14 @@ def find_many_in_packs(
                 todo = [(i, r) for i, r in todo if r is not None]
                 if not todo:
                     continue
-                for (i, _), cert in zip(todo, pack.certificates_at([r for _, r in todo])):
+                trusted = frozenset() if ledger is None else ledger.trusted(pack)
+                good = []
+                for (i, r), cert in zip(todo, pack.certificates_at([r for _, r in todo], trusted)):
                     if isinstance(cert, MomriskError):
                         warnings.warn(f"ignoring a row of certificate pack: {cert}", CertificateCacheWarning, stacklevel=3)
                     else:
                         out[i] = cert
+                        good.append(r)
+                if ledger is not None and not trusted.issuperset(good):
+                    ledger.record(pack, good)
     return out

@@ -502,7 +502,7 @@ def test_counters_of_this_process_and_of_every_process(tmp_path, solves):
     _truncate(cache.path(*K, 6))
     with pytest.warns(CertificateCacheWarning, match="re-solved"):
         get_certificate(*K, 6, cache=CertificateCache(tmp_path))  # rejected: a miss, solved again
-    expected = {"hits": 2, "misses": 2, "reverified": 1, "rejected": 1, "writes": 2, "evicted": 0}
+    expected = {"pack_hits": 0, "hits": 2, "misses": 2, "reverified": 1, "rejected": 1, "writes": 2, "evicted": 0}
     assert cache.stats() == expected and CertificateCache(tmp_path).stats() == expected
     assert cache.stored_stats() is None and len(solves) == 2
     cache_module._state_of(tmp_path).flush()

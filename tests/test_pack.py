@@ -88,7 +88,9 @@ def test_pack_is_looked_up_before_the_cache(small_pack, tmp_path):
     cache = mr.CertificateCache(tmp_path / "cache", read_only=[small_pack.parent])
     cert = get_certificate(g[40], g[GRID], D, cache=cache, solve=False)
     assert cache.stats()["pack_hits"] == 1 and cache.stats()["misses"] == 0
-    assert not (tmp_path / "cache").exists()  # nothing written
+    # No entry written: only the ledger of the rows this cache verified.
+    assert list(cache.entries()) == []
+    assert sorted(p.name for p in (tmp_path / "cache").iterdir()) == [".stamp-key", "packs"]
     with pytest.raises(MomriskError, match="no cached certificate"):
         get_certificate(g[40], g[GRID], D, cache=mr.CertificateCache(tmp_path / "c2", read_only=()), solve=False)
     assert cert.lower == g[40]
@@ -231,3 +233,74 @@ def test_runtime_only_install_builds_the_default_model_from_the_pack(tmp_path):
                               epsabs=1e-12, epsrel=1e-9)[0]
     assert float(lower) <= truth <= float(upper)
     assert 0.0 < truth < 1.0
+
+
+def test_batched_verification_is_the_scalar_check_bit_for_bit():
+    # The shipped d = 12 pack's first rows, and copies lowered by amounts around what each
+    # can afford: verify_many passes and fails exactly those verify does, and its deficits
+    # are the scalar ones to the bit.
+    import dataclasses
+
+    from momrisk_jax._certificate import verify, verify_many
+    from momrisk_jax._verification import critical_points, deficit, deficits, ge1_pieces
+
+    d = min(SHIPPED_DEGREES)
+    pack = CertificatePack(pack_directories()[0] / f"d{d}-lp-canonical.npz")
+    rng = np.random.default_rng(0)
+    certs = pack.certificates_at(list(range(0, len(pack), 7)))
+    lowered = []
+    for c in certs[:300]:
+        drop = float(rng.choice([0.0, 1e-13, 1e-9, 1e-3]))
+        e0 = np.eye(d + 1)[0]
+        lowered.append(dataclasses.replace(c, inside=c.inside - drop * e0, objective_inside=c.objective_inside - 2 * drop))
+    everything = certs + lowered
+    for side in ("inside", "outside"):
+        coeffs = np.stack([getattr(c, side) for c in everything])
+        pieces = []
+        for c in everything:
+            ps = list(ge1_pieces(c.lower, c.upper, side))
+            pieces.append(ps + [(1.0, -1.0)] * (2 - len(ps)))
+        scalar = [deficit(getattr(c, side), critical_points(getattr(c, side)), ge1_pieces(c.lower, c.upper, side), (-1.0, 1.0))
+                  for c in everything]
+        assert np.array_equal(deficits(coeffs, np.array(pieces)), np.array(scalar))
+    batched = verify_many(everything)
+    for c, problem in zip(everything, batched):
+        try:
+            verify(c)
+            ok = True
+        except MomriskError as e:
+            ok = False
+            assert problem == str(e)
+        assert ok == (problem is None)
+    assert 0 < sum(p is not None for p in batched) < len(lowered)
+
+
+def test_rows_verified_once_per_cache_and_a_forged_ledger_is_ignored(small_pack, tmp_path, monkeypatch):
+    import json
+
+    import momrisk_jax._pack as pack_module
+    from momrisk_jax._bulk import get_certificates
+
+    checked = []
+    real = pack_module.verify_many
+    monkeypatch.setattr(pack_module, "verify_many", lambda certs: checked.append(len(certs)) or real(certs))
+    g = lobatto_points(GRID)
+    requests = [(g[0], g[5], D, ref) for ref in canonical_members(0, 5, D, GRID)]
+
+    def fetch():
+        pack_module._OPEN.clear()  # as a new process: no rows verified in memory
+        cache = mr.CertificateCache(tmp_path / "cache", read_only=[small_pack.parent])
+        got = get_certificates(requests, cache=cache, solve=False)
+        assert all(c.lower == g[0] for c in got)
+        return cache
+
+    cache = fetch()
+    assert checked == [len(requests)]
+    fetch()
+    assert checked == [len(requests), 0]  # the ledger's stamp: nothing re-checked
+    (ledger,) = (cache.directory / "packs").iterdir()
+    data = json.loads(ledger.read_text())
+    data["rows"] = "ff" * (len(data["rows"]) // 2)  # claims more rows, with the old stamp
+    ledger.write_text(json.dumps(data))
+    fetch()
+    assert checked[-1] == len(requests)
