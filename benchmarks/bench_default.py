@@ -300,13 +300,26 @@ def _build_in_process(name: str, degree: int, cache: str, pack: bool) -> dict:
     return json.loads(res.stdout.strip().splitlines()[-1])
 
 
+def _peak_gb() -> float:
+    # This process's own high-water mark (VmHWM: reset by exec), not ru_maxrss, which a
+    # child started by fork + exec inherits from its parent (here: the benchmark, GBs).
+    try:
+        with open("/proc/self/status") as f:
+            for line in f:
+                if line.startswith("VmHWM:"):
+                    return int(line.split()[1]) / 1e6
+    except OSError:
+        pass
+    return resource.getrusage(resource.RUSAGE_SELF).ru_maxrss / 1e6
+
+
 def build_one(name: str, degree: int, cache: str, pack: bool = True) -> None:
     case = cases(1000)[name]
     store = mr.CertificateCache(cache) if pack else mr.CertificateCache(cache, read_only=())
     t = time.perf_counter()
     model = mr.risk_model(case.problem, degree, cache=store, **case.kwargs)
     seconds = time.perf_counter() - t
-    print(json.dumps({"seconds": seconds, "peak_gb": resource.getrusage(resource.RUSAGE_SELF).ru_maxrss / 1e6,
+    print(json.dumps({"seconds": seconds, "peak_gb": _peak_gb(),
                       "certificates": type(model.strategy[1]).__name__, "stats": store.stats()}))
 
 

@@ -42,7 +42,9 @@ def test_sixty_second_example_runs(monkeypatch):
     model, other, s = scope["model"], scope["other"], np.asarray(scope["s"])
 
     # The first example's claims: what it builds, and bounds that bracket an independent truth.
-    assert type(model).__name__ == "RiskModel" and model.degree == 20
+    # The default: per-state scaling with the shipped canonical certificates (nothing solved).
+    assert type(model).__name__ == "LocalModel" and model.degree == 20
+    assert isinstance(model.strategy[1], mr.Canonical)
     b = scope["b"]
     assert b.result == mr.RESULTS.successful
     lower, upper = float(scope["lower"]), float(scope["upper"])
@@ -50,20 +52,20 @@ def test_sixty_second_example_runs(monkeypatch):
     assert upper - lower < 0.9  # not the trivial bounds
     mc, se = monte_carlo_example1(s)
     assert lower - 5 * se <= mc <= upper + 5 * se
-    # jit gives the eager bounds and vmap each state's own, up to rounding in the evaluation order
-    # (each evaluation carries its own outward margin).
-    np.testing.assert_allclose([float(b.lower), float(b.upper)], [lower, upper], rtol=0, atol=1e-9)
+    # vmap gives each state's own bounds, up to rounding in the evaluation order (each
+    # evaluation carries its own outward margin).
     batch = scope["batch"]
     assert batch.upper.shape == (2,) and batch.lower.shape == (2,)
     np.testing.assert_allclose(float(batch.upper[0]), upper, rtol=0, atol=1e-9)
-    np.testing.assert_allclose(float(batch.upper[1]), float(model.upper(s + 0.05)), rtol=0, atol=1e-9)
+    up = jax.jit(model.upper)  # compiled once: the model's per-state law is dozens of ops eagerly
+    np.testing.assert_allclose(float(batch.upper[1]), float(up(s + 0.05)), rtol=0, atol=1e-9)
     # grad is the derivative of the upper bound (central differences).
     grad = np.asarray(scope["grad"])
     h = 1e-5
-    fd = [(float(model.upper(s + h * e)) - float(model.upper(s - h * e))) / (2 * h) for e in np.eye(2)]
+    fd = [(float(up(s + h * e)) - float(up(s - h * e))) / (2 * h) for e in np.eye(2)]
     assert np.all(np.isfinite(grad))
     np.testing.assert_allclose(grad, fd, rtol=1e-4, atol=1e-7)
-    assert model.describe()["cover"].startswith("Global")
+    assert model.describe()["cover"].startswith("PerState")
 
     # The second model: another problem, the first one's structure, one trace for both.
     assert jax.tree_util.tree_structure(model) == jax.tree_util.tree_structure(other)
