@@ -164,10 +164,10 @@ def assert_brackets(case, label: str, results) -> None:
 # the shipped canonical certificates for a state and one constraint, else one scaling with
 # fitted ones), as a user gets it, on the first seeded cases at two shipped degrees; and
 # the paper's global model, cheap to build, on fifty.
-# Cases 1, 3 and 10 build for a minute or more on 2 cores (10: four minutes, its fits at
-# d = 20 for a belief): the slow tier's.
+# Each builds in seconds at these shipped degrees (cases 1, 3 and 10 were the slow tier's
+# while the default fitted its certificates: 7-14 s now, a minute or more then).
 DEFAULT_DEGREES = (12, 20)
-_SLOW_DEFAULT = (1, 3, 10)
+_SLOW_DEFAULT = ()
 
 
 @pytest.mark.parametrize("index", [pytest.param(i, marks=pytest.mark.slow) if i in _SLOW_DEFAULT else i for i in range(12)])
