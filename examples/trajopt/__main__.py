@@ -1,9 +1,10 @@
 """`python -m examples.trajopt --out DIR [--quick | --full]`: run the trajectory-optimisation example.
 
-By default a small instance that shows the whole method in a few minutes from an empty
-certificate cache (two static obstacles, 12 steps, degree 12: the tests' instance);
-`--quick` three obstacles at degree 20, `--full` the study's size (degree 30, 40 steps;
-about 25 minutes the first time on 2 cores, most of it fitting certificates).
+By default a small instance that shows the whole method (two static obstacles, 12 steps,
+degree 12: the tests' instance; 49 s of a 134 s main job from a fresh clone on 2 cores,
+2026-12-23); `--quick` three obstacles at degree 20, `--full` the study's size (degree
+30, 40 steps). Every instance's certificates are in the shipped pack: nothing is fitted,
+and the time is the optimiser's and the Monte Carlo's.
 """
 
 import jax
