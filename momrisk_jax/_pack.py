@@ -40,7 +40,6 @@ import numpy as np
 from ._certificate import (
     FORMULATION_VERSION,
     Certificate,
-    canonical_reference,
     check_reference,
     check_request,
     reference_digest,
@@ -370,10 +369,21 @@ def find_many_in_packs(
     """
     out: list[Certificate | None] = [None] * len(requests)
     keys, by_degree = [], {}
+    # A build asks for the same few references on every interval (the canonical family):
+    # each one's canonical form and digest once, the interval's part of the key per request.
+    suffixes: dict[tuple[int, bytes], str] = {}
     for i, (lo, hi, d, ref) in enumerate(requests):
-        ref = None if ref is None else canonical_reference(check_reference(ref, int(d)))
-        keys.append(certificate_key(lo, hi, d, formulation, ref))
-        by_degree.setdefault(int(d), []).append(i)
+        d = int(d)
+        if ref is None:
+            suffix = ""
+        else:
+            raw = check_reference(ref, d)
+            memo = (d, raw.tobytes())
+            if memo not in suffixes:
+                suffixes[memo] = f"|reference={reference_digest(raw)}"
+            suffix = suffixes[memo]
+        keys.append(certificate_key(lo, hi, d, formulation) + suffix)
+        by_degree.setdefault(d, []).append(i)
     for d, wanted in by_degree.items():
         for directory in directories:
             for pack in _packs_in(Path(directory), d, formulation):
