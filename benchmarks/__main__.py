@@ -59,7 +59,9 @@ MODES: dict[str, dict[str, list[str]]] = {
     },
     "bench_workspace": {
         "quick": ["--degree", "20", "--quick", "--noise", "uniform,belief"],
-        "smoke": ["--degree", "6", "--quick", "--noise", "belief", "--kinds", "RiskModel,TiledModel,LocalModel"],
+        # Degree 12: shipped, so the per-state model is built from the pack (at 6 it fitted
+        # its grid: 42 of the smoke run's 135 s).
+        "smoke": ["--degree", "12", "--quick", "--noise", "belief", "--kinds", "RiskModel,TiledModel,LocalModel"],
     },
     "bench_coupled": {
         "quick": ["--degrees", "48", "--batches", "1,100"],

@@ -37,6 +37,21 @@ _RUN = os.environ.get("PYTEST_XDIST_TESTRUNUID") or f"{os.getpid()}-{uuid.uuid4(
 _CACHE = os.path.join(tempfile.gettempdir(), f"momrisk-test-cache-{_RUN}")
 os.environ["MOMRISK_CACHE_DIR"] = _CACHE
 
+# XLA's compilations are shared the same way: one persistent compilation cache per run,
+# empty at its start (so a run on a fresh clone compiles everything once, cold), used by
+# both workers and by the processes the tests start (notebook kernels, the benchmarks'
+# and the examples' subprocesses inherit the environment). Many tests build the same
+# programs (a model's bounds at the same degree and shapes, traced afresh by each test's
+# own jit); test_moments.py alone took 76 s without it and 54 s with it, cold. Every
+# compilation is kept, however short (the thresholds default to 1 s and to a size).
+_XLA_CACHE = _CACHE + "-xla"
+os.environ["JAX_COMPILATION_CACHE_DIR"] = _XLA_CACHE
+os.environ["JAX_PERSISTENT_CACHE_MIN_COMPILE_TIME_SECS"] = "0"
+os.environ["JAX_PERSISTENT_CACHE_MIN_ENTRY_SIZE_BYTES"] = "-1"
+jax.config.update("jax_compilation_cache_dir", _XLA_CACHE)
+jax.config.update("jax_persistent_cache_min_compile_time_secs", 0.0)
+jax.config.update("jax_persistent_cache_min_entry_size_bytes", -1)
+
 
 # Under pytest-xdist each file runs on one worker (`--dist loadfile`), in the order
 # collected (`--no-loadscope-reorder`): the longest files go first, so that none of them
@@ -60,3 +75,4 @@ def pytest_unconfigure(config):
         import shutil
 
         shutil.rmtree(_CACHE, ignore_errors=True)
+        shutil.rmtree(_XLA_CACHE, ignore_errors=True)

@@ -84,9 +84,12 @@ def test_a_model_built_on_an_executor_equals_the_serial_one(tmp_path):
 
     from tests.test_build import line_problem
 
-    a = mr.risk_model(line_problem(), 8, cache=mr.CertificateCache(tmp_path / "a"), executor=False)
+    # A coarse grid: degree 8 ships no pack, so each of its intervals is fitted (on the
+    # default 64-interval grid that was 36 s of solves for what 8 intervals show as well).
+    cover = mr.PerState(grid=8)
+    a = mr.risk_model(line_problem(), 8, cover=cover, cache=mr.CertificateCache(tmp_path / "a"), executor=False)
     with concurrent.futures.ThreadPoolExecutor(2) as pool:
-        b = mr.risk_model(line_problem(), 8, cache=mr.CertificateCache(tmp_path / "b"), executor=pool)
+        b = mr.risk_model(line_problem(), 8, cover=cover, cache=mr.CertificateCache(tmp_path / "b"), executor=pool)
     s = jnp.linspace(-0.9, 0.9, 19)[:, None]
     np.testing.assert_array_equal(jax.vmap(a.upper)(s), jax.vmap(b.upper)(s))
     np.testing.assert_array_equal(jax.vmap(a.lower)(s), jax.vmap(b.lower)(s))

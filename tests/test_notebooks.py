@@ -70,8 +70,15 @@ def _run(path: Path):
     return nb
 
 
+# The default tier runs each notebook at small sizes, every cell and every check in it;
+# the slow tier at the sizes a reader sees (2026-12-23, cold: 01 at 68 s, 02 at 131 s,
+# 03 at 216 s of the default tier's 1,104 s on 2 workers).
+@pytest.mark.parametrize("sizes", ["small", pytest.param("full", marks=pytest.mark.slow)])
 @pytest.mark.parametrize("path", NOTEBOOKS, ids=lambda p: p.name)
-def test_notebook_runs_and_draws_labelled_figures(path):
+def test_notebook_runs_and_draws_labelled_figures(path, sizes, monkeypatch):
+    # Each notebook's first cell reads its sizes (`SMALL`) from the kernel's environment,
+    # which is this process's.
+    monkeypatch.setenv("MOMRISK_NOTEBOOK_SIZES", sizes)
     nb = _run(path)
     cells = nb.cells[1:-1]
     outputs = [o for c in cells if c.cell_type == "code" for o in c.get("outputs", [])]

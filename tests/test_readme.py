@@ -57,7 +57,10 @@ def test_sixty_second_example_runs(monkeypatch):
     batch = scope["batch"]
     assert batch.upper.shape == (2,) and batch.lower.shape == (2,)
     np.testing.assert_allclose(float(batch.upper[0]), upper, rtol=0, atol=1e-9)
-    up = jax.jit(model.upper)  # compiled once: the model's per-state law is dozens of ops eagerly
+    # Compiled once, the model an argument (both models share it): the per-state law is
+    # dozens of operations, each dispatched on its own if called eagerly.
+    bounds = jax.jit(lambda m, x: m.bounds(x))
+    up = lambda x: bounds(model, x).upper
     np.testing.assert_allclose(float(batch.upper[1]), float(up(s + 0.05)), rtol=0, atol=1e-9)
     # grad is the derivative of the upper bound (central differences).
     grad = np.asarray(scope["grad"])
@@ -73,11 +76,11 @@ def test_sixty_second_example_runs(monkeypatch):
     assert float(scope["slack"]) != float(scope["slack2"])
     # A wider interval holds more mass: the bounds still bracket its own Monte Carlo.
     mc2, se2 = monte_carlo_example1(s, lower_end=-0.12)
-    lo2, up2 = other.bounds(s)
+    lo2, up2 = bounds(other, s)
     assert float(lo2) - 5 * se2 <= mc2 <= float(up2) + 5 * se2
     # vmap over the stacked models gives each model's own bound.
     np.testing.assert_allclose(
-        scope["per_obstacle"], [float(model.upper(s)), float(other.upper(s))], rtol=0, atol=1e-9
+        scope["per_obstacle"], [float(up(s)), float(bounds(other, s).upper)], rtol=0, atol=1e-9
     )
 
 

@@ -171,7 +171,7 @@ def momrisk_models(
     local_support: bool = True,
     width=None,
     method: str = "default",
-    model: str = "tiled",
+    model: str = "local",
     grid: int | None = None,
 ) -> tuple[mr.AbstractRiskModel, ...]:
     """One model per obstacle for the steps of `window`, over the whole map.
@@ -225,7 +225,7 @@ def momrisk_method(
     local_support: bool = True,
     width=None,
     method: str = "default",
-    model: str = "tiled",
+    model: str = "local",
     grid: int | None = None,
 ) -> RiskMethod:
     """The certified chance constraint: `model.bounds(s - c(t), sqrt_cov=L_t)` per obstacle and window.
