@@ -55,12 +55,11 @@ jax.config.update("jax_persistent_cache_min_entry_size_bytes", -1)
 
 # Under pytest-xdist each file runs on one worker (`--dist loadfile`), in the order
 # collected (`--no-loadscope-reorder`): the longest files go first, so that none of them
-# starts near the end while the other worker idles (2026-12-22, the whole suite then: the
-# trajectory example's quick fixture 485 s of 1,100 s on 2 workers, the notebooks about
-# 300, the benchmarks' smoke run about 140, the README's blocks about 150; since
-# 2026-12-23 the quick instance is in the slow tier and the default tier's tiny one
-# costs about 90 s of CPU).
-_LONGEST_FIRST = ("test_notebooks.py", "test_readme.py", "test_benchmarks.py", "test_trajopt.py", "test_local.py")
+# starts near the end while the other worker idles. Worker time per file in the default
+# tier, 2026-12-24 on 2 workers: the notebooks (at small sizes) about 165 s; test_local,
+# test_campaign, test_model and test_tiles 100-120 s each; the benchmarks' smoke run about
+# 80; the rest 70 s or less.
+_LONGEST_FIRST = ("test_notebooks.py", "test_local.py", "test_campaign.py", "test_model.py", "test_tiles.py", "test_benchmarks.py")
 
 
 def pytest_collection_modifyitems(items):

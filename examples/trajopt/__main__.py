@@ -1,9 +1,9 @@
 """`python -m examples.trajopt --out DIR [--quick | --full]`: run the trajectory-optimisation example.
 
 By default a small instance that shows the whole method (two static obstacles, 12 steps,
-degree 12: the tests' instance; 49 s of a 134 s main job from a fresh clone on 2 cores,
-2026-12-23); `--quick` three obstacles at degree 20, `--full` the study's size (degree
-30, 40 steps). Every instance's certificates are in the shipped pack: nothing is fitted,
+degree 12: the tests' instance); `--quick` three obstacles at degree 20, `--full` the
+study's size (degree 30, 40 steps). Measured 2026-12-24 on 2 cores, into an empty cache:
+41 s, 63 s and 78 s. Every instance's certificates are in the shipped pack: nothing is fitted,
 and the time is the optimiser's and the Monte Carlo's.
 """
 
@@ -23,10 +23,10 @@ def main(argv=None) -> None:
     parser = argparse.ArgumentParser(prog="python -m examples.trajopt", description=__doc__)
     parser.add_argument("--out", default="trajopt_out", help="output directory (default: trajopt_out)")
     size = parser.add_mutually_exclusive_group()
-    size.add_argument("--quick", action="store_true", help="three obstacles, 20 steps, degree 20, grids of 32")
-    size.add_argument("--full", action="store_true", help="the study's size: 40 steps, degree 30 (about 25 min cold)")
+    size.add_argument("--quick", action="store_true", help="three obstacles, 20 steps, degree 20 (about 1 min)")
+    size.add_argument("--full", action="store_true", help="the study's size: 40 steps, degree 30 (about 80 s)")
     size.add_argument(
-        "--tiny", action="store_true", help="the default: two static obstacles, 12 steps, degree 12, grids of 8"
+        "--tiny", action="store_true", help="the default: two static obstacles, 12 steps, degree 12 (about 40 s)"
     )
     parser.add_argument("--mc-samples", type=int, help="Monte Carlo runs per trajectory (default 100000)")
     parser.add_argument("--degree", type=int, help="certificate degree (default 12; 20 with --quick, 30 with --full)")
@@ -34,7 +34,7 @@ def main(argv=None) -> None:
                         help="momrisk's certificates (default: the library's, shipped canonical ones at degrees 12-40)")
     parser.add_argument("--delta", type=float, help="total risk budget Delta (default 0.05; per step 0.4 Delta)")
     parser.add_argument("--model", choices=("local", "tiled"), help="momrisk's models: LocalModel (default) or TiledModel")
-    parser.add_argument("--grid", type=int, help="the LocalModels' grid of intervals of [-1, 1] (default 64; 32 with --quick)")
+    parser.add_argument("--grid", type=int, help="the LocalModels' grid of intervals of [-1, 1] (default 64, the shipped pack's)")
     parser.add_argument("--trust", type=float, help="momrisk's initial trust radius in standard deviations (default 1)")
     parser.add_argument("--no-trust", action="store_true", help="momrisk with plain SLSQP (and its retries), no trust region")
     parser.add_argument("--no-local-support", action="store_true", help="momrisk's tiled models without local support (with --model tiled)")
