@@ -67,10 +67,13 @@ _ENV = "MOMRISK_CERTIFICATE_PATH"
 def certificate_key(lower: float, upper: float, degree: int, formulation: str = "lp", reference=None) -> str:
     """The text that names a certificate: exact interval ends, degree, formulation version, and the reference's digest."""
     lo, hi, d, form = check_request(lower, upper, degree, formulation)
-    key = f"{lo.hex()}|{hi.hex()}|{d}|{FORMULATION_VERSION}|{form}"
-    if reference is not None:
-        key += f"|reference={reference_digest(check_reference(reference, d))}"
-    return key
+    return _key_text(lo, hi, d, form, None if reference is None else reference_digest(check_reference(reference, d)))
+
+
+def _key_text(lower: float, upper: float, degree: int, formulation: str, digest: str | None) -> str:
+    # The key's one format, for validated parts (a request's) or checksummed ones (a pack's rows).
+    key = f"{lower.hex()}|{upper.hex()}|{degree}|{FORMULATION_VERSION}|{formulation}"
+    return key if digest is None else f"{key}|reference={digest}"
 
 
 # --- the canonical family --------------------------------------------------------------
@@ -235,8 +238,7 @@ class CertificatePack:
         self._rows = {}
         for i, (lo, hi, r) in enumerate(zip(arrays["lower"].tolist(), arrays["upper"].tolist(),
                                             arrays["reference_index"].tolist())):
-            key = f"{lo.hex()}|{hi.hex()}|{d}|{meta['formulation_version']}|{form}"
-            self._rows[key if r < 0 else f"{key}|reference={digests[r]}"] = i
+            self._rows[_key_text(lo, hi, d, form, None if r < 0 else digests[r])] = i
         self._verified: dict[int, Certificate] = {}
         self._lock = threading.Lock()
 
@@ -370,19 +372,18 @@ def find_many_in_packs(
     out: list[Certificate | None] = [None] * len(requests)
     keys, by_degree = [], {}
     # A build asks for the same few references on every interval (the canonical family):
-    # each one's canonical form and digest once, the interval's part of the key per request.
-    suffixes: dict[tuple[int, bytes], str] = {}
+    # each one's digest once; otherwise the key is `certificate_key`'s.
+    digests: dict[tuple[int, bytes], str] = {}
     for i, (lo, hi, d, ref) in enumerate(requests):
-        d = int(d)
-        if ref is None:
-            suffix = ""
-        else:
+        lo, hi, d, form = check_request(lo, hi, d, formulation)
+        digest = None
+        if ref is not None:
             raw = check_reference(ref, d)
             memo = (d, raw.tobytes())
-            if memo not in suffixes:
-                suffixes[memo] = f"|reference={reference_digest(raw)}"
-            suffix = suffixes[memo]
-        keys.append(certificate_key(lo, hi, d, formulation) + suffix)
+            if memo not in digests:
+                digests[memo] = reference_digest(raw)
+            digest = digests[memo]
+        keys.append(_key_text(lo, hi, d, form, digest))
         by_degree.setdefault(d, []).append(i)
     for d, wanted in by_degree.items():
         for directory in directories:
