@@ -186,7 +186,7 @@ def momrisk_models(
       so the bound at a position does not depend on how big the map is; with the local
       support (default) it is exactly 0 (plus the tail mass) wherever the step's own
       noise box cannot reach the obstacle.
-    - `model="local"`: `cover=mr.PerState(grid)`, which scales the obstacle polynomial
+    - `model="local"` (the default): `cover=mr.PerState(grid)`, which scales the obstacle polynomial
       over each step's own box $s_t + L_t[-k, k]^2$: tighter still, and blind to the
       larger noise of later steps. `width` and `local_support=False` are a tiled
       cover's: given with it they raise, rather than be ignored.
