@@ -122,3 +122,14 @@ def test_per_step_bounds_and_block_diagonal_jacobian(models):
             fd = (float(m.upper(path[t] + e)) - float(m.upper(path[t] - e))) / (2 * h)
             assert abs(fd - float(jac[t, i])) <= 1e-6 * max(1.0, abs(fd))
     np.testing.assert_allclose(upper, jax.vmap(m.upper)(path), rtol=0, atol=1e-14)
+
+
+def test_per_state_models_of_one_structure_share_one_compilation(problems):
+    # The closed loop's case (examples/mpc): a new estimate of the laws, a new model of
+    # the default per-state kind, the same compiled program; each against its own truth.
+    models = [mr.risk_model(p, 20, cover=mr.PerState()) for p in problems]
+    assert len({jax.tree_util.tree_structure(m) for m in models}) == 1
+    f = jax.jit(eqx.debug.assert_max_traces(lambda m, s: m.bounds(s), max_traces=1))
+    for i, (p, m) in enumerate(zip(problems, models)):
+        _brackets_monte_carlo(p, STATES[1], f(m, STATES[1]), seed=100 + i)
+    assert len({tuple(_pair(f(m, STATES[1]))) for m in models}) == len(models)
