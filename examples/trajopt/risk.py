@@ -261,7 +261,8 @@ def _gaussian_rule(obstacle: Obstacle, poly) -> tuple[dict[str, np.ndarray], np.
     return {v: g.ravel() for v, g in zip(axes, grids)}, weights.ravel()
 
 
-def _cantelli_obstacle(obstacle: Obstacle) -> ObstacleRisk:
+def cantelli_obstacle(obstacle: Obstacle) -> ObstacleRisk:
+    """Cantelli's one-sided bound for one obstacle, `(local position, sqrt_cov) -> (0, upper)` (not localised)."""
     rules = [_gaussian_rule(obstacle, c.polynomial) for c in obstacle.constraints]
 
     def bounds(position, sqrt_cov):
@@ -289,7 +290,7 @@ def cantelli_method(scenario: Scenario, width: float = 0.3) -> RiskMethod:
     return RiskMethod(
         "cantelli",
         ((0, scenario.steps + 1),),
-        (tuple(_cantelli_obstacle(o) for o in scenario.obstacles),),
+        (tuple(cantelli_obstacle(o) for o in scenario.obstacles),),
         localisations(scenario, width),
         True,
     )
@@ -300,7 +301,8 @@ def cantelli_method(scenario: Scenario, width: float = 0.3) -> RiskMethod:
 # ---------------------------------------------------------------------------------
 
 
-def _sampled_obstacle(obstacle: Obstacle, key: Array, n: int, smoothing: float) -> ObstacleRisk:
+def sampled_obstacle(obstacle: Obstacle, key: Array, n: int, smoothing: float) -> ObstacleRisk:
+    """A sigmoid-smoothed average over `n` fixed draws, `(local position, sqrt_cov) -> (estimate, estimate)`."""
     k_noise, k_par = jax.random.split(key)
     xi = jax.random.normal(k_noise, (2, n), jnp.float64)
     params = {
@@ -335,7 +337,7 @@ def sampled_method(
     return RiskMethod(
         "sampled",
         ((0, scenario.steps + 1),),
-        (tuple(_sampled_obstacle(o, k, n, smoothing) for o, k in zip(scenario.obstacles, keys)),),
+        (tuple(sampled_obstacle(o, k, n, smoothing) for o, k in zip(scenario.obstacles, keys)),),
         localisations(scenario, width),
         False,
     )
