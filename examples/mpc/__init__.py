@@ -1,0 +1,1 @@
+"""Closed-loop receding-horizon planning with certified risk (`python -m examples.mpc --out DIR`)."""
