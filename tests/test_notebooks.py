@@ -91,7 +91,7 @@ def test_notebook_runs_and_draws_labelled_figures(path, sizes, monkeypatch):
 
 
 def test_notebooks_exist():
-    assert {"01_paper.ipynb", "02_examples.ipynb", "03_planning.ipynb"} <= {p.name for p in NOTEBOOKS}
+    assert {"01_paper.ipynb", "02_examples.ipynb", "03_planning.ipynb", "04_mpc.ipynb"} <= {p.name for p in NOTEBOOKS}
 
 
 @pytest.mark.parametrize("path", NOTEBOOKS, ids=lambda p: p.name)
