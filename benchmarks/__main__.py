@@ -70,6 +70,11 @@ MODES: dict[str, dict[str, list[str]]] = {
     "bench_default": {
         "quick": ["--degree", "20", "--quick", "--cases", "disk-uniform,disk-belief-corr,example1", "--no-pack-cases", ""],
     },
+    # The closed-loop study: 1,000 + 1,000 + 1,000 + 200 episodes in full (about 40 min on
+    # 2 cores); not in the smoke run (tests/test_mpc.py runs its parts).
+    "bench_mpc": {
+        "quick": ["--episodes", "100", "--mppi-episodes", "20"],
+    },
     "bench_multivariate": {
         "quick": ["--example1", "4,6,8", "--example2", "6"],
         "smoke": ["--example1", "4", "--example2", ""],

@@ -11,6 +11,7 @@ from __future__ import annotations
 import argparse
 import datetime
 import json
+import os
 import pathlib
 import platform
 import sys
@@ -80,7 +81,7 @@ def main(argv=None) -> dict:
     summary = {
         "command": " ".join(["python -m examples.mpc", *(argv if argv is not None else sys.argv[1:])]),
         "date": datetime.datetime.now(datetime.timezone.utc).isoformat(timespec="seconds"),
-        "machine": {"platform": platform.platform(), "processor": platform.processor(),
+        "machine": {"platform": platform.platform(), "processor": platform.processor(), "cores": os.cpu_count(),
                     "device": str(jax.devices()[0]), "python": platform.python_version(), "jax": jax.__version__},
         "scenario": {"dt": scenario.dt, "horizon": scenario.horizon, "steps": scenario.steps,
                      "step_risk": scenario.step_risk, "horizon_risk": scenario.horizon_risk,
@@ -90,7 +91,10 @@ def main(argv=None) -> dict:
         "wall_s": time.perf_counter() - t_start,
     }
     (args.out / "summary.json").write_text(json.dumps(summary, indent=2))
-    print(f"wrote {args.out}/summary.json, episode.png, episode.gif, risk.png in {summary['wall_s']:.0f} s")
+    (args.out / "results.md").write_text("# Closed-loop MPC: the study\n\n" + experiment.tables(summary))
+    print(experiment.tables(summary))
+    print(f"wrote {args.out}/summary.json, results.md, records.npz, episode.png, episode.gif, risk.png "
+          f"in {summary['wall_s']:.0f} s")
     return summary
 
 

@@ -112,3 +112,43 @@ def summarise(scenario: Scenario, records: loop.Record) -> dict:
         "replans_braking": int((records.status == BRAKE).sum()),
         "episodes_braking": int((records.status == BRAKE).any(axis=1).sum()),
     }
+
+
+def tables(summary: dict) -> str:
+    """The study's `summary.json` as markdown: the machine, the real-time table and the closed-loop table."""
+    m, sc = summary["machine"], summary["scenario"]
+    out = [
+        f"Written by `{summary['command']}` on {summary['date']}; {m['processor'] or m['platform']}, "
+        f"{m.get('cores', '?')} cores, "
+        f"{m['device']}, Python {m['python']}, jax {m['jax']}; {summary['wall_s']:.0f} s in all.",
+        "",
+        f"Horizon N = {sc['horizon']} steps of {sc['dt']} s, episodes of {sc['steps']} steps; limits: "
+        f"{sc['step_risk']} per step, {sc['horizon_risk']} over the horizon; certified degree {sc['degree']}, "
+        f"{sc['sigmas']}σ truncation (its tail mass is in every bound); MPPI: {sc['rollouts']} rollouts.",
+        "",
+        "**Warm re-plan** (one jitted control step, called once per step from Python, after the first call):",
+        "",
+        "| planner / risk | median (ms) | 95th percentile (ms) | first call (s) | traces |",
+        "| --- | --- | --- | --- | --- |",
+    ]
+    for key, r in summary["realtime"].items():
+        out.append(f"| {key} | {r['median_ms']:.1f} | {r['p95_ms']:.1f} | {r['first_call_s']:.1f} | {r['traces']} |")
+    out += [
+        "",
+        "**Closed loop** (independent obstacle paths, sizes, measurement and robot noise per episode; the "
+        "episode bound is the mean of the certified bounds of the steps taken, summed over the episode, "
+        "which bounds the probability that an episode collides; for `sampled` it is an estimate):",
+        "",
+        "| planner / risk | episodes | collisions | rate, 95 % interval | episode bound ± SE | largest step bound "
+        "| arrived | time to goal (s) | path (m) | braking re-plans (episodes) | re-plans holding the last plan |",
+        "| --- | --- | --- | --- | --- | --- | --- | --- | --- | --- | --- |",
+    ]
+    for key, s in summary["closed_loop"].items():
+        lo, hi = s["collision_rate_95ci"]
+        out.append(
+            f"| {key} | {s['episodes']} | {s['collisions']} | {s['collision_rate']:.4f} [{lo:.4f}, {hi:.4f}] "
+            f"| {s['episode_bound']:.4f} ± {s['episode_bound_se']:.4f} | {s['max_step_bound']:.2e} "
+            f"| {s['arrived']:.1%} | {s['time_to_goal_s']:.2f} | {s['path_length_m']:.2f} "
+            f"| {s['replans_braking']} ({s['episodes_braking']}) | {s['replans_warm']} of {s['replans']} |"
+        )
+    return "\n".join(out) + "\n"
