@@ -66,7 +66,9 @@ nav:
   - How it works: how-it-works.md
   - Problem files and the CLI: problem-files.md
   - Guarantees and validation: guarantees.md
-  - Examples and notebooks: examples.md
+  - Examples and notebooks:
+      - examples.md
+      - The MPC study: mpc/results.md
   - API reference:
       - risk_model, covers, certificates: api/risk_model.md
       - Models and bounds: api/models.md
