@@ -32,6 +32,8 @@ import numpy as np
 import qpax
 from jaxtyping import Array, Float, Int
 
+import momrisk_jax as mr
+
 from .risk import StepRisk
 from .scenario import Scenario
 
@@ -161,7 +163,7 @@ class SCP(eqx.Module):
 
         def one_round(u, radius):
             rel = horizon.positions(x, u) - means
-            _, upper, jac = _per_step(risk, rel, sqrt_covs)
+            _, upper, jac = mr.per_step_bounds(risk.bounds, rel, sqrt_covs)
             grads = jnp.einsum("kj,kjn->kn", jac, gam)  # d upper_k / d u
             upper = jnp.maximum(upper, 1e-300)
             log_rows = grads / upper[:, None]
@@ -192,13 +194,6 @@ class SCP(eqx.Module):
         new_upper = _step_uppers(risk, horizon, x, u, means, sqrt_covs)
         # The first round's bounds are the warm start's: no second evaluation for it.
         return _choose(risk, horizon, x, means, sqrt_covs, u, new_upper, warm, uppers[0])
-
-
-def _per_step(risk: StepRisk, rel, sqrt_covs):
-    # Imported here so that the planners depend on the library's public API only.
-    from momrisk_jax import per_step_bounds
-
-    return per_step_bounds(risk.bounds, rel, sqrt_covs)
 
 
 class MPPI(eqx.Module):
