@@ -16,7 +16,7 @@ import scipy.linalg
 import scipy.stats
 
 from examples.mpc import experiment, loop
-from examples.mpc.planners import BRAKE, MPPI, NEW, SCP, WARM, Horizon
+from examples.mpc.planners import FALLBACK, MPPI, NEW, SCP, WARM, Horizon
 from examples.mpc.risk import step_risk
 from examples.mpc.scenario import Scenario, dumbbell
 
@@ -115,8 +115,8 @@ def test_short_episode_compiles_once_and_keeps_its_limits(scenario, certified, p
         records.append(rec)
     assert len(step.traces) == 1
     rec = jax.tree.map(lambda *v: np.stack(v), *records)
-    assert set(np.unique(rec.status)) <= {NEW, WARM, BRAKE}
-    taken = rec.status != BRAKE
+    assert set(np.unique(rec.status)) <= {NEW, WARM, FALLBACK}
+    taken = rec.status != FALLBACK
     assert np.all(rec.risk[taken] <= scenario.step_risk * (1 + 1e-6))
     # The plan heads for the goal: the robot is further along x than it started.
     assert rec.robot[-1, 0] > rec.robot[0, 0] + 1.0
@@ -135,7 +135,7 @@ def _closed_loop_statistic(scenario, risk, n):
     # lower 95 % limit stays under the mean episode bound (plus 3 standard errors).
     assert low <= bound.mean() + 3 * bound.std(ddof=1) / np.sqrt(n), (hits, n, bound.mean())
     assert summary["collisions"] == hits
-    # Most episodes arrive: the limits do not freeze the planner (some brake and arrive late).
+    # Most episodes arrive: the limits do not freeze the planner (some fall back and arrive late).
     assert summary["arrived"] >= 0.75
     return summary
 

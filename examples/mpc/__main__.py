@@ -54,6 +54,16 @@ def main(argv=None) -> dict:
             realtime[key] = experiment.realtime(scenario, planner, risk)
             print(f"{key:28s} median {realtime[key]['median_ms']:7.1f} ms, p95 {realtime[key]['p95_ms']:7.1f} ms",
                   flush=True)
+    # The issue's size for the sampling planner, 1,000 rollouts of 20 steps, and the
+    # gradient planner at the same horizon (the closed loop runs N = 15: at 20 the far
+    # steps' spread alone puts some plans over the limit, see the docs).
+    longer = Scenario(horizon=20)
+    long_risk = step_risk(longer, "certified")
+    for planner in (SCP(), MPPI()):
+        key = f"{type(planner).__name__} / certified, N = 20"
+        realtime[key] = experiment.realtime(longer, planner, long_risk)
+        print(f"{key:28s} median {realtime[key]['median_ms']:7.1f} ms, p95 {realtime[key]['p95_ms']:7.1f} ms",
+              flush=True)
 
     closed = {}
     records = {}
@@ -65,7 +75,7 @@ def main(argv=None) -> dict:
     for key, s in closed.items():
         lo, hi = s["collision_rate_95ci"]
         print(f"{key:20s} collisions {s['collisions']}/{s['episodes']} (95% CI {lo:.4f}-{hi:.4f}), "
-              f"episode bound {s['episode_bound']:.4f}, braking re-plans {s['replans_braking']}", flush=True)
+              f"episode bound {s['episode_bound']:.4f}, failed re-plans {s['replans_failed']}", flush=True)
 
     # What the figures and statistics come from, per method: replotting needs no rerun.
     np.savez_compressed(args.out / "records.npz", **{

@@ -16,7 +16,7 @@ import scipy.stats
 from tqdm.auto import tqdm
 
 from . import loop
-from .planners import BRAKE, WARM
+from .planners import FALLBACK, WARM
 from .risk import StepRisk
 from .scenario import Scenario
 
@@ -109,8 +109,11 @@ def summarise(scenario: Scenario, records: loop.Record) -> dict:
         "path_length_m": float(np.nanmean(lengths)),
         "replans": int(records.status.size),
         "replans_warm": int((records.status == WARM).sum()),
-        "replans_braking": int((records.status == BRAKE).sum()),
-        "episodes_braking": int((records.status == BRAKE).any(axis=1).sum()),
+        "replans_failed": int((records.status == FALLBACK).sum()),
+        "episodes_failed": int((records.status == FALLBACK).any(axis=1).sum()),
+        # Failed re-plans whose applied step itself broke the per-step limit (a fallback
+        # can still meet the limits: braking hard often does).
+        "steps_over_limit": int((records.risk > scenario.step_risk * (1 + 1e-6)).sum()),
     }
 
 
@@ -140,8 +143,9 @@ def tables(summary: dict) -> str:
         "which bounds the probability that an episode collides; for `sampled` it is an estimate):",
         "",
         "| planner / risk | episodes | collisions | rate, 95 % interval | episode bound ± SE | largest step bound "
-        "| arrived | time to goal (s) | path (m) | braking re-plans (episodes) | re-plans holding the last plan |",
-        "| --- | --- | --- | --- | --- | --- | --- | --- | --- | --- | --- |",
+        "| arrived | time to goal (s) | path (m) | failed re-plans (episodes) | steps taken over the limit "
+        "| re-plans holding the last plan |",
+        "| --- | --- | --- | --- | --- | --- | --- | --- | --- | --- | --- | --- |",
     ]
     for key, s in summary["closed_loop"].items():
         lo, hi = s["collision_rate_95ci"]
@@ -149,6 +153,7 @@ def tables(summary: dict) -> str:
             f"| {key} | {s['episodes']} | {s['collisions']} | {s['collision_rate']:.4f} [{lo:.4f}, {hi:.4f}] "
             f"| {s['episode_bound']:.4f} ± {s['episode_bound_se']:.4f} | {s['max_step_bound']:.2e} "
             f"| {s['arrived']:.1%} | {s['time_to_goal_s']:.2f} | {s['path_length_m']:.2f} "
-            f"| {s['replans_braking']} ({s['episodes_braking']}) | {s['replans_warm']} of {s['replans']} |"
+            f"| {s['replans_failed']} ({s['episodes_failed']}) | {s['steps_over_limit']} "
+            f"| {s['replans_warm']} of {s['replans']} |"
         )
     return "\n".join(out) + "\n"

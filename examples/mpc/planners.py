@@ -20,7 +20,8 @@ The cost is $\sum_k w_p \lVert \hat p_k - g \rVert^2 + w_v \lVert \hat v_N \rVer
 
 Each returns a `Plan`: the controls, and which candidate it is. A plan is applied only
 if its own risks, evaluated again, meet the limits; else the warm start, if it does;
-else the planner brakes and counts a failure (`Plan.status`).
+else (a failure, counted: `Plan.status`) the one of the plan, the warm start and
+braking hard that breaks the limits least.
 """
 
 from __future__ import annotations
@@ -38,7 +39,7 @@ from .risk import StepRisk
 from .scenario import Scenario
 
 # Plan.status values.
-NEW, WARM, BRAKE = 0, 1, 2
+NEW, WARM, FALLBACK = 0, 1, 2
 
 
 class Horizon(eqx.Module):
@@ -102,10 +103,13 @@ class Horizon(eqx.Module):
 
         return jax.lax.scan(one, x[2:], None, length=n)[1]
 
-    def meets_limits(self, upper: Float[Array, " N"]) -> Array:
+    def violation(self, upper: Float[Array, " *b N"]) -> Float[Array, " *b"]:
+        """How far a plan's step risks break the limits, as a fraction of them (<= 1: they hold)."""
+        return jnp.maximum(jnp.max(upper, axis=-1) / self.step_risk, jnp.sum(upper, axis=-1) / self.horizon_risk)
+
+    def meets_limits(self, upper: Float[Array, " *b N"]) -> Array:
         # A hair of slack: a QP solved to 1e-6 lands on the limit, not inside it.
-        tol = 1.0 + 1e-6
-        return (jnp.max(upper) <= self.step_risk * tol) & (jnp.sum(upper) <= self.horizon_risk * tol)
+        return self.violation(upper) <= 1.0 + 1e-6
 
 
 class Plan(eqx.Module):
@@ -115,8 +119,8 @@ class Plan(eqx.Module):
 
     - `controls`: `(N, 2)`; `upper`: the step risks' upper bounds along it, `(N,)`.
     - `status`: `NEW` (the planner's own plan met the limits), `WARM` (the last plan,
-      shifted, did; for `MPPI` the best rollout that met them), or `BRAKE` (neither: a
-      failure; braking is applied).
+      shifted, did; for `MPPI` the best rollout that met them), or `FALLBACK` (neither:
+      a failure; the least violating of the plan, the warm start and braking hard is applied).
     """
 
     controls: Float[Array, "N 2"]
@@ -130,26 +134,29 @@ def _step_uppers(risk: StepRisk, horizon: Horizon, x, u, means, sqrt_covs):
 
 
 def _choose(risk, horizon, x, means, sqrt_covs, new, new_upper, warm, warm_upper) -> Plan:
-    ok_new, ok_warm = horizon.meets_limits(new_upper), horizon.meets_limits(warm_upper)
     brake = horizon.brake(x)
-    controls = jnp.where(ok_new, new, jnp.where(ok_warm, warm, brake))
-    upper = jnp.where(ok_new, new_upper, jnp.where(ok_warm, warm_upper, jnp.nan))
-    status = jnp.where(ok_new, NEW, jnp.where(ok_warm, WARM, BRAKE))
+    candidates = jnp.stack([new, warm, brake])
     # Braking was never planned against the limits: its risks are evaluated like any plan's.
-    upper = jnp.where(status == BRAKE, _step_uppers(risk, horizon, x, brake, means, sqrt_covs), upper)
-    return Plan(controls, upper, status)
+    uppers = jnp.stack([new_upper, warm_upper, _step_uppers(risk, horizon, x, brake, means, sqrt_covs)])
+    violation = horizon.violation(uppers)
+    ok = horizon.meets_limits(uppers)
+    pick = jnp.where(ok[0], 0, jnp.where(ok[1], 1, jnp.argmin(violation)))
+    status = jnp.where(ok[0], NEW, jnp.where(ok[1], WARM, FALLBACK))
+    return Plan(candidates[pick], uppers[pick], status)
 
 
 class SCP(eqx.Module):
     """Sequential convex programming with exact Jacobians and `qpax` QPs.
 
     **Fields:** `rounds` of linearisation, `trust` the first trust region's half-width in
-    control units (halved each round), `penalty` the slack's cost per unit of log-risk.
+    control units (halved each round), `penalty` the slack's cost per unit of log-risk,
+    `backoff` the fraction of each limit the QPs keep in reserve.
     """
 
     rounds: int = eqx.field(static=True, default=3)
     trust: float = eqx.field(static=True, default=1.0)
     penalty: float = eqx.field(static=True, default=1e3)
+    backoff: float = eqx.field(static=True, default=0.05)
 
     def __call__(self, risk: StepRisk, horizon: Horizon, x, means, sqrt_covs, warm, key) -> Plan:
         del key
@@ -158,7 +165,10 @@ class SCP(eqx.Module):
         big_h = jnp.zeros((n2 + 1, n2 + 1)).at[:n2, :n2].set(h).at[n2, n2].set(1e-6)
         big_g = jnp.concatenate([g, jnp.array([self.penalty])])
         gam = horizon.Gamma
-        log_eps, delta = jnp.log(horizon.step_risk), horizon.horizon_risk
+        # The linearised rows aim a little inside the limits: a plan on a linearised
+        # limit lands just over the true one as often as under it.
+        log_eps = jnp.log((1.0 - self.backoff) * horizon.step_risk)
+        delta = (1.0 - self.backoff) * horizon.horizon_risk
         eye = jnp.eye(n2)
 
         def one_round(u, radius):
@@ -226,7 +236,7 @@ class MPPI(eqx.Module):
         mean = jnp.einsum("r,rnk->nk", weights / jnp.maximum(jnp.sum(weights), 1e-300), samples)
         mean_upper = _step_uppers(risk, horizon, x, mean, means, sqrt_covs)
         # The weighted mean need not meet the limits where the rollouts that do are far
-        # apart; the best rollout that does (the last plan is one) is then the plan, as
-        # status WARM.
-        best = jnp.argmin(cost)
+        # apart; the best rollout that does is then the plan, as status WARM.
+        # No rollout meets them: the least violating one is the fallback's candidate.
+        best = jnp.where(jnp.any(feasible), jnp.argmin(cost), jnp.argmin(horizon.violation(upper)))
         return _choose(risk, horizon, x, means, sqrt_covs, mean, mean_upper, samples[best], upper[best])

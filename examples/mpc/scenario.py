@@ -85,7 +85,7 @@ class Scenario:
     """
 
     dt: float = 0.25
-    horizon: int = 20
+    horizon: int = 15
     steps: int = 36
     start: tuple[float, float] = (0.0, 0.0)
     goal: tuple[float, float] = (10.0, 0.0)
