@@ -56,8 +56,6 @@ Where $K$ misses (or covers) the enclosure the bounds are exactly 0 (or 1), as f
 
 from __future__ import annotations
 
-import dataclasses
-
 import functools
 import math
 
@@ -427,10 +425,9 @@ class LocalModel(AbstractRiskModel):
             raise MomriskError(f"LocalModel: on_failure must be 'raise' or 'warn', got {on_failure!r}")
         notes = []
         groups, pairs = self._samples(sc, laws=method == "fitted", notes=notes)
-        # The laws serve the plan's re-planning (`expectation`), which a per-state model
-        # never does after this; kept, they are static fields, and a new estimate of the
-        # same structure (another law of the same family) would compile the bounds afresh.
-        self.moments = dataclasses.replace(self.moments, distributions=())
+        # Kept for evaluation only: a new estimate of the same structure (another law of
+        # the same family) then shares the compiled bounds.
+        self.moments = self.moments.for_evaluation()
         e0 = np.eye(d + 1)[0]
         # The paper's, then (fitted) per group of sample laws (a fraction of L's bound)
         # one for their mixture, and after all those one for the group's faintest law;

@@ -51,6 +51,7 @@ everything cut is reported (`Expectation.truncation`) for the caller to add.
 
 from __future__ import annotations
 
+import dataclasses
 import functools
 import math
 from collections.abc import Iterable, Mapping, Sequence
@@ -452,6 +453,14 @@ class MomentPlan(eqx.Module):
     moving: frozenset[str] | None = eqx.field(static=True, default=None)
     shift_ranges: tuple[tuple[str, float, float], ...] = eqx.field(static=True, default=())
     distributions: tuple[tuple[str, Distribution], ...] = eqx.field(static=True, default=(), repr=False)
+
+    def for_evaluation(self) -> MomentPlan:
+        """This plan without what only re-planning (`expectation`) reads: `shift_ranges`, `distributions`.
+
+        Both are static fields: kept, plans of one structure but other laws or ranges
+        would trace apart. A model that keeps a plan to evaluate keeps this one.
+        """
+        return dataclasses.replace(self, shift_ranges=(), distributions=())
 
     @property
     def low(self) -> Array:
