@@ -48,22 +48,21 @@ def main(argv=None) -> dict:
     monte_carlo = step_risk(scenario, "sampled", samples=10_000)
 
     realtime = {}
+
+    def timed(key, scenario, planner, risk):
+        realtime[key] = r = experiment.realtime(scenario, planner, risk)
+        print(f"{key:28s} median {r['median_ms']:7.1f} ms, p95 {r['p95_ms']:7.1f} ms", flush=True)
+
     for planner in (SCP(), MPPI()):
         for name, risk in (*((k, risks[k]) for k in ("certified", "cantelli")), ("monte carlo 10k", monte_carlo)):
-            key = f"{type(planner).__name__} / {name}"
-            realtime[key] = experiment.realtime(scenario, planner, risk)
-            print(f"{key:28s} median {realtime[key]['median_ms']:7.1f} ms, p95 {realtime[key]['p95_ms']:7.1f} ms",
-                  flush=True)
+            timed(f"{type(planner).__name__} / {name}", scenario, planner, risk)
     # The issue's size for the sampling planner, 1,000 rollouts of 20 steps, and the
     # gradient planner at the same horizon (the closed loop runs N = 15: at 20 the far
     # steps' spread alone puts some plans over the limit, see the docs).
     longer = Scenario(horizon=20)
     long_risk = step_risk(longer, "certified")
     for planner in (SCP(), MPPI()):
-        key = f"{type(planner).__name__} / certified, N = 20"
-        realtime[key] = experiment.realtime(longer, planner, long_risk)
-        print(f"{key:28s} median {realtime[key]['median_ms']:7.1f} ms, p95 {realtime[key]['p95_ms']:7.1f} ms",
-              flush=True)
+        timed(f"{type(planner).__name__} / certified, N = 20", longer, planner, long_risk)
 
     closed = {}
     records = {}

@@ -129,8 +129,11 @@ def _prediction(dyn: Dynamics, state: State, n: int):
 
 def _inside(scenario: Scenario, relative: Array, level: Array) -> Array:
     values = {"x1": relative[0], "x2": relative[1], "e": level}
-    return jnp.all(jnp.stack([(c.lower <= c.polynomial.evaluate(values)) & (c.polynomial.evaluate(values) <= c.upper)
-                              for c in scenario.obstacle.constraints]))
+    inside = []
+    for c in scenario.obstacle.constraints:
+        p = c.polynomial.evaluate(values)
+        inside.append((c.lower <= p) & (p <= c.upper))
+    return jnp.all(jnp.stack(inside))
 
 
 def control_step(scenario: Scenario, planner, risk: StepRisk, state: State, key: PRNGKeyArray) -> tuple[State, Record]:

@@ -129,8 +129,7 @@ class Plan(eqx.Module):
 
 
 def _step_uppers(risk: StepRisk, horizon: Horizon, x, u, means, sqrt_covs):
-    rel = horizon.positions(x, u) - means
-    return jax.vmap(lambda m, s: risk.bounds(m, s)[1])(rel, sqrt_covs)
+    return risk.uppers(horizon.positions(x, u) - means, sqrt_covs)
 
 
 def _choose(risk, horizon, x, means, sqrt_covs, new, new_upper, warm, warm_upper) -> Plan:
@@ -228,7 +227,7 @@ class MPPI(eqx.Module):
         rel = jax.vmap(horizon.positions, in_axes=(None, 0))(x, samples) - means
         covs = jnp.broadcast_to(sqrt_covs, (self.rollouts, *sqrt_covs.shape))
         upper = risk.upper_many(rel.reshape(-1, 2), covs.reshape(-1, 2, 2), self.evaluated).reshape(-1, n)
-        feasible = jax.vmap(horizon.meets_limits)(upper)
+        feasible = horizon.meets_limits(upper)
         cost = jax.vmap(horizon.cost, in_axes=(None, 0))(x, samples)
         cost = jnp.where(feasible, cost, jnp.inf)
         weights = jax.nn.softmax(-(cost - jnp.min(cost)) / self.temperature)

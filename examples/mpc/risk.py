@@ -64,6 +64,10 @@ class StepRisk(eqx.Module):
         """`(lower, upper)` for one step with relative position $N(\\mu, L L^T)$."""
         return self.fn(self.model, mu, sqrt_cov)
 
+    def uppers(self, mu: Float[Array, "M 2"], sqrt_cov: Float[Array, "M 2 2"]) -> Float[Array, " M"]:
+        """The upper bound of each of `M` steps."""
+        return jax.vmap(lambda m, s: self.bounds(m, s)[1])(mu, sqrt_cov)
+
     def gap(self, mu: Float[Array, "*b 2"], sqrt_cov: Float[Array, "*b 2 2"]) -> Float[Array, " *b"]:
         """How far the $k\\sigma$ box $\\mu + L[-k, k]^2$ misses the hull (> 0: it misses)."""
         radius = self.sigmas * jnp.sum(jnp.abs(sqrt_cov), axis=-1)
@@ -78,7 +82,7 @@ class StepRisk(eqx.Module):
         gap = self.gap(mu, sqrt_cov)
         count = min(count, mu.shape[0])
         _, near = jax.lax.top_k(-gap, count)
-        upper = jax.vmap(lambda m, s: self.bounds(m, s)[1])(mu[near], sqrt_cov[near])
+        upper = self.uppers(mu[near], sqrt_cov[near])
         rest = jnp.where(gap > 0.0, self.tail, 1.0)
         return rest.at[near].set(upper)
 
