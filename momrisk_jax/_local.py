@@ -182,8 +182,11 @@ def _reaches(a, b, edge: float = 1.0 + 2.0 * BLEND):
     return (a < edge) & (b > -edge) & ~((a <= -1.0) & (b >= 1.0))
 
 
+@functools.partial(jax.checkpoint, policy=jax.checkpoint_policies.nothing_saveable)
 def _local_law(moments: MomentPlan, enclosure, interval, shifts, loadings):
     # The local scaling at one state: the measure of z (values, weights), and K(s) = [a, b].
+    # Recomputed in reverse mode rather than saved: its convolutions are (d + 1)^2 points
+    # per part, which under `vmap` of a gradient put a batch's residuals in main memory.
     vals, w = moments.local_measure(shifts, loadings)
     c, h = local_scaling(*enclosure, vals)
     return (vals - c) / h, w, (interval[0] - c) / h, (interval[1] - c) / h
@@ -320,6 +323,12 @@ def _fill(inside: np.ndarray, outside: np.ndarray, solved: set, g: np.ndarray) -
             sub[i, k] = max(options, key=length) if options else None
             if sub[i, k] is not None:
                 outside[i, k] = outside[sub[i, k]]
+
+
+def _member_values(table, rows, cols, m, squeezed):
+    # Every member's bound on each grid interval `(rows, cols)`: on the law as it is, then squeezed.
+    t = table[rows, cols]
+    return jnp.concatenate([t @ m, jnp.einsum("kjd,kd->kj", t, squeezed)], axis=-1)
 
 
 class LocalModel(AbstractRiskModel):
@@ -622,12 +631,11 @@ class LocalModel(AbstractRiskModel):
         if side == "lower":
             upper = jnp.ones(())
         else:
-            values = jnp.concatenate([self.inside[ui, uj] @ m, jnp.einsum("kjd,kd->kj", self.inside[ui, uj], squeezed)], axis=-1)
+            values = _member_values(self.inside, ui, uj, m, squeezed)
             upper = _least_family(uw, least(values + jnp.tile(self.margin_inside[ui, uj], 2)))
         if side == "upper":
             lower = jnp.zeros(())
         else:
-            outside = self.outside[li, lj]
-            values = jnp.concatenate([outside @ m, jnp.einsum("kjd,kd->kj", outside, squeezed_inner)], axis=-1)
+            values = _member_values(self.outside, li, lj, m, squeezed_inner)
             lower = lw @ (1.0 - least(values + jnp.tile(self.margin_outside[li, lj], 2)))
         return _finish(self, s, L, lower, upper, result, throw, enclosures=(enclosure,))

@@ -120,7 +120,7 @@ def _weighted_moments(z: Float[Array, " n"], w: Float[Array, " n"], degree: int)
     """
     if jnp.size(z) > _UNROLL_POINTS:
         return chebyshev_moments(z, w, degree)
-    return _fused_moments(jnp.asarray(z), jnp.asarray(w), degree)
+    return _recomputed_moments(jnp.asarray(z), jnp.asarray(w), degree)
 
 
 def _chebyshev_terms(z: Array, degree: int, second_kind: bool = False) -> list[Array]:
@@ -173,6 +173,16 @@ def _fused_moments_jvp(degree, primals, tangents):
     tangent = [jnp.sum(dw * t) for t in _chebyshev_terms(z, degree)]
     tangent = [tangent[0]] + [dt + k * jnp.sum(wdz * u) for k, (dt, u) in enumerate(zip(tangent[1:], U), start=1)]
     return value, jnp.stack(tangent)
+
+
+# Reverse mode saves nothing of the moments' forward pass but their inputs: the
+# backward pass recomputes the T_k and U_k inside the fusion that consumes them. Saved,
+# they are 2(d + 1) values per point: at d = 40, 2.2 MB per state of a per-state model's
+# 1,681-point convolutions, so `vmap` of its gradient over 64 states ran from main memory
+# at 830 us per state where 16 states took 450; recomputed, 64 states take 200-240.
+_recomputed_moments = jax.checkpoint(
+    _fused_moments, static_argnums=(2,), policy=jax.checkpoint_policies.nothing_saveable
+)
 
 
 def _clenshaw(x: Float[Array, "*n"], coeffs: Float[Array, "*r e+1"], second_kind: bool = False) -> Float[Array, "*r *n"]:
