@@ -134,7 +134,7 @@ def run(config: Config, out_dir: str | os.PathLike, *, verbose: bool = True) -> 
     started = time.perf_counter()
     scenario = make_scenario(steps=config.steps, degree=config.degree, delta=config.delta, obstacles=config.obstacles)
     initial = warm_start(scenario)
-    plans, planners = {}, {}
+    plans, planners, compiled = {}, {}, {}
     # momrisk last when it starts from Cantelli's plan; the table keeps METHODS' order.
     order = sorted(METHODS, key=lambda n: n == "momrisk") if config.momrisk_start == "cantelli" else METHODS
     for name in order:
@@ -142,10 +142,12 @@ def run(config: Config, out_dir: str | os.PathLike, *, verbose: bool = True) -> 
         planners[name] = Planner(scenario, _method(name, scenario, config))
         start = plans["cantelli"][0].controls if name == "momrisk" and config.momrisk_start == "cantelli" else initial
         trust = config.trust if name == "momrisk" else None
+        compiled[name] = planners[name].compile(start)
         plan = planners[name].optimise(start, maxiter=config.maxiter, trust=trust)
         plans[name] = (plan, time.perf_counter() - t0)
         if verbose:
-            print(f"[{name}] {plan.message} after {plan.iterations} iterations ({plans[name][1]:.1f} s)", flush=True)
+            print(f"[{name}] {plan.message} after {plan.iterations} iterations ({plan.wall_s:.1f} s warm, "
+                  f"{plans[name][1]:.1f} s with the build and compilation)", flush=True)
     # The risk-unaware warm start, measured by the certified bounds (reference only).
     warm = planners["momrisk"].evaluate(initial, "warm start")
 
@@ -170,6 +172,7 @@ def run(config: Config, out_dir: str | os.PathLike, *, verbose: bool = True) -> 
             "solver_message": plan.message,
             "iterations": plan.iterations,
             "wall_s": wall,
+            "compile_s": compiled[name],
             "solve_s": plan.wall_s,
             "positions": plan.positions.tolist(),
             "mc_step_risk": mc.step_risk.tolist(),
@@ -215,7 +218,7 @@ def table(summary: dict) -> str:
     """The results as a fixed-width text table."""
     head = (
         f"{'method':<11} {'cost':>7} {'MC risk':>9} {'stderr':>8} {'95% up':>8} {'<= delta':>8} "
-        f"{'bound sum':>9} {'active':>14} {'SLSQP':>6} {'wall s':>7}"
+        f"{'bound sum':>9} {'active':>14} {'SLSQP':>6} {'solve s':>7} {'wall s':>7}"
     )
     lines = [head, "-" * len(head)]
     for name, r in summary["methods"].items():
@@ -223,7 +226,7 @@ def table(summary: dict) -> str:
         lines.append(
             f"{name:<11} {r['cost']:7.3f} {r['mc_risk']:9.2e} {r['mc_stderr']:8.1e} {r['mc_upper95']:8.1e} "
             f"{str(r['holds']):>8} {r['risk_budget_used']:9.4f} {active[:14]:>14} "
-            f"{'ok' if r['solver_success'] else 'FAIL':>6} {r['wall_s']:7.1f}"
+            f"{'ok' if r['solver_success'] else 'FAIL':>6} {r['solve_s']:7.2f} {r['wall_s']:7.1f}"
         )
     w = summary["warm_start"]
     lines.append(
@@ -238,6 +241,7 @@ def table(summary: dict) -> str:
         f"{summary['mc_samples']} Monte Carlo runs per plan; momrisk per-step upper >= MC - 3 stderr "
         f"(plan and warm start): {cert}; total {summary['total_wall_s']:.1f} s"
     )
+    lines.append("solve s: SLSQP's warm solve, once compiled; wall s: with the model's build and the compilation")
     failed = [n for n, r in summary["methods"].items() if not r["solver_success"]]
     if failed:
         lines.append("SLSQP reported failure for: " + ", ".join(failed) + " (their final iterates are verified above)")

@@ -56,7 +56,8 @@ class Plan:
     - `lower`: the same for the method's lower bounds (0 where it has none).
     - `active`: the active chance constraints, as `"step t"` or `"total"`.
     - `success`, `message`, `iterations`: SLSQP's report.
-    - `wall_s`: time spent, compilation included.
+    - `wall_s`: time spent solving (after `Planner.compile`, the warm solve; on a
+        planner not compiled before, its compilation too).
     """
 
     method: str
@@ -93,6 +94,7 @@ class Planner:
         self._target = np.concatenate([scenario.goal, np.zeros(2)])
         self._positions = jax.jit(self._position_fn)
         self._cost = jax.jit(jax.value_and_grad(self._cost_fn))
+        self._hessian = jax.jit(jax.hessian(self._cost_fn))
         self._risk = jax.jit(self._risk_fn)
         self._last = (None, None)
 
@@ -176,6 +178,16 @@ class Planner:
         other._last = (None, None)
         return other
 
+    def compile(self, controls: np.ndarray) -> float:
+        """Trace and compile the cost and the chance constraints (once per planner), at `controls`.
+
+        **Returns:** the seconds it took, so that a solve after it is timed warm.
+        """
+        start = time.perf_counter()
+        u = jnp.asarray(np.asarray(controls, float).ravel())
+        jax.block_until_ready((self._cost(u), self._hessian(u), self._risk(u), self._positions(u)))
+        return time.perf_counter() - start
+
     def evaluate(self, controls: np.ndarray, name: str | None = None) -> Plan:
         """A `Plan` for given controls, without optimising: cost, risk values, active constraints."""
         return self._plan(np.asarray(controls, float).ravel(), name or self.method.name, True, "not optimised", 0, 0.0)
@@ -218,7 +230,7 @@ class Planner:
         """
         start = time.perf_counter()
         u0 = np.asarray(initial, float).ravel()
-        hessian = np.asarray(jax.hessian(self._cost_fn)(jnp.asarray(u0)))
+        hessian = np.asarray(self._hessian(jnp.asarray(u0)))
         chol = np.linalg.cholesky(hessian).T
         c_inv = scipy.linalg.solve_triangular(chol, np.eye(u0.size))
         if trust is not None:
