@@ -52,7 +52,8 @@ MODES: dict[str, dict[str, list[str]]] = {
     },
     "bench_model": {
         "quick": ["--degrees", "20,40", "--batches", "1,1000"],
-        "smoke": ["--degrees", "20", "--batches", "1", "--noise", "uniform", "--method", "paper"],
+        "smoke": ["--degrees", "20", "--batches", "1", "--noise", "uniform", "--method", "paper",
+                  "--online-degree", "12", "--online-batches", "8", "--chunks", "4"],
     },
     "bench_tightness": {
         "quick": ["--degree", "20", "--quick"],

@@ -40,6 +40,21 @@ state; the batches it would spend more than a few minutes on are not run (`LIMIT
 run once) before timing; each entry is the median (min–max) of repeated
 `time.perf_counter` timings divided by the batch size.
 
+**The default model, where planners call it** (`--online-degree`, 40 by default; `0`
+skips it). `mr.risk_model(problem, d)` as a user builds it (the per-state cover with
+the shipped certificates; for a belief `sqrt_cov_bound` and `gaussian_tail`), each
+noise kind in a fresh process, prints two more tables:
+
+- *plain `vmap` against chunking*: `jit(vmap(value_and_grad(m.upper)))` over the whole
+  batch, as a user writes it, next to the best of `jit(lax.map(..., batch_size=c))`
+  over the chunk sizes `--chunks`, and the Monte Carlo above; the ratios plain / best
+  chunk and plain / MC (the Gaussian beliefs' rows are item 3 of issue 32);
+- *a path's bounds and Jacobian in one call*: `mr.per_step_bounds(m.bounds, path)` for
+  a 20-step path, jitted, with the model passed as an argument, with the model
+  partitioned once (`eqx.partition`; only its arrays passed), and closed over
+  (compute only); beside them the floor of any jitted call (an identity on the path)
+  and the time to flatten the model's pytree.
+
 Peak memory: each (noise, degree) runs in a fresh process, and each noise kind's
 Monte Carlo in another (it does not depend on the degree; the model's process records its
 peak before it times the Monte Carlo); a process runs its
@@ -70,6 +85,7 @@ import jax
 
 jax.config.update("jax_enable_x64", True)
 
+import equinox as eqx  # noqa: E402
 import jax.numpy as jnp  # noqa: E402
 import numpy as np  # noqa: E402
 
@@ -231,6 +247,89 @@ def run_mc(noise: str, batches: list[int]) -> list[dict]:
     return rows
 
 
+# The path of the latency table, and the chunk sizes tried against plain vmap.
+PATH_STEPS = 20
+CHUNKS = "16,64,256,1024"
+
+
+def default_model(noise: str, degree: int):
+    """`mr.risk_model` of `noise` at `degree`, with nothing but what a belief needs."""
+    kwargs = {"sqrt_cov_bound": 1.25 * np.abs(BELIEF_L[noise]), "gaussian_tail": True} if noise in BELIEF_L else {}
+    return mr.risk_model(problems()[noise], degree, **kwargs)
+
+
+def run_online(noise: str, degree: int, batches: list[int], chunks: list[int]) -> dict:
+    """The default model's plain vmap against chunking and the Monte Carlo, and a path's latency (one process)."""
+    t = time.perf_counter()
+    model = default_model(noise, degree)
+    built = time.perf_counter() - t
+    L = sqrt_cov(noise)
+    problem = problems()[noise]
+    value_grad = lambda m, s: jax.value_and_grad(m.upper)(s, L)
+    plain = jax.jit(jax.vmap(value_grad, in_axes=(None, 0)))
+    chunked = {c: jax.jit(lambda m, s, c=c: jax.lax.map(lambda x: value_grad(m, x), s, batch_size=c)) for c in chunks}
+    mc = jax.jit(monte_carlo_fn(problem, L))
+    rows = []
+    for n in sorted(b for b in batches if b > 1):
+        states = states_for(problem, n)
+        t_plain = time_per_state(plain, (model, states), n)
+        tried = {c: time_per_state(g, (model, states), n) for c, g in chunked.items() if c < n}
+        best = min(tried, key=lambda c: tried[c].median) if tried else None
+        t_mc = time_per_state(mc, (states,), n)
+        rows.append({"n": n, "plain": dataclasses.astuple(t_plain), "chunk": best,
+                     "best": dataclasses.astuple(tried[best]) if best else None, "mc": dataclasses.astuple(t_mc)})
+        print(f"  {noise} d={degree} batch={n}: plain vmap {fmt(t_plain)} us, chunks "
+              + ", ".join(f"{c}: {fmt(v)}" for c, v in tried.items()) + f", MC {fmt(t_mc)} us, load {load()}",
+              file=sys.stderr, flush=True)
+    # A path: per-step bounds and their Jacobian, three ways of handing the model in.
+    path = states_for(problem, PATH_STEPS)
+    Ls = () if L is None else (jnp.broadcast_to(L, (PATH_STEPS, *L.shape)),)
+    per_step = lambda m, p, *Ls: mr.per_step_bounds(m.bounds, p, *Ls)
+    dynamic, static = eqx.partition(model, eqx.is_array)
+    ways = {
+        "argument": (jax.jit(per_step), (model, path, *Ls)),
+        "partitioned": (jax.jit(lambda dyn, p, *Ls: per_step(eqx.combine(dyn, static), p, *Ls)), (dynamic, path, *Ls)),
+        "closed": (jax.jit(lambda p, *Ls: per_step(model, p, *Ls)), (path, *Ls)),
+        "floor": (jax.jit(lambda p: p), (path,)),
+    }
+    latency = {k: dataclasses.astuple(time_per_state(f, a, 1)) for k, (f, a) in ways.items()}
+    leaves = jax.tree_util.tree_leaves(model)
+    latency["flatten"] = dataclasses.astuple(timing(lambda: jax.tree_util.tree_flatten(model), repeat=200))
+    print(f"  {noise} d={degree} path of {PATH_STEPS}: " + ", ".join(f"{k} {fmt(Timing(*v))} us" for k, v in latency.items())
+          + f" ({len(leaves)} leaves), load {load()}", file=sys.stderr, flush=True)
+    return {"rows": rows, "latency": latency, "built": built, "leaves": len(leaves), "load": load(),
+            "describe": model.describe()["cover"]}
+
+
+def print_online(online: dict, degree: int) -> None:
+    """The default model's two tables (see the module docstring)."""
+    print(f"\nThe default model (`mr.risk_model(problem, {degree})`), value+grad of the upper bound, µs per state, "
+          "median (min–max);")
+    print("plain = `jit(vmap(...))` over the whole batch; best chunk = the fastest `lax.map` chunk size tried; "
+          "MC as above:\n")
+    print("| noise | cover | d | batch | plain vmap | best chunk (size) | MC, 10k samples | plain / best chunk | plain / MC |")
+    print("|---|---|---|---|---|---|---|---|---|")
+    for noise, r in online.items():
+        for row in r["rows"]:
+            plain, t_mc = Timing(*row["plain"]), Timing(*row["mc"])
+            if row["best"] is None:
+                best, ratio = "(batch too small)", ""
+            else:
+                b = Timing(*row["best"])
+                best, ratio = f"{fmt(b)} ({row['chunk']})", f"{plain.median / b.median:.2f}"
+            print(f"| {noise} | {r['describe']} | {degree} | {row['n']} | {fmt(plain)} | {best} | {fmt(t_mc)} | {ratio} | "
+                  f"{plain.median / t_mc.median:.2f} |")
+    print(f"\nA {PATH_STEPS}-step path, `jit` of `mr.per_step_bounds(m.bounds, path)` (bounds and Jacobian), µs per call, "
+          "median (min–max):\n")
+    print("| noise | d | model as argument | partitioned once | closed over (compute) | any jitted call (floor) | "
+          "flatten the model | leaves |")
+    print("|---|---|---|---|---|---|---|---|")
+    for noise, r in online.items():
+        lat = {k: fmt(Timing(*v)) for k, v in r["latency"].items()}
+        print(f"| {noise} | {degree} | {lat['argument']} | {lat['partitioned']} | {lat['closed']} | {lat['floor']} | "
+              f"{lat['flatten']} | {r['leaves']} |")
+
+
 def child(args: list[str]) -> list[dict]:
     """Runs `bench_model.py --child ...` in a fresh process; its JSON rows."""
     proc = subprocess.run([sys.executable, __file__, "--child", *args], stdout=subprocess.PIPE, text=True)
@@ -249,13 +348,23 @@ def main(argv=None) -> None:
     parser.add_argument("--batches", default="1,1000,100000")
     parser.add_argument("--noise", default=",".join(NOISES))
     parser.add_argument("--method", default="paper", choices=("paper", "atlas"), help="certificates (default paper)")
+    parser.add_argument("--online-degree", type=int, default=40,
+                        help="degree of the default model's tables (0: not run)")
+    parser.add_argument("--online-batches", default="1000,10000", help="batches of the plain-vmap table")
+    parser.add_argument("--chunks", default=CHUNKS, help="chunk sizes tried against plain vmap")
     parser.add_argument("--child", nargs="+", help=argparse.SUPPRESS)  # internal: one process's share
     args = parser.parse_args(argv)
     batches = [int(b) for b in args.batches.split(",")]
     if args.child:
         what, noise, *rest = args.child
-        rows = run_mc(noise, batches) if what == "mc" else run_model(noise, int(rest[0]), batches, rest[1], args.method)
-        print(json.dumps(rows))
+        if what == "online":
+            out = run_online(noise, int(rest[0]), [int(b) for b in args.online_batches.split(",")],
+                             [int(c) for c in args.chunks.split(",")])
+        elif what == "mc":
+            out = run_mc(noise, batches)
+        else:
+            out = run_model(noise, int(rest[0]), batches, rest[1], args.method)
+        print(json.dumps(out))
         return
     degrees = [int(d) for d in args.degrees.split(",")]
     noises = [ALIASES.get(k, k) for k in args.noise.split(",")]
@@ -265,7 +374,8 @@ def main(argv=None) -> None:
     print(f"machine: {machine()}")
     print(f"load average at start: {load()}")
     print(f"devices: {jax.devices()}; method: {args.method}\n", flush=True)
-    common = ["--batches", args.batches, "--method", args.method]
+    common = ["--batches", args.batches, "--method", args.method, "--online-batches", args.online_batches,
+              "--chunks", args.chunks]
     rows = []
     with tempfile.TemporaryDirectory(prefix="momrisk-bench-") as cache_dir:  # the children's cache, removed after
         for noise in noises:
@@ -273,6 +383,7 @@ def main(argv=None) -> None:
             for d in degrees:
                 done = {r["n"]: r for r in child(["model", noise, str(d), cache_dir, *common])}
                 rows += [(noise, d, n, done.get(n), mc[n]) for n in sorted(batches)]
+    online = {noise: child(["online", noise, str(args.online_degree), *common]) for noise in noises} if args.online_degree else {}
     print(f"load average at end: {load()}\n")
     print("µs per state, median (min–max) over the repeats; MC timed in the model's process, ratio = value+grad")
     print("/ MC (medians, two alternations); peak RSS of the process up to that batch (model: one process per")
@@ -290,6 +401,8 @@ def main(argv=None) -> None:
               f"{r['ratio']:.2f} | {r['rss']:.0f} | {m['rss']:.0f} | {r['load'].split(',')[0]} |")
     runtimes = sorted({round(r["runtime"]) for *_, r, _ in rows if r is not None})
     print(f"\nruntime alone (Python, JAX, the library imported, nothing built): {runtimes[0]}–{runtimes[-1]} MiB")
+    if online:
+        print_online(online, args.online_degree)
 
 
 if __name__ == "__main__":

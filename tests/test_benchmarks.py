@@ -152,3 +152,27 @@ def test_workspace_upper_bounds_are_at_least_the_truth(smoke):
     assert values, body
     # upper / truth at the worst state of each band: a certified bound is >= the truth.
     assert all(v >= 1.0 - 1e-6 and math.isfinite(v) for v in values), ratios
+
+
+def median(cell: str) -> float:
+    """The median of a `median (min–max)` timing cell."""
+    return float(re.match(rf"({NUMBER}) \(", cell).group(1))
+
+
+def test_model_prints_the_default_models_vmap_and_latency_tables(smoke):
+    body = section(smoke, "bench_model").split("The default model", 1)[1]
+    (vmapped,) = rows(body, "uniform")[:1]
+    # noise | cover | d | batch | plain | best chunk (size) | MC | plain / best | plain / MC
+    assert vmapped[1] == "PerState()" and vmapped[2:4] == ["12", "8"], vmapped
+    plain, best, mc = median(vmapped[4]), median(vmapped[5]), median(vmapped[6])
+    assert vmapped[5].endswith("(4)"), vmapped  # the one chunk size the smoke run tries
+    # The ratios are those of the medians printed beside them (each cell rounded to 3
+    # significant digits, the ratio to 2 decimals).
+    assert float(vmapped[7]) == pytest.approx(plain / best, rel=0.01, abs=0.006)
+    assert float(vmapped[8]) == pytest.approx(plain / mc, rel=0.01, abs=0.006)
+    (latency,) = rows(body.split("-step path", 1)[1], "uniform")
+    # noise | d | argument | partitioned | closed | floor | flatten | leaves
+    argument, partitioned, closed, floor = (median(c) for c in latency[2:6])
+    # A path's bounds and Jacobian cost more than an identity jitted on the same path.
+    assert min(argument, partitioned, closed) > floor > 0.0, latency
+    assert int(latency[7]) > 0
