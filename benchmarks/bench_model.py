@@ -124,10 +124,14 @@ def problems() -> dict[str, mr.Problem]:
     return {k: dataclasses.replace(uniform, variables={**uniform.variables, "x1": a, "x2": b}) for k, (a, b) in noise.items()}
 
 
+def belief_options(noise: str) -> dict:
+    """What a model of a belief is built with (`sqrt_cov_bound`, `gaussian_tail`); nothing for bounded noise."""
+    return {"sqrt_cov_bound": 1.25 * np.abs(BELIEF_L[noise]), "gaussian_tail": True} if noise in BELIEF_L else {}
+
+
 def build_model(noise: str, degree: int, cache, method: str = "paper") -> mr.advanced.RiskModel:
     """The state model of `noise` at `degree` (a belief model takes `sqrt_cov`)."""
-    kwargs = {"sqrt_cov_bound": 1.25 * np.abs(BELIEF_L[noise]), "gaussian_tail": True} if noise in BELIEF_L else {}
-    return mr.advanced.RiskModel(problems()[noise], degree, cache=cache, method=method, **kwargs)
+    return mr.advanced.RiskModel(problems()[noise], degree, cache=cache, method=method, **belief_options(noise))
 
 
 def sqrt_cov(noise: str):
@@ -252,17 +256,10 @@ PATH_STEPS = 20
 CHUNKS = "16,64,256,1024"
 
 
-def default_model(noise: str, degree: int):
-    """`mr.risk_model` of `noise` at `degree`, with nothing but what a belief needs."""
-    kwargs = {"sqrt_cov_bound": 1.25 * np.abs(BELIEF_L[noise]), "gaussian_tail": True} if noise in BELIEF_L else {}
-    return mr.risk_model(problems()[noise], degree, **kwargs)
-
-
 def run_online(noise: str, degree: int, batches: list[int], chunks: list[int]) -> dict:
     """The default model's plain vmap against chunking and the Monte Carlo, and a path's latency (one process)."""
-    t = time.perf_counter()
-    model = default_model(noise, degree)
-    built = time.perf_counter() - t
+    # The default: nothing but what a belief needs.
+    model = mr.risk_model(problems()[noise], degree, **belief_options(noise))
     L = sqrt_cov(noise)
     problem = problems()[noise]
     value_grad = lambda m, s: jax.value_and_grad(m.upper)(s, L)
@@ -297,8 +294,7 @@ def run_online(noise: str, degree: int, batches: list[int], chunks: list[int]) -
     latency["flatten"] = dataclasses.astuple(timing(lambda: jax.tree_util.tree_flatten(model), repeat=200))
     print(f"  {noise} d={degree} path of {PATH_STEPS}: " + ", ".join(f"{k} {fmt(Timing(*v))} us" for k, v in latency.items())
           + f" ({len(leaves)} leaves), load {load()}", file=sys.stderr, flush=True)
-    return {"rows": rows, "latency": latency, "built": built, "leaves": len(leaves), "load": load(),
-            "describe": model.describe()["cover"]}
+    return {"rows": rows, "latency": latency, "leaves": len(leaves), "describe": model.describe()["cover"]}
 
 
 def print_online(online: dict, degree: int) -> None:
