@@ -1,7 +1,7 @@
 r"""Offline solves of eq. (Ind2): a semi-infinite LP (default) and the paper's SOS program.
 
 Both formulations minimise $\int_{-1}^{1} p$ (or, given a reference measure $\mu$
-by its Chebyshev moments, $E_\mu[p]$: see `_solve_lp`) over Chebyshev coefficients
+by its Chebyshev moments, $E_\mu[p]$: see `_exchange`) over Chebyshev coefficients
 $c_0..c_d$ subject to $p \ge 1$ on the $\ge 1$ intervals and $p \ge 0$ on
 $[-1, 1]$, and both hand their answer to `verify_and_lift`, which makes it
 feasible exactly; the solvers only need to be accurate, never trusted.
@@ -83,8 +83,10 @@ _MORE_ROUNDS = 4
 _REL_GAP = 1e-2
 # Grid points per coefficient of a weighted LP (the paper's takes 2): a concentrated mu needs them.
 _WEIGHTED_GRID = 8
-# Caps on p tried in turn when a weighted LP fails (see `_solve_lp`).
+# Caps on p tried in turn when a weighted LP fails (see `_exchange`).
 _CAPS = (None, 1e5, 1e3)
+# Weights of the uniform law mixed into a reference whose LP still failed (see `_solve_lp`).
+_SMOOTHING = (1e-9, 1e-6, 1e-3)
 
 
 def _penalty(degree: int) -> float:
@@ -125,14 +127,15 @@ def fit_certificate(
     - `reference`: `None` for the paper's objective $\int_{-1}^{1} p$, or the
       Chebyshev moments $m_k = E_\mu[T_k]$, $k = 0..d$, of a measure $\mu$ on
       $[-1, 1]$: then both polynomials minimise $E_\mu[p]$ (plus the rounding
-      margins of the bound, see `_solve_lp`), the sharpest certificate for $\mu$
+      margins of the bound, see `_exchange`), the sharpest certificate for $\mu$
       and those near it. Solved for, and recorded (`Certificate.reference`), in
       canonical form (`canonical_reference`: 34 significant bits, about 10 digits), so that the
       certificate is exactly what its cache key names.
 
     **Returns:** a verified `Certificate`, with `status` how the solve ended (the
     worse of its two polynomials', see `STATUSES`): `"best_iterate"` when a weighted
-    LP failed and its best polynomial so far (at worst $p = 1$, valid) was kept, which
+    LP failed, as did its retries on the smoothed reference (`_solve_lp`), and its
+    best polynomial so far (at worst $p = 1$, valid) was kept, which
     `get_certificate` neither caches nor, by default, returns. Raises `MomriskError`
     for bad input and `SolverError` when the solver fails.
     """
@@ -279,6 +282,47 @@ def _solve_lp(
     ge1: tuple[_Interval, ...], degree: int, solver: str, reference: np.ndarray | None = None
 ) -> tuple[np.ndarray, np.ndarray, str]:
     r"""The "lp" solve; returns the coefficients, their critical points and how it ended (`STATUSES`).
+
+    A weighted solve that fails (`"best_iterate"`) is tried again on the reference
+    smoothed, $(1 - \epsilon)\,\mu + \epsilon\,U$ with $U$ uniform on $[-1, 1]$, for
+    each $\epsilon$ of `_SMOOTHING`. If one converges, the cheapest polynomial of all
+    (by its cost under $\mu$ itself, the lift included) is kept, `"inaccurate"`.
+    A (numerically) atomic $\mu$ is what fails: a law of $z$ from discrete variables,
+    whose moments lie on the boundary of the moment cone, where $p$ is free between the
+    atoms and the discretised LP unbounded until the grid holds them all. Mixed with a
+    little mass everywhere the LP is bounded; its optimum costs at most
+    $\epsilon E_U[p^*] / (1 - \epsilon)$ more under $\mu$ than $\mu$'s own optimum
+    $p^*$. On the validity campaign's case 38 (seed 20240611, d = 60, a variable of five
+    atoms) the exchange failed after 12.8 s, and what it kept gave
+    $E_\mu[p_K] + E_\mu[p_{\bar K}] = 1.078$ (1 is the floor); the smoothed solves
+    converge in 0.3 s each, to 1.002.
+    """
+    found = _exchange(ge1, degree, solver, reference)
+    if found[2] != "best_iterate":
+        return found
+    uniform = integral_weights(degree) / 2.0
+    penalty = _penalty(degree)
+
+    def cost(c: np.ndarray) -> float:
+        # As the exchange charges it: E_mu[p], the penalty, and the lift still needed.
+        return float(reference @ c) + penalty * float(np.sum(np.abs(c))) + max(_shortfall(c, ge1)[0], 0.0)
+
+    tried = [found[:2]]
+    for eps in _SMOOTHING:
+        c, critical, ended = _exchange(ge1, degree, solver, (1.0 - eps) * reference + eps * uniform)
+        if ended != "best_iterate":
+            tried.append((c, critical))
+    if len(tried) == 1:
+        return found
+    # A converged smoothed solve bounds what a fit can gain: the cheapest polynomial is
+    # at least as sharp, be it one the failed solve had kept (p = 1 where that is optimal).
+    return (*min(tried, key=lambda t: cost(t[0])), "inaccurate")
+
+
+def _exchange(
+    ge1: tuple[_Interval, ...], degree: int, solver: str, reference: np.ndarray | None = None
+) -> tuple[np.ndarray, np.ndarray, str]:
+    r"""Discretise, reduce locally, exchange (the module's note): `_solve_lp` for one reference.
 
     With a `reference` (Chebyshev moments of a probability measure $\mu$) the
     objective is $E_\mu[p] = m \cdot c$ plus $\kappa \sum_k |c_k|$, the rounding

@@ -86,6 +86,70 @@ def test_a_failed_fit_is_valid_marked_and_never_cached(tmp_path, failing_lp):
         get_certificate(*K, D, reference=m, cache=cache, on_failure="ignore")
 
 
+def test_a_failed_weighted_lp_is_solved_again_on_the_smoothed_reference(tmp_path, monkeypatch):
+    # The LP fails for the reference itself (as it does for a law of z near the boundary
+    # of the moment cone) and solves for any other: the fit is the smoothed one's, marked
+    # "inaccurate", valid, cached, and as sharp under the reference as the unbroken fit.
+    import momrisk_jax.offline._fit as fit_module
+
+    m = truncated_normal_moments(0.3, 0.05, D)
+    unbroken = fit_certificate(*K, D, reference=m)
+    real = fit_module._clarabel_lp
+    ref = certificate_module.canonical_reference(m)
+    raw = ref / ref[0]  # the weights the solve sees
+
+    def lp(vander, bounds, weights, penalty, cap):
+        if penalty > 0.0 and np.array_equal(weights, raw):
+            raise SolverError("the CLARABEL solve of the certificate failed with status 'NumericalError' (simulated)")
+        return real(vander, bounds, weights, penalty, cap)
+
+    monkeypatch.setattr(fit_module, "_clarabel_lp", lp)
+    cert = fit_certificate(*K, D, reference=m)
+    assert cert.status == "inaccurate" and dense_valid(cert)
+    for got, want in ((cert.inside, unbroken.inside), (cert.outside, unbroken.outside)):
+        # Within the exchange's relative gap (1e-2) of the unbroken fit, and far below p = 1.
+        assert raw @ got <= 1.02 * (raw @ want) + 1e-9
+    cache = CertificateCache(tmp_path)
+    cached = get_certificate(*K, D, reference=m, cache=cache)
+    assert cached.status == "inaccurate" and np.array_equal(cached.inside, cert.inside)
+    assert len(list(tmp_path.glob("??/*.json"))) == 1 and CertificateCache(tmp_path).get(*K, D, reference=m) == cached
+
+
+# The Chebyshev moments of the law of z (d = 60) whose weighted LP for K = [-1, 0.634...]
+# failed in the validity campaign (seed 20240611, case 38: a discrete variable of five atoms).
+CASE_38 = {
+    "upper": 0.6343932841636455,
+    "moments": [
+        1.0, 0.42817678925348446, 0.27483554632635787, 0.20014814448950347, 0.009192463321596733,
+        0.009548835011628398, 0.49595469556516036, 0.7819209760637023, 0.46752675011521205,
+        0.6622299217269756, 0.2284155638917582, 0.01761153202096466, -0.05250597476697294,
+        0.33656526054255664, 0.5162484141765162, 0.5726333383354358, 0.7768568926258013, 0.40484278794610873,
+        0.15347813682456035, -0.11280627397354692, 0.281846487079747, 0.19764485048654024,
+        0.5225359609466977, 0.8786463658325374, 0.5342905455036089, 0.24705543513118755, 0.13944388878007885,
+        0.14173825334000867, -0.14039024007797707, 0.6058236509561539, 0.7040513791143894,
+        0.5388825198751874, 0.5704756031627767, 0.33963104771100916, -0.04370973221375607,
+        -0.0899007430052734, 0.46637653597281314, 0.3439677953720093, 0.7032458101166412, 0.7052642613416538,
+        0.4634950537001714, 0.07300258980103536, -0.002852267287835275, 0.20442125090630725,
+        0.17211253917776048, 0.6429212802904658, 0.7110145131591707, 0.67907921213191, 0.16179725565598346,
+        0.2035429359821137, 0.06897219385427888, -0.0542117565528315, 0.532192935992498, 0.701803878240753,
+        0.6316873329342343, 0.4169473044166807, 0.5073132332181558, -0.16290881016175263,
+        -0.02231639091951365, 0.41425015148706734, 0.402101066079922,
+    ],
+}
+
+
+@pytest.mark.slow
+def test_the_campaigns_failed_fit_converges_and_is_sharp():
+    # p_K + p_Kbar >= 1 on [-1, 1], so E[p_K] + E[p_Kbar] >= 1 for any law: an exact floor
+    # that the fit must come within 1 % of. Before the smoothing (12.8 s) the fit failed,
+    # and what it kept summed to 1.078.
+    m = np.array(CASE_38["moments"])
+    cert = fit_certificate(-1.0, CASE_38["upper"], 60, reference=m)
+    assert cert.status in ("optimal", "inaccurate") and dense_valid(cert)
+    total = m @ cert.inside + m @ cert.outside
+    assert 1.0 - 1e-12 <= total <= 1.01, total
+
+
 def test_a_non_converged_entry_on_disk_is_a_miss(tmp_path, solves):
     m = truncated_normal_moments(0.3, 0.05, D)
     cache = CertificateCache(tmp_path)
