@@ -287,9 +287,9 @@ def _solve_lp(
     smoothed, $(1 - \epsilon)\,\mu + \epsilon\,U$ with $U$ uniform on $[-1, 1]$, for
     each $\epsilon$ of `_SMOOTHING`. If one converges, the cheapest polynomial of all
     (by its cost under $\mu$ itself, the lift included) is kept, `"inaccurate"`.
-    A (numerically) atomic $\mu$ is what fails: a law of $z$ from discrete variables,
-    whose moments lie on the boundary of the moment cone, where $p$ is free between the
-    atoms and the discretised LP unbounded until the grid holds them all. Mixed with a
+    A $\mu$ near the boundary of the moment cone is what fails (numerically a few atoms,
+    as a law of $z$ from discrete variables is): $p$ is free between its atoms, and
+    the discretised LP unbounded until the grid holds them all. Mixed with a
     little mass everywhere the LP is bounded; its optimum costs at most
     $\epsilon E_U[p^*] / (1 - \epsilon)$ more under $\mu$ than $\mu$'s own optimum
     $p^*$. On the validity campaign's case 38 (seed 20240611, d = 60, a variable of five
@@ -298,7 +298,7 @@ def _solve_lp(
     converge in 0.3 s each, to 1.002.
     """
     found = _exchange(ge1, degree, solver, reference)
-    if found[2] != "best_iterate":
+    if found[2] != "best_iterate" or reference is None:
         return found
     uniform = integral_weights(degree) / 2.0
     penalty = _penalty(degree)
