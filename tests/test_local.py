@@ -8,6 +8,7 @@ gradients.
 """
 
 import dataclasses
+import functools
 
 import jax
 import jax.numpy as jnp
@@ -344,3 +345,31 @@ def test_squeezing_onto_the_grid_keeps_z_in_range_and_k_in_its_interval(a, width
                 assert psi[k][z == hi][0] == pytest.approx(g[j], abs=slack)
             if j == grid and 0 < i < grid:
                 assert psi[k][z == lo][0] == pytest.approx(g[i], abs=slack)
+
+
+@settings(max_examples=40, deadline=None, derandomize=True)
+@given(a=st.floats(-1.5, 1.5), width=st.floats(0.0, 3.0), grid=st.sampled_from([2, 5, 16, 64]), seed=st.integers(0, 2**16))
+def test_the_upper_squeezes_are_those_of_every_interval(a, width, grid, seed):
+    # `_upper_squeezed` computes four of the upper bound's eight laws and takes the
+    # rest from them or from the identity: it must give what squeezing every interval
+    # on its own (`_squeezed`, then the moments) gives, wherever K(s) lies.
+    from momrisk_jax._chebyshev import lobatto_points
+
+    rng = np.random.default_rng(seed)
+    d = 12
+    z = jnp.asarray(np.clip(rng.normal(rng.uniform(-1, 1), 0.3, 40), -1.0, 1.0))
+    w = jnp.asarray(rng.dirichlet(np.ones(40)))
+    g = jnp.asarray(lobatto_points(grid))
+    got, every = _both_squeezes(z, w, jnp.asarray(a), jnp.asarray(a + width), g, d)
+    np.testing.assert_allclose(got, every, rtol=0, atol=8 * EPS)
+
+
+@functools.partial(jax.jit, static_argnums=5)
+def _both_squeezes(z, w, a, b, g, d):
+    from momrisk_jax._local import _grid_intervals, _squeezed, _upper_squeezed
+    from momrisk_jax._moments import _weighted_moments
+
+    (rows, cols, _), _ = _grid_intervals(a, b, g)
+    moments_of = jax.vmap(lambda x: _weighted_moments(x, w, d))
+    every = moments_of(_squeezed(z, a, b, rows, cols, g))
+    return _upper_squeezed(_weighted_moments(z, w, d), moments_of, z, a, b, rows, cols, g), every
