@@ -302,11 +302,6 @@ def _solve_lp(
         return found
     uniform = integral_weights(degree) / 2.0
     penalty = _penalty(degree)
-
-    def cost(c: np.ndarray) -> float:
-        # As the exchange charges it: E_mu[p], the penalty, and the lift still needed.
-        return float(reference @ c) + penalty * float(np.sum(np.abs(c))) + max(_shortfall(c, ge1)[0], 0.0)
-
     tried = [found[:2]]
     for eps in _SMOOTHING:
         c, critical, ended = _exchange(ge1, degree, solver, (1.0 - eps) * reference + eps * uniform)
@@ -316,7 +311,7 @@ def _solve_lp(
         return found
     # A converged smoothed solve bounds what a fit can gain: the cheapest polynomial is
     # at least as sharp, be it one the failed solve had kept (p = 1 where that is optimal).
-    return (*min(tried, key=lambda t: cost(t[0])), "inaccurate")
+    return (*min(tried, key=lambda t: _cost(t[0], reference, penalty, _shortfall(t[0], ge1)[0])), "inaccurate")
 
 
 def _exchange(
@@ -356,8 +351,7 @@ def _exchange(
     # points for Newton's method to find.
     one = np.zeros(degree + 1)
     one[0] = 1.0
-    objective = lambda c: weights @ c + penalty * float(np.sum(np.abs(c)))
-    best, best_cost = (one, np.empty(0)), objective(one)
+    best, best_cost = (one, np.empty(0)), _cost(one, weights, penalty)
     caps = list(_CAPS)
     for _ in range(_MAX_ROUNDS + (_MORE_ROUNDS if weighted else 0)):
         grid = np.unique(grid)
@@ -384,21 +378,28 @@ def _exchange(
         if not tried or tried[0][1] > _TARGET:
             tried.append((c_lp, *_shortfall(c_lp, ge1)))
         done = False
-        # The lift adds a constant: it costs w_0 (int 1 = 2, or the mass of mu) per unit.
         for c, short, critical in tried:
-            cost = objective(c) + weights[0] * max(short, 0.0)
+            cost = _cost(c, weights, penalty, short)
             if cost < best_cost:
                 best, best_cost = (c, critical), cost
             done = done or short <= _TARGET
             grid = np.concatenate([grid, _violations(c, critical, pieces)])
         # The discretised LP is a relaxation: its optimum bounds the cost from below
         # (of the capped problem, once a cap is on). A weighted objective can be tiny (a risk of 1e-9), so its gap is relative.
-        lp_cost = objective(c_lp)
+        lp_cost = _cost(c_lp, weights, penalty)
         gap = _REL_GAP * max(lp_cost, 0.0) + _TARGET if weighted else _GAP
         if done or best_cost <= lp_cost + gap:
             # Under a cap the gap is that of the capped problem: not the LP's optimum.
             return (*best, "optimal" if caps[0] is None else "inaccurate")
     return (*best, "inaccurate")
+
+
+def _cost(c: np.ndarray, weights: np.ndarray, penalty: float, short: float = 0.0) -> float:
+    r"""What the exchange charges a polynomial: $w \cdot c + \kappa \sum_k |c_k|$, plus the lift its shortfall needs.
+
+    The lift adds a constant, which costs $w_0$ ($\int 1 = 2$, or the mass of $\mu$) per unit.
+    """
+    return weights @ c + penalty * float(np.sum(np.abs(c))) + weights[0] * max(short, 0.0)
 
 
 def _support_points(moments: np.ndarray) -> np.ndarray:
