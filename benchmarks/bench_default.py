@@ -52,7 +52,7 @@ import momrisk_jax as mr  # noqa: E402
 sys.path.insert(0, str(Path(__file__).parent))
 sys.path.insert(0, str(Path(__file__).parents[1]))
 from _common import machine  # noqa: E402
-from bench_tightness import disk_quadrature, sharp_at  # noqa: E402
+from bench_tightness import disk_quadrature, sharp_at, uniform_disk_truth  # noqa: E402
 
 R = (0.25, 0.35)
 SIGMA = 0.04
@@ -79,8 +79,6 @@ class Case:
 
 
 def _noise_law(noise: str):
-    if noise == "uniform":
-        return -0.1, 0.1, (lambda w: 5.0), (lambda w: (w + 0.1) / 0.2)
     if noise == "truncnorm":
         lo, hi = -3 * SIGMA, 3 * SIGMA
         mass = scipy.special.ndtr(3.0) - scipy.special.ndtr(-3.0)
@@ -97,6 +95,8 @@ def _noise_law(noise: str):
 
 
 def disk_truth_bounded(noise: str):
+    if noise == "uniform":  # the disk's area in the square, in closed form
+        return lambda s: (uniform_disk_truth(s, -0.1, 0.1), 0.0)
     law = _noise_law(noise)
     return lambda s: (disk_quadrature(s, *law), 0.0)
 

@@ -11,9 +11,10 @@ workspace, for three kinds of position noise:
 - ``belief``: a Gaussian belief x = s + L xi, L = 0.04 I, xi_i ~ N(0, 1), the model
   built for xi truncated to +-5 (gaussian_tail=True adds the mass beyond).
 
-Truths are independent of the library: given r and w1, the hit set in w2 is an
-interval, so the risk is a 1-D scipy quadrature of CDF differences over w1 and then
-over r (uniform and truncated normal); for the untruncated Gaussian belief it is
+Truths are independent of the library: for uniform noise the disk's area in the
+noise's square, in closed form, averaged over r by quadrature; for truncated normal
+noise, given r and w1 the hit set in w2 is an interval, so the risk is a 1-D scipy
+quadrature of CDF differences over w1 and then over r; for the untruncated Gaussian belief it is
 the noncentral chi-square CDF averaged over r. For each state: the truth, the upper
 bound of the paper's certificate (the default), of the atlas (method="atlas"), and
 the sharp degree-d bound for that state's own moment vector (an LP solved here,
@@ -26,6 +27,7 @@ from __future__ import annotations
 
 import argparse
 import dataclasses
+import math
 import sys
 import tempfile
 import time
@@ -69,24 +71,67 @@ def disk_problem(noise: str) -> tuple[mr.Problem, dict]:
 
 
 def truth(noise: str, s: np.ndarray) -> float:
-    """P(|s + w| <= r), by quadrature (bounded noise) or the noncentral chi-square CDF (belief)."""
+    """P(|s + w| <= r): the disk's area (uniform noise), nested quadrature (truncated normal), or the noncentral chi-square CDF (belief)."""
     d2 = float(s @ s)
     if noise == "belief":
         f = lambda r: scipy.stats.ncx2.cdf(r * r / SIGMA**2, 2, d2 / SIGMA**2)
         return scipy.integrate.quad(f, *R, epsabs=0, epsrel=1e-10, limit=200)[0] / (R[1] - R[0])
+    if noise == "uniform":
+        return uniform_disk_truth(s, -0.1, 0.1)
     # The laws' pdf and CDF in closed form: scipy.stats' frozen laws cost ~100 µs a call,
     # and the nested quadratures make ~1e5 calls per state.
-    if noise == "uniform":
-        lo, hi = -0.1, 0.1
-        pdf = lambda w: 5.0 if lo <= w <= hi else 0.0
-        cdf = lambda w: min(max((w - lo) / (hi - lo), 0.0), 1.0)
-    else:
-        lo, hi = -3 * SIGMA, 3 * SIGMA
-        mass = scipy.special.ndtr(3.0) - scipy.special.ndtr(-3.0)
-        pdf = lambda w: np.exp(-0.5 * (w / SIGMA) ** 2) / (SIGMA * np.sqrt(2 * np.pi) * mass) if lo <= w <= hi else 0.0
-        cdf = lambda w: min(max((scipy.special.ndtr(w / SIGMA) - scipy.special.ndtr(-3.0)) / mass, 0.0), 1.0)
-
+    lo, hi = -3 * SIGMA, 3 * SIGMA
+    mass = scipy.special.ndtr(3.0) - scipy.special.ndtr(-3.0)
+    pdf = lambda w: np.exp(-0.5 * (w / SIGMA) ** 2) / (SIGMA * np.sqrt(2 * np.pi) * mass) if lo <= w <= hi else 0.0
+    cdf = lambda w: min(max((scipy.special.ndtr(w / SIGMA) - scipy.special.ndtr(-3.0)) / mass, 0.0), 1.0)
     return disk_quadrature(s, lo, hi, pdf, cdf)
+
+
+def uniform_disk_truth(s: np.ndarray, lo: float, hi: float) -> float:
+    r"""P(|s + w| <= r), w uniform on the square [lo, hi]^2, r ~ U(R): the disk's area in the square, averaged over r.
+
+    The area of the disk $X^2 + Y^2 \le r^2$ in the box is in closed form (`_disk_box_area`)
+    and smooth in r but where the circle passes a corner of the box or touches an edge's line,
+    which are given to the one quadrature over r as break points. Good to about 1e-14:
+    the nested quadrature `disk_quadrature` it replaced (about 1 s a state) was off by up to 6e-9.
+    """
+    x1, x2, y1, y2 = s[0] + lo, s[0] + hi, s[1] + lo, s[1] + hi
+    kinks = [math.hypot(a, b) for a in (x1, x2) for b in (y1, y2)] + [abs(v) for v in (x1, x2, y1, y2)]
+    points = sorted(p for p in kinks if R[0] < p < R[1]) or None
+    area = scipy.integrate.quad(
+        lambda r: _disk_box_area(r, x1, x2, y1, y2), *R, epsabs=0, epsrel=1e-12, limit=200, points=points
+    )[0]
+    return area / ((hi - lo) ** 2 * (R[1] - R[0]))
+
+
+def _disk_box_area(r: float, x1: float, x2: float, y1: float, y2: float) -> float:
+    """Area of the disk of radius r about 0 in the box [x1, x2] x [y1, y2]: inclusion-exclusion of quadrants."""
+    return _quadrant(x2, y2, r) - _quadrant(x1, y2, r) - _quadrant(x2, y1, r) + _quadrant(x1, y1, r)
+
+
+def _quadrant(x: float, y: float, r: float) -> float:
+    r"""Area of $\{X^2 + Y^2 \le r^2,\ X \le x,\ Y \le y\}$.
+
+    Over $X = t$ the disk's chord is $|Y| \le h(t) = \sqrt{r^2 - t^2}$, of which $Y \le y$ keeps
+    $y + h$ where $|t| < c = \sqrt{r^2 - y^2}$ and all ($y > 0$) or nothing ($y < 0$) elsewhere;
+    $\int h = H$ in closed form.
+    """
+    if y <= -r or x <= -r:
+        return 0.0
+    H = lambda t: 0.5 * (t * math.sqrt(max(r * r - t * t, 0.0)) + r * r * math.asin(max(-1.0, min(1.0, t / r))))
+    x = min(x, r)
+    if y >= r:
+        return 2.0 * (H(x) - H(-r))
+    c = math.sqrt(r * r - y * y)
+    area = 0.0
+    if x > -c:
+        u = min(x, c)
+        area += y * (u + c) + H(u) - H(-c)
+    if y > 0.0:
+        area += 2.0 * (H(min(x, -c)) - H(-r))
+        if x > c:
+            area += 2.0 * (H(x) - H(c))
+    return area
 
 
 def disk_quadrature(s: np.ndarray, lo: float, hi: float, pdf, cdf) -> float:

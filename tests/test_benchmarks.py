@@ -12,6 +12,7 @@ import subprocess
 import sys
 from pathlib import Path
 
+import numpy as np
 import pytest
 
 from tests.test_paper import true_risk_example1, true_risk_illustrative
@@ -28,6 +29,32 @@ TABLES = {
     "bench_coupled": "| d | batch | orders | kept floats |",
 }
 NUMBER = r"[-+]?(?:\d+\.?\d*|\.\d+)(?:[eE][-+]?\d+)?"
+
+
+def test_the_disk_truth_for_uniform_noise_is_the_area_in_the_square():
+    # `bench_tightness`'s closed-form truth, which the disk tests and benchmarks compare
+    # the bounds with, against two independent computations: the area at fixed r as an
+    # integral of the disk's chords (adaptive quadrature), and the whole probability by
+    # a seeded Monte Carlo, within 5 standard errors.
+    import scipy.integrate
+    from benchmarks.bench_tightness import R, _disk_box_area, uniform_disk_truth
+
+    rng = np.random.default_rng(20261225)
+    for _ in range(200):
+        r, (cx, cy) = rng.uniform(*R), rng.uniform(-0.45, 0.45, 2)
+        x1, x2, y1, y2 = cx - 0.1, cx + 0.1, cy - 0.1, cy + 0.1
+        chord = lambda t: max(0.0, min(math.sqrt(max(r * r - t * t, 0.0)), y2) - max(-math.sqrt(max(r * r - t * t, 0.0)), y1))
+        a, b = max(x1, -r), min(x2, r)
+        ends = [sign * math.sqrt(r * r - y * y) for y in (y1, y2) if abs(y) < r for sign in (-1.0, 1.0)]
+        area = 0.0 if a >= b else scipy.integrate.quad(
+            chord, a, b, points=[p for p in ends if a < p < b] or None, epsabs=1e-15, epsrel=1e-12, limit=200)[0]
+        assert abs(_disk_box_area(r, x1, x2, y1, y2) - area) <= 1e-13, (r, cx, cy)
+    n = 2_000_000
+    w, radius = rng.uniform(-0.1, 0.1, (n, 2)), rng.uniform(*R, n)
+    for s in ([0.2, 0.1], [0.33, -0.12], [0.42, 0.0], [-0.2, -0.3]):
+        hit = np.mean(np.sum((np.asarray(s) + w) ** 2, axis=1) <= radius**2)
+        se = math.sqrt(hit * (1.0 - hit) / n)
+        assert abs(uniform_disk_truth(np.asarray(s), -0.1, 0.1) - hit) <= 5.0 * se + 1e-12, s
 
 
 @pytest.fixture(scope="module")

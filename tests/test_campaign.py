@@ -46,12 +46,15 @@ def test_prob_1d_cubic_against_roots_by_hand():
     assert got == pytest.approx([expected, expected], abs=1e-14)
 
 
-@pytest.mark.parametrize("mean,std,lo,hi", [(0.3, 0.2, -1.0, 2.0), (3.0, 0.5, -1.0, 1.0), (-3.0, 0.4, -1.0, 1.0)])
+# The support: across the mean, in either tail, and 40-79 std out (where a difference of
+# plain CDFs underflows to 0 / 0).
+@pytest.mark.parametrize("mean,std,lo,hi", [(0.3, 0.2, -1.0, 2.0), (3.0, 0.5, -1.0, 1.0), (-3.0, 0.4, -1.0, 1.0),
+                                            (-2.0, 0.025, 0.0, 0.1), (2.0, 0.05, -2.0, -0.1)])
 def test_truncnorm_cdf_and_ppf_match_scipy_stats(mean, std, lo, hi):
     t = TruthDist("truncnorm", lo, hi, mean=mean, std=std)
     ref = scipy.stats.truncnorm((lo - mean) / std, (hi - mean) / std, loc=mean, scale=std)
     x, u = np.linspace(lo, hi, 11), np.linspace(0.01, 0.99, 11)
-    assert np.abs(t.cdf(x) - ref.cdf(x)).max() < 1e-13
+    assert np.abs(t.cdf(x) - ref.cdf(x)).max() < 1e-12
     assert np.abs(t.ppf(u) - ref.ppf(u)).max() < 1e-12
 
 
