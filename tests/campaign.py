@@ -1154,7 +1154,7 @@ def format_summary(s: dict) -> str:
         lines.append(f"    {k:4d} x {m}")
     lines += [
         f"wall time           {s['wall_s']:.1f} s"
-        + (f"  (worker time: " + ", ".join(f"{k} {v:.0f} s" for k, v in s["cpu_s"].items()) + ")"
+        + ("  (worker time: " + ", ".join(f"{k} {v:.0f} s" for k, v in s["cpu_s"].items()) + ")"
            if s.get("cpu_s") else ""),
     ]
     return "\n".join(lines)
