@@ -33,6 +33,8 @@ through `equinox.error_if`, under `jit` too.
 from __future__ import annotations
 
 import dataclasses
+import functools
+import inspect
 import math
 from collections.abc import Sequence
 
@@ -555,6 +557,51 @@ class _Joint(eqx.Module):
     outside: Float[Array, "l d+1"]
 
 
+class _method:
+    r"""A model's public method, bound as a `_BoundMethod`: compared and hashed as the model is, by identity.
+
+    equinox binds a Module's methods as `BoundMethod` pytrees, whose `==` compares each
+    array of the model, eagerly (`equinox.tree_equal`). `jax.jit(model.bounds)` looks its
+    function up by equality when it traces, so its first call compiled an equality per
+    array shape: 1.4 s of the 3.8 s first call of the README's example at d = 20
+    (2026-12-25), and 11 ms a retrace after. A model passed into `jit` as an argument
+    is unaffected (it is flattened, never compared).
+    """
+
+    def __init__(self, f):
+        self.f = f
+        functools.update_wrapper(self, f)
+
+    def __get__(self, model, owner=None):
+        return self.f if model is None else _BoundMethod(self.f, model)
+
+
+class _BoundMethod:
+    """`f` bound to a model, as a Python bound method is: equal for the same `f` and the same model object."""
+
+    def __init__(self, f, model):
+        self.__func__, self.__self__ = f, model
+        # Named and documented as the method (`help`, `inspect.signature` without `self`).
+        self.__name__, self.__qualname__, self.__doc__ = f.__name__, f.__qualname__, f.__doc__
+
+    @property
+    def __signature__(self):
+        signature = inspect.signature(self.__func__)
+        return signature.replace(parameters=list(signature.parameters.values())[1:])
+
+    def __call__(self, *args, **kwargs):
+        return self.__func__(self.__self__, *args, **kwargs)
+
+    def __eq__(self, other):
+        return type(other) is _BoundMethod and other.__func__ is self.__func__ and other.__self__ is self.__self__
+
+    def __hash__(self):
+        return hash((self.__func__, id(self.__self__)))
+
+    def __repr__(self):
+        return f"<bound method {self.__qualname__} of {type(self.__self__).__name__}>"
+
+
 class AbstractRiskModel(eqx.Module):
     r"""What every model is: certified bounds at a state, under `jit`, `vmap` and `grad`.
 
@@ -580,6 +627,7 @@ class AbstractRiskModel(eqx.Module):
     # enough for their quadrature to stay in cache.
     default_chunk = 4096
 
+    @_method
     def bounds(self, state=None, sqrt_cov=None, *, throw: bool = False) -> Bounds:
         return self._bounds(state, sqrt_cov, throw, None)
 
@@ -610,6 +658,7 @@ class AbstractRiskModel(eqx.Module):
     def __eq__(self, other) -> bool:
         return self is other
 
+    @_method
     def upper(self, state: ArrayLike | None = None, sqrt_cov: ArrayLike | None = None) -> Float[Array, ""]:
         """The certified upper bound alone (what a chance constraint needs); 1 out of range.
 
@@ -618,10 +667,12 @@ class AbstractRiskModel(eqx.Module):
         """
         return self._bounds(state, sqrt_cov, False, "upper").upper
 
+    @_method
     def lower(self, state: ArrayLike | None = None, sqrt_cov: ArrayLike | None = None) -> Float[Array, ""]:
         """The certified lower bound alone; 0 out of range (as `bounds(...).lower`, see `upper`)."""
         return self._bounds(state, sqrt_cov, False, "lower").lower
 
+    @_method
     def batch_bounds(
         self, states: ArrayLike, sqrt_covs: ArrayLike | None = None, *, chunk_size: int | None = None
     ) -> Bounds:
@@ -826,6 +877,7 @@ class RiskModel(AbstractRiskModel):
         upper = jnp.minimum(w @ jnp.prod(inside, axis=0), least(inside @ w))
         return 1.0 - outside - self.margin_lower, upper + self.margin_upper
 
+    @_method
     def bounds(self, state: ArrayLike | None = None, sqrt_cov: ArrayLike | None = None, *, throw: bool = False) -> Bounds:
         r"""Certified bounds at a state: `Bounds(lower, upper, result)`.
 

@@ -75,6 +75,7 @@ from ._model import (
     Bounds,
     RiskModel,
     AbstractRiskModel,
+    _method,
     _finish,
     _inputs,
     bound_loadings,
@@ -309,6 +310,7 @@ class TiledModel(AbstractRiskModel):
         """`(tiles, non-trivial tiles)`."""
         return math.prod(self.shape), self.nontrivial
 
+    @_method
     def bounds(self, state: ArrayLike | None = None, sqrt_cov: ArrayLike | None = None, *, throw: bool = False) -> Bounds:
         r"""Certified bounds at a state: `Bounds(lower, upper, result)`, as `RiskModel.bounds`.
 

@@ -6,6 +6,7 @@ Jacobian against central differences and against jacfwd of the whole trajectory.
 """
 
 import dataclasses
+import inspect
 from pathlib import Path
 
 import equinox as eqx
@@ -89,6 +90,19 @@ def test_models_of_another_structure_say_how_to_stack(problems, models):
 def test_a_bound_method_jits_too(models):
     m = models[0]
     np.testing.assert_allclose(_pair(jax.jit(m.bounds)(STATES[0])), _pair(m.bounds(STATES[0])), rtol=0, atol=1e-14)
+
+
+def test_a_bound_method_is_compared_by_the_models_identity(models):
+    # `jax.jit(model.bounds)` looks its function up by equality. An equinox bound method
+    # compares every array of the model, eagerly (a JAX boolean, an equality compiled per
+    # shape on first use); the models' methods compare as the model does, by identity.
+    a, b = models[0], models[1]
+    for name in ("bounds", "upper", "lower", "batch_bounds"):
+        assert (getattr(a, name) == getattr(a, name)) is True, name
+        assert (getattr(a, name) == getattr(b, name)) is False, name
+        assert hash(getattr(a, name)) == hash(getattr(a, name)), name
+    assert a.bounds.__name__ == "bounds" and a.bounds.__doc__ == type(a).bounds.__doc__
+    assert list(inspect.signature(a.bounds).parameters) == ["state", "sqrt_cov", "throw"]
 
 
 def test_forced_orders_keep_the_bounds_certified(problems, models):
