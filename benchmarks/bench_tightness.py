@@ -92,21 +92,23 @@ def uniform_disk_truth(s: np.ndarray, lo: float, hi: float) -> float:
 
     The area of the disk $X^2 + Y^2 \le r^2$ in the box is in closed form (`_disk_box_area`)
     and smooth in r but where the circle passes a corner of the box or touches an edge's line,
-    which are given to the one quadrature over r as break points. Good to about 1e-14:
+    which are given to the one quadrature over r as break points. Good to about 1e-14
+    (absolutely; the area's rounding is about 1e-17):
     the nested quadrature `disk_quadrature` it replaced (about 1 s a state) was off by up to 6e-9.
     """
     x1, x2, y1, y2 = s[0] + lo, s[0] + hi, s[1] + lo, s[1] + hi
     kinks = [math.hypot(a, b) for a in (x1, x2) for b in (y1, y2)] + [abs(v) for v in (x1, x2, y1, y2)]
     points = sorted(p for p in kinks if R[0] < p < R[1]) or None
     area = scipy.integrate.quad(
-        lambda r: _disk_box_area(r, x1, x2, y1, y2), *R, epsabs=0, epsrel=1e-12, limit=200, points=points
+        # epsabs: the inclusion-exclusion's rounding, about 1e-17, where the disk barely meets the square.
+        lambda r: _disk_box_area(r, x1, x2, y1, y2), *R, epsabs=1e-16, epsrel=1e-12, limit=200, points=points
     )[0]
     return area / ((hi - lo) ** 2 * (R[1] - R[0]))
 
 
 def _disk_box_area(r: float, x1: float, x2: float, y1: float, y2: float) -> float:
     """Area of the disk of radius r about 0 in the box [x1, x2] x [y1, y2]: inclusion-exclusion of quadrants."""
-    return _quadrant(x2, y2, r) - _quadrant(x1, y2, r) - _quadrant(x2, y1, r) + _quadrant(x1, y1, r)
+    return max(_quadrant(x2, y2, r) - _quadrant(x1, y2, r) - _quadrant(x2, y1, r) + _quadrant(x1, y1, r), 0.0)
 
 
 def _quadrant(x: float, y: float, r: float) -> float:

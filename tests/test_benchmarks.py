@@ -193,10 +193,12 @@ def test_model_prints_the_default_models_vmap_and_latency_tables(smoke):
     assert vmapped[1] == "PerState()" and vmapped[2:4] == ["12", "8"], vmapped
     plain, best, mc = median(vmapped[4]), median(vmapped[5]), median(vmapped[6])
     assert vmapped[5].endswith("(4)"), vmapped  # the one chunk size the smoke run tries
-    # The ratios are those of the medians printed beside them (each cell rounded to 3
-    # significant digits, the ratio to 2 decimals).
-    assert float(vmapped[7]) == pytest.approx(plain / best, rel=0.01, abs=0.006)
-    assert float(vmapped[8]) == pytest.approx(plain / mc, rel=0.01, abs=0.006)
+    # The ratios are those of the medians printed beside them: each cell is rounded to 3
+    # significant digits (a relative error of at most 0.5 % each, 1 % in their ratio), the
+    # ratio itself to 2 decimals (0.005), so the two errors add (pytest.approx would take
+    # the larger of them: a ratio of 0.887 printed 0.89 beside cells whose ratio is 0.880).
+    for printed, ratio in ((vmapped[7], plain / best), (vmapped[8], plain / mc)):
+        assert abs(float(printed) - ratio) <= 0.0101 * ratio + 0.0051, (printed, ratio, vmapped)
     (latency,) = rows(body.split("-step path", 1)[1], "uniform")
     # noise | d | argument | partitioned | closed | floor | flatten | leaves
     argument, partitioned, closed, floor = (median(c) for c in latency[2:6])
