@@ -103,6 +103,11 @@ def test_a_bound_method_is_compared_by_the_models_identity(models):
         assert hash(getattr(a, name)) == hash(getattr(a, name)), name
     assert a.bounds.__name__ == "bounds" and a.bounds.__doc__ == type(a).bounds.__doc__
     assert list(inspect.signature(a.bounds).parameters) == ["state", "sqrt_cov", "throw"]
+    # Every model class binds them so, those that override `bounds` (RiskModel, TiledModel) included.
+    for cls in (mr.advanced.RiskModel, mr.advanced.TiledModel, mr.advanced.LocalModel):
+        for name in ("bounds", "upper", "lower", "batch_bounds"):
+            defined = next(vars(k)[name] for k in cls.__mro__ if name in vars(k))
+            assert type(defined).__name__ == "_method", (cls.__name__, name)
 
 
 def test_forced_orders_keep_the_bounds_certified(problems, models):
