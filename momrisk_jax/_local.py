@@ -84,6 +84,7 @@ from ._pack import GRID, canonical_laws, canonical_members
 from ._moments import MomentPlan, _weighted_moments, check_x64, local_scaling, plan_moments
 from ._problem import Problem
 from ._reduce import least
+from ._table import least_member
 from ._scaling import BELIEF_FRACTIONS, WEIGHT_FLOOR, _noise_half_widths, prepare
 from ._support import BLEND, LocalSupport, _smootherstep
 
@@ -344,10 +345,11 @@ def _fill(inside: np.ndarray, outside: np.ndarray, solved: set, g: np.ndarray) -
                 outside[i, k] = outside[sub[i, k]]
 
 
-def _member_values(table, rows, cols, m, squeezed):
-    # Every member's bound on each grid interval `(rows, cols)`: on the law as it is, then squeezed.
-    t = table[rows, cols]
-    return jnp.concatenate([t @ m, jnp.einsum("kjd,kd->kj", t, squeezed)], axis=-1)
+def _least_members(table, margins, rows, cols, m, squeezed):
+    # Every member's bound on each grid interval `(rows, cols)`, on the law as it is and
+    # squeezed: the least per interval.
+    moments = jnp.stack([jnp.broadcast_to(m, squeezed.shape), squeezed], axis=1)
+    return least_member(table, margins, rows * table.shape[1] + cols, moments)
 
 
 class LocalModel(AbstractRiskModel):
@@ -650,11 +652,9 @@ class LocalModel(AbstractRiskModel):
         if side == "lower":
             upper = jnp.ones(())
         else:
-            values = _member_values(self.inside, ui, uj, m, squeezed)
-            upper = _least_family(uw, least(values + jnp.tile(self.margin_inside[ui, uj], 2)))
+            upper = _least_family(uw, _least_members(self.inside, self.margin_inside, ui, uj, m, squeezed))
         if side == "upper":
             lower = jnp.zeros(())
         else:
-            values = _member_values(self.outside, li, lj, m, squeezed_inner)
-            lower = lw @ (1.0 - least(values + jnp.tile(self.margin_outside[li, lj], 2)))
+            lower = lw @ (1.0 - _least_members(self.outside, self.margin_outside, li, lj, m, squeezed_inner))
         return _finish(self, s, L, lower, upper, result, throw, enclosures=(enclosure,))

@@ -24,14 +24,26 @@ def _least(x: Array) -> Array:
     return jnp.min(x, axis=-1)
 
 
-@_least.defjvp
-def _least_jvp(primals, tangents):
-    (x,), (t,) = primals, tangents
+def least_weights(x: Array) -> tuple[Array, Array]:
+    r"""`(least, weights)` over the last axis: the least entry and the weights its derivative averages with.
+
+    The weights are $1/n$ on the $n$ entries tied with the least (within rounding,
+    and always the one `argmin` picks), 0 elsewhere: $d\,\min x = \sum_i w_i\, dx_i$.
+    """
     i = jnp.argmin(x, axis=-1)
     m = jnp.take_along_axis(x, i[..., None], axis=-1)[..., 0]
     near = 16.0 * EPS * jnp.max(jnp.abs(x), axis=-1)
     ties = (x <= (m + near)[..., None]) | (jnp.arange(x.shape[-1]) == i[..., None])
-    return m, jnp.sum(jnp.where(ties, t, 0.0), axis=-1) / jnp.sum(ties, axis=-1).astype(x.dtype)
+    ties = ties.astype(x.dtype)
+    return m, ties / jnp.sum(ties, axis=-1, keepdims=True)
+
+
+@_least.defjvp
+def _least_jvp(primals, tangents):
+    (x,), (t,) = primals, tangents
+    m, w = least_weights(x)
+    # `where`, not `w * t`: a tangent that is not finite off the ties stays out.
+    return m, jnp.sum(jnp.where(w > 0, w * t, 0.0), axis=-1)
 
 
 def least(x: Array, axis: int = -1) -> Array:
