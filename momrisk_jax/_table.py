@@ -13,8 +13,9 @@ over the states and reads each block where it lies; nothing batch-sized is writt
 Its derivative needs only the least member's coefficients (tie-averaged, as
 `least`'s), which it returns from the same loop when differentiated: a tangent of
 $k \times r \times e$ numbers, where the gathered blocks were $k \times j \times e$
-per moment vector. On other backends, or with a batched table, it is the plain
-gather, which a GPU does well.
+per moment vector. A batch of at most `_GATHERED` states (a planner's path, a
+`lax.map` chunk), a batched table and any backend but the CPU take the plain gather:
+a small batch's blocks stay in cache, and a GPU gathers well.
 """
 
 from __future__ import annotations
@@ -56,6 +57,9 @@ def _looped(table, margins, index, moments, coefficients: bool):
     return jax.lax.scan(one, None, (index, moments))[1]
 
 
+# Up to this many states a batch gathers: at d = 40, 16 and 64 states a batch of the
+# looped form (value and coefficients) took 29 us a state against 24 gathered; 10,000
+# states took 25 looped against 86-100 gathered (2 cores, 2026-12-25).
 _GATHERED = 64
 
 
