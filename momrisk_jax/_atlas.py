@@ -25,7 +25,7 @@ import numpy as np
 import scipy.special
 from numpy.polynomial import chebyshev as C
 
-from ._cache import CertificateCache, Solver, get_certificate
+from ._cache import CertificateCache, Solver
 from ._certificate import Certificate
 from ._errors import MomriskError
 from ._validation import check_degree

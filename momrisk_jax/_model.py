@@ -54,7 +54,7 @@ from ._errors import MomriskError, degrade
 from ._moments import Expectation, MomentPlan, Part, check_x64, moments_at, plan_moments, rule_for
 from ._problem import Problem, load_problem
 from ._reduce import greatest, least
-from ._scaling import BELIEF_FRACTIONS, SAMPLE_GRID, ProblemScaling, prepare, scale
+from ._scaling import BELIEF_FRACTIONS, SAMPLE_GRID, ProblemScaling, prepare
 from ._support import LocalSupport, support_weights
 from ._support import local_support as build_support
 from ._validation import EPS, check_degree

@@ -3,7 +3,6 @@
 Truths are sums of the atoms' weights (and, with a continuous variable, its CDF).
 """
 
-import math
 
 import pytest
 

@@ -8,7 +8,6 @@ evaluate the text it reads.
 """
 
 import ast
-import contextlib
 import json
 import math
 import os
