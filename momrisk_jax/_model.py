@@ -46,6 +46,7 @@ import numpy.polynomial.chebyshev as np_chebyshev
 from jaxtyping import Array, ArrayLike, Float
 
 from ._atlas import Atlas, default_references, get_atlas, moment_mean_std
+from ._batching import per_state
 from ._cache import CertificateCache, Solver
 from ._certificate import Certificate
 from ._cells import evaluation_error
@@ -663,14 +664,17 @@ class AbstractRiskModel(eqx.Module):
         """The certified upper bound alone (what a chance constraint needs); 1 out of range.
 
         The same number as `bounds(state, sqrt_cov).upper`, at about half the cost where
-        the bounds come from an expansion (only its upper series is evaluated).
+        the bounds come from an expansion (only its upper series is evaluated). Under
+        `jax.vmap` over more than `default_chunk` states it runs in chunks of that many,
+        and so does its gradient: plain `vmap` costs what chunking
+        would. Differentiable in `state` and `sqrt_cov`, not in the model's own arrays.
         """
-        return self._bounds(state, sqrt_cov, False, "upper").upper
+        return _one_bound(self, state, sqrt_cov, "upper")
 
     @_method
     def lower(self, state: ArrayLike | None = None, sqrt_cov: ArrayLike | None = None) -> Float[Array, ""]:
         """The certified lower bound alone; 0 out of range (as `bounds(...).lower`, see `upper`)."""
-        return self._bounds(state, sqrt_cov, False, "lower").lower
+        return _one_bound(self, state, sqrt_cov, "lower")
 
     @_method
     def batch_bounds(
@@ -959,6 +963,21 @@ def _inputs(self, state, sqrt_cov):
     result = RESULTS.where(inside, result, RESULTS.state_outside_workspace)
     return s, L, shifts, loadings, result
 
+
+
+def _one_bound(model: AbstractRiskModel, state, sqrt_cov, side: str) -> Array:
+    """`model._bounds(...)`'s `side` alone, as `upper` and `lower` return it: chunked under `vmap` (`per_state`)."""
+    s, L, _, _, _ = _inputs(model, state, sqrt_cov)  # the static checks raise here, at trace time
+    if s is None:
+        return getattr(model._bounds(state, sqrt_cov, False, side), side)
+    dynamic, static = eqx.partition(model, eqx.is_array)
+    xs = (jnp.asarray(state).astype(jnp.float64),) + (() if L is None else (jnp.asarray(sqrt_cov).astype(jnp.float64),))
+    return per_state(functools.partial(_side, static, side), model.default_chunk)(dynamic, *xs)
+
+
+def _side(static, side: str, dynamic, state, *sqrt_cov) -> Array:
+    model = eqx.combine(dynamic, static)
+    return getattr(model._bounds(state, sqrt_cov[0] if sqrt_cov else None, False, side), side)
 
 
 def _finish(self, s, L, lower, upper, result, throw: bool, enclosures=None) -> Bounds:
